@@ -93,8 +93,13 @@ class WindowBatch:
     def t_fut(self) -> int:
         return self.fut_xy.shape[1]
 
-    def to(self, device) -> WindowBatch:
-        return WindowBatch(**{f: getattr(self, f).to(device) for f in TENSOR_FIELDS}, dt_s=self.dt_s)
+    def to(self, device, non_blocking: bool = False) -> WindowBatch:
+        return WindowBatch(**{f: getattr(self, f).to(device, non_blocking=non_blocking) for f in TENSOR_FIELDS},
+                           dt_s=self.dt_s)
+
+    def pin_memory(self) -> WindowBatch:
+        """A copy in page-locked host memory (for asynchronous host -> GPU copies: ``to(dev, non_blocking=True)``)."""
+        return WindowBatch(**{f: getattr(self, f).pin_memory() for f in TENSOR_FIELDS}, dt_s=self.dt_s)
 
     def index(self, idx) -> WindowBatch:
         """Rows ``idx`` (a slice, index tensor or boolean mask) of every tensor."""

@@ -60,6 +60,11 @@ class KinematicLayer(nn.Module):
         self.float64 = float64
 
     def forward(self, u: torch.Tensor, init_state: torch.Tensor, dt: float):
+        if u.dtype in (torch.bfloat16, torch.float16):
+            # mixed precision: the head's controls arrive in bf16 / fp16 under autocast; positions of ~100 m
+            # need at least float32 (bf16 resolves ~0.5 m there), so the rollout runs outside autocast
+            with torch.autocast(u.device.type, enabled=False):
+                return self.forward(u.float(), init_state.float(), dt)
         controls = bound_controls(u)
         if self.float64:
             xy, states = rollout(controls.double(), init_state.double(), dt)

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("constant", "cosine")
 SAMPLINGS = ("uniform", "balanced")
+#: how a run computes, not part of a recipe: "fp32" everywhere, or "bf16": the networks' forward pass under
+#: bfloat16 autocast (matmuls in bf16; kinematic rollouts, sLSTM states and losses in float32 or wider)
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)

@@ -100,7 +100,10 @@ class SLSTM(nn.Module):
         B, T_in, _ = x.shape
         nh, dh = self.num_heads, self.head_size
         if (steps is None and not torch.is_grad_enabled() and self.formulation == "normalised"
-                and B >= self.FUSED_MIN_BATCH):
+                and B >= self.FUSED_MIN_BATCH and x.dtype == self.w_in.dtype
+                and not torch.is_autocast_enabled(x.device.type)):
+            # the fused path writes into preallocated buffers (out=), which autocast does not cast: under
+            # autocast, or for inputs of another dtype than the weights, the general path below runs instead
             return self._fused_inference(x, sequence)
         T = T_in if steps is None else steps
         if steps is not None and T_in != 1:
@@ -149,7 +152,12 @@ class SLSTM(nn.Module):
         """(NH, B, 4*dh) -> z, i, f, o each (NH, B, dh) and contiguous: one copy here is cheaper than running
         the transcendental ops (and their backward) on strided slices."""
         nh, b = pre.shape[:2]
-        return pre.view(nh, b, 4, self.head_size).permute(2, 0, 1, 3).contiguous().unbind(0)
+        g = pre.view(nh, b, 4, self.head_size).permute(2, 0, 1, 3)
+        if g.dtype in (torch.bfloat16, torch.float16):
+            # under autocast the matmuls give bf16 / fp16; the exponential gating and the log-space state
+            # (l = m + log n grows with every step) need float32, so the gates are promoted in the same copy
+            return g.to(torch.float32, memory_format=torch.contiguous_format).unbind(0)
+        return g.contiguous().unbind(0)
 
     def _fused_inference(self, x: torch.Tensor, sequence: bool) -> tuple[torch.Tensor | None, torch.Tensor]:
         """No-grad forward with the input projection fused into the per-step recurrent matmul.

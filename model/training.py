@@ -7,6 +7,7 @@ B scenarios, T_f future steps; positions in the local frame, metres.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -16,11 +17,13 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from xtrack.model import collective
 from xtrack.model.augment import mirror
 from xtrack.model.base import ModelOutput, TrajectoryModel
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import MANEUVERS
 from xtrack.model.metrics import ade, displacement_errors, fde
+from xtrack.model.recipe import PRECISIONS
 
 INFERENCE_BATCH = 1024
 
@@ -35,6 +38,7 @@ def seed_everything(seed: int) -> None:
     torch.use_deterministic_algorithms(True, warn_only=True)
     if hasattr(torch.backends, "cudnn"):
         torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
 
 
 def epoch_permutation(n: int, seed: int, epoch: int) -> torch.Tensor:
@@ -94,15 +98,77 @@ def lr_lambda(schedule: str, total_steps: int, warmup_frac: float, min_ratio: fl
     return f
 
 
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda when available else cpu; 'cpu' / 'cuda' as given (ValueError if cuda is missing)."""
+def resolve_device(name: str, local_rank: int | None = None) -> torch.device:
+    """'auto' -> cuda when available else cpu; 'cpu' / 'cuda' as given (ValueError if cuda is missing).
+    ``local_rank`` (a data-parallel process on a node): CUDA device ``local_rank`` modulo the GPU count."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("CUDA is not available on this machine")
     if name not in ("cpu", "cuda"):
         raise ValueError(f"unknown device {name!r}; expected auto, cpu or cuda")
+    if name == "cuda" and local_rank is not None:
+        return torch.device("cuda", local_rank % torch.cuda.device_count())
     return torch.device(name)
+
+
+def autocast(precision: str, device: torch.device):
+    """The context the forward pass runs in: nothing for "fp32", bfloat16 autocast for "bf16"."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+
+
+def _float32(out: ModelOutput) -> ModelOutput:
+    """``out`` with bf16 / fp16 tensors promoted to float32, so that every loss is computed in float32."""
+    def up(t):
+        return t.float() if torch.is_tensor(t) and t.dtype in (torch.bfloat16, torch.float16) else t
+
+    return ModelOutput(xy=up(out.xy), controls=up(out.controls), attention=out.attention,
+                       extra={k: up(v) for k, v in out.extra.items()})
+
+
+def train_step(
+    model: TrajectoryModel, optimizer: torch.optim.Optimizer, mb: WindowBatch, params: list[torch.Tensor],
+    grad_clip: float = 0.0, scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+    forward: Callable[[WindowBatch], ModelOutput] | None = None, weight: float = 1.0, precision: str = "fp32",
+) -> torch.Tensor:
+    """One optimiser step on ``mb``; returns the (unweighted) loss, detached, on the model's device.
+
+    ``forward``: what runs the forward pass (a ``DistributedDataParallel`` wrapper of ``model``; default
+    ``model`` itself). ``weight``: factor on the loss before backward (``model.collective.shard_weight``).
+    """
+    optimizer.zero_grad(set_to_none=True)
+    if precision == "fp32":
+        out = (forward or model)(mb)
+    else:
+        with autocast(precision, mb.fut_xy.device):
+            out = _float32((forward or model)(mb))
+    loss, _ = model.loss(out, mb)
+    (loss if weight == 1.0 else loss * weight).backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    return loss.detach()
+
+
+def mirror_rows(n: int, batch_size: int, mirror_p: float, aug_seed: tuple[int, int]) -> torch.Tensor:
+    """(n,) bool on the CPU: which positions of an epoch's order of ``n`` windows are mirrored. Mini-batch k
+    (positions k*batch_size ...) draws from its own generator seeded by (seed, epoch, k), so the draw is a
+    function of the global mini-batch: resumed runs and every data-parallel split of it mirror alike."""
+    parts = []
+    for k, start in enumerate(range(0, n, batch_size)):
+        g = torch.Generator().manual_seed((aug_seed[0] * 1_000_003 + aug_seed[1]) * 100_003 + k)
+        parts.append(torch.rand(min(batch_size, n - start), generator=g) < mirror_p)
+    return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.bool)
+
+
+#: seconds between two progress callbacks (each one reads the loss back from the device)
+PROGRESS_EVERY_S = 0.1
 
 
 def train_epoch(
@@ -117,45 +183,68 @@ def train_epoch(
     grad_clip: float = 0.0,
     mirror_p: float = 0.0,
     aug_seed: tuple[int, int] = (0, 0),
+    forward: Callable[[WindowBatch], ModelOutput] | None = None,
+    shard: tuple[int, int] = (0, 1),
+    precision: str = "fp32",
 ) -> tuple[float, int, bool]:
     """One pass over ``batch`` (already on the model's device) in the order ``perm``.
 
-    Per mini-batch: a seeded ``mirror_p`` share of its windows is mirrored (``model.augment``; the
-    generator is a function of ``aug_seed`` = (seed, epoch) and the step, so a resumed run augments
+    Per mini-batch: a seeded ``mirror_p`` share of its windows is mirrored (``model.augment``; the draw is
+    a function of (seed, epoch) = ``aug_seed`` and the step, :func:`mirror_rows`, so a resumed run augments
     exactly like an uninterrupted one), the global gradient norm is clipped to ``grad_clip`` (0 = off) and
     ``scheduler`` (if any) steps after the optimiser.
+
+    Data parallel (``shard`` = (rank, world), world > 1; ``forward`` the DDP wrapper): ``perm`` is the global
+    order, identical on every rank; each global mini-batch of ``batch_size`` is dealt out ``rank::world``
+    (``model.collective.shard_rows``) and each rank's loss weighted by its share, so the averaged gradient
+    is that of the single-process mini-batch. A rank whose share is empty (a last mini-batch smaller than
+    ``world``) steps on one row with weight 0. The loss returned is the global one on every rank.
+
     Returns (mean training loss weighted by mini-batch size, number of mini-batches run, stopped early).
-    ``deadline`` (time.monotonic() seconds) is checked before every mini-batch but the first, so a run
-    always makes progress; ``on_step(i, loss)`` is called after each mini-batch (progress bar).
+    ``deadline`` (time.monotonic() seconds) is checked before every mini-batch but the first (every rank
+    stops together), so a run always makes progress; ``on_step(i, loss)`` (progress bar) is called at most
+    every PROGRESS_EVERY_S seconds and after the last mini-batch, with the latest mini-batch's loss (this
+    rank's share under data parallelism).
     """
     model.train()
-    total, seen, steps = 0.0, 0, 0
-    perm = perm.to(batch.hist_traj.device)
+    rank, world = shard
+    dev = batch.hist_traj.device
+    # float64 on the device, like a Python float: summing there avoids a device -> host sync per step
+    total = torch.zeros((), dtype=torch.float64, device=dev)
+    seen, steps = 0, 0
+    rows_all = mirror_rows(perm.numel(), batch_size, mirror_p, aug_seed).to(dev) if mirror_p > 0 else None
+    perm = perm.to(dev)
     params = [p for p in model.parameters() if p.requires_grad]
+    t_shown = time.monotonic()
+    stopped = False
     for start in range(0, perm.numel(), batch_size):
-        if deadline is not None and steps > 0 and time.monotonic() > deadline:
-            return (total / max(seen, 1)), steps, True
-        mb = batch.index(perm[start : start + batch_size])
-        if mirror_p > 0:
-            g = torch.Generator().manual_seed((aug_seed[0] * 1_000_003 + aug_seed[1]) * 100_003 + steps)
-            rows = torch.rand(mb.batch_size, generator=g) < mirror_p
-            mb = mirror(mb, rows.to(mb.fut_xy.device))
-        optimizer.zero_grad(set_to_none=True)
-        out = model(mb)
-        loss, _ = model.loss(out, mb)
-        loss.backward()
-        if grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, grad_clip)
-        optimizer.step()
-        if scheduler is not None:
-            scheduler.step()
-        lv = float(loss.detach())
-        total += lv * mb.batch_size
-        seen += mb.batch_size
+        if deadline is not None and steps > 0 and collective.any_rank(time.monotonic() > deadline, world):
+            stopped = True
+            break
+        idx = perm[start : start + batch_size]
+        rows = None if rows_all is None else rows_all[start : start + batch_size]
+        weight, n_global = 1.0, idx.numel()
+        if world > 1:
+            sel = collective.shard_rows(n_global, rank, world)
+            idx, rows = idx[sel], None if rows is None else rows[sel]
+            weight = collective.shard_weight(idx.numel(), n_global, world)
+            if idx.numel() == 0:  # DDP needs every rank's backward: one row that contributes nothing
+                idx = perm[start : start + 1]
+                rows = None if rows is None else rows_all[start : start + 1]
+        mb = batch.index(idx)
+        if rows is not None:
+            mb = mirror(mb, rows)
+        loss = train_step(model, optimizer, mb, params, grad_clip, scheduler, forward, weight, precision)
+        n_rank = mb.batch_size if weight != 0.0 else 0
+        total += loss.double() * n_rank
+        seen += n_rank
         steps += 1
-        if on_step is not None:
-            on_step(steps, lv)
-    return total / max(seen, 1), steps, False
+        if on_step is not None and (time.monotonic() - t_shown >= PROGRESS_EVERY_S
+                                    or start + batch_size >= perm.numel()):
+            on_step(steps, float(loss))
+            t_shown = time.monotonic()
+    total_f, seen_f = collective.all_sum([float(total), float(seen)], world)
+    return total_f / max(seen_f, 1), steps, stopped
 
 
 def predict_batched(
@@ -193,9 +282,17 @@ def predict_batched(
 
 def evaluate_ade_fde(
     model: torch.nn.Module, batch: WindowBatch, device: torch.device | str = "cpu",
-    batch_size: int = INFERENCE_BATCH,
+    batch_size: int = INFERENCE_BATCH, shard: tuple[int, int] = (0, 1),
 ) -> tuple[float, float]:
-    """(ADE, FDE) in metres of ``model`` on ``batch`` (validation / early stopping)."""
-    out = predict_batched(model, batch, device, batch_size, details=False)
-    err = displacement_errors(out.xy.double(), batch.fut_xy.double().cpu())
+    """(ADE, FDE) in metres of ``model`` on ``batch`` (validation / early stopping).
+
+    ``shard`` = (rank, world): each rank predicts its contiguous block of rows and the per-window errors
+    are gathered in order, so every rank gets the same two numbers, computed as in one process.
+    """
+    rank, world = shard
+    lo, hi = collective.block_rows(batch.batch_size, rank, world)
+    part = batch if world == 1 else batch.index(slice(lo, hi))
+    out = predict_batched(model, part, device, batch_size, details=False)
+    err = displacement_errors(out.xy.double(), part.fut_xy.double().cpu())  # (n, T_f) m
+    err = collective.gather_rows(err, batch.batch_size, world)
     return ade(err), fde(err)

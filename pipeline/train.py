@@ -29,6 +29,7 @@ import polars as pl
 import torch
 
 from xtrack.model.batch import WindowBatch
+from xtrack.model.collective import any_rank
 from xtrack.model.training import (
     epoch_order,
     evaluate_ade_fde,
@@ -38,7 +39,7 @@ from xtrack.model.training import (
     seed_everything,
     train_epoch,
 )
-from xtrack.pipeline import io
+from xtrack.pipeline import distributed, io
 from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
@@ -50,7 +51,12 @@ from xtrack.pipeline.checkpoint import (
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.runner import progress as progress_bar
 from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, SECONDS, TRAIN_LOSS, VAL_ADE, VAL_FDE
-from xtrack.pipeline.train_config import DEFAULT_MODEL, FIXED_ON_RESUME, TrainConfig  # noqa: F401 (re-exported)
+from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
+    DEFAULT_MODEL,
+    FIXED_ON_RESUME,
+    TrainConfig,
+    TrainRuntime,
+)
 
 METRICS_FILE = "metrics.parquet"
 CONFIG_FILE = "train_config.json"
@@ -122,16 +128,27 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
 def train(
     windows: str | Path, out: str | Path, cfg: TrainConfig, resume: bool = False,
     given: set[str] | None = None, progress: bool = True, allow_other_data: bool = False,
+    runtime: TrainRuntime = TrainRuntime(),
 ) -> dict:
     """Train ``cfg.model`` on the train split of ``windows`` into run directory ``out``.
 
     ``given``: names of TrainConfig fields the user set explicitly (for --resume consistency checks; None =
     all). ``allow_other_data``: let --resume continue on a windows file other than the one the run started
-    on (refused otherwise: the run would claim epochs it never trained on that data). Returns a summary
+    on (refused otherwise: the run would claim epochs it never trained on that data). ``runtime``: precision
+    (``runtime.nproc`` is the launcher's business, :mod:`pipeline.distributed`). Returns a summary
     {"epochs_run", "epoch", "best_epoch", "best_val_ade", "stop_reason", "out"}. Nothing is created at
     ``out`` before the inputs have been validated.
+
+    Started by torchrun (``xtrack train --nproc N``, or ``torchrun ... -m xtrack.cli.main train``), every
+    process runs this function: each validates the same inputs and trains its share of every global
+    mini-batch (``model.training.train_epoch``) under ``DistributedDataParallel``; only global rank 0 writes
+    files and shows progress. With more than one process, dropout masks are drawn per rank (reseeded per
+    epoch), so such a run matches a single-process one to float rounding only for models without dropout.
     """
     windows, out = Path(windows), Path(out)
+    runtime = runtime.validate()
+    worker = distributed.worker_env()
+    rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
     given = {f.name for f in fields(TrainConfig)} if given is None else given
     io.check_file(windows)
     if resume:
@@ -141,7 +158,7 @@ def train(
     cfg, init_ck, init_info = _init_source(cfg, given) if not resume else (cfg, None, {})
     cfg = cfg.validate().resolved()
     try:
-        device = resolve_device(cfg.device)
+        device = resolve_device(cfg.device, None if worker is None else worker.local_rank)
     except ValueError as e:
         raise InputError("--device", str(e)) from None
     windows_hash = io.hash_file(windows)
@@ -158,11 +175,29 @@ def train(
     val_name = "val"
     if val_b.batch_size == 0:
         # tiny data sets can have an empty val split; stopping on train ADE is the only option left
-        print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
+        if rank == 0:
+            print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
         val_b, val_name = train_b, "train"
+    with distributed.process_group(worker, device):
+        return _fit(windows, out, cfg, resume, progress, runtime, worker, device, train_b, val_b, val_name,
+                    init_ck, init_info, windows_hash)
 
+
+def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
+    """The whole split on ``device`` once: through page-locked memory and asynchronous copies on CUDA."""
+    if device.type == "cuda":
+        return batch.pin_memory().to(device, non_blocking=True)
+    return batch.to(device)
+
+
+def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, progress: bool, runtime: TrainRuntime,
+         worker: distributed.Worker | None, device: torch.device, train_b: WindowBatch, val_b: WindowBatch,
+         val_name: str, init_ck: dict | None, init_info: dict, windows_hash: str) -> dict:
+    """The training loop of :func:`train` (inputs validated; inside the job's process group, if any)."""
     from xtrack.model.registry import build_model, config_from_dict, preset
 
+    rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
+    writer = rank == 0
     seed_everything(cfg.seed)
     last_ck = load_checkpoint(out / LAST) if resume else None
     if init_ck is not None or last_ck is not None:
@@ -193,18 +228,25 @@ def train(
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
                      if k in ("init", "init_checkpoint")}
 
-    out.mkdir(parents=True, exist_ok=True)
+    train_dev, val_dev = _to_device(train_b, device), _to_device(val_b, device)
+    # every process holds the same weights (rank 0's, broadcast by DDP) and the same optimiser state
+    forward = None if worker is None else distributed.wrap(model, train_dev.index(slice(0, 2)), runtime.precision)
     inputs = {"windows": windows_hash}
     record = {"train": asdict(cfg), "model": asdict(model_cfg), "inputs": inputs, "val_split": val_name,
               **init_info}
-    _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
+    if runtime.precision != TrainRuntime.precision or world > 1:
+        # how this invocation computed (absent: float32 in one process, as every run before this key existed)
+        record["runtime"] = {"precision": runtime.precision, "world_size": world,
+                             "backend": None if worker is None else torch.distributed.get_backend()}
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
     meta = {"stage": "train", "config": asdict(cfg), "model": asdict(model_cfg), "inputs": inputs}
 
-    train_dev, val_dev = train_b.to(device), val_b.to(device)
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
     stop = "early_stopping" if bad >= cfg.patience else "epochs"
     epochs_run = 0
-    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress, transient=False)
+    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and writer, transient=False)
     with bar:
         task = bar.add_task("train", total=n_batches, loss=float("nan"))
         for epoch in range(start_epoch + 1, cfg.epochs + 1):
@@ -218,11 +260,14 @@ def train(
 
             if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
                 model.set_epoch(epoch - 1)
+            if world > 1:
+                distributed.seed_rank(cfg.seed, epoch, rank)
             order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
             loss, _, timed_out = train_epoch(
                 model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
-                grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch))
-            v_ade, v_fde = evaluate_ade_fde(model, val_dev, device)
+                grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), forward=forward,
+                shard=(rank, world), precision=runtime.precision)
+            v_ade, v_fde = evaluate_ade_fde(model, val_dev, device, shard=(rank, world))
             epochs_run += 1
             history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
                             LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
@@ -231,20 +276,21 @@ def train(
                 best_ade, best_epoch, bad = v_ade, epoch, 0
             else:
                 bad += 1
-            if timed_out or (deadline is not None and time.monotonic() > deadline):
+            if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
                 stop = "max_minutes"
             elif bad >= cfg.patience:
                 stop = "early_stopping"
-            ck = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                  "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
-                  "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
-                  "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                  "rng": _rng_state(device),
-                  "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
-            if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
-                save_checkpoint(ck, out / BEST)
-            save_checkpoint(ck, out / LAST)
-            _write_metrics(history, out, meta)
+            if writer:
+                ck = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                      "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
+                      "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
+                      "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
+                      "rng": _rng_state(device),
+                      "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
+                if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
+                    save_checkpoint(ck, out / BEST)
+                save_checkpoint(ck, out / LAST)
+                _write_metrics(history, out, meta)
             if stop == "max_minutes":
                 break
     return {"epochs_run": epochs_run, "epoch": history[-1][EPOCH] if history else start_epoch,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-from xtrack.model.recipe import OPTIMIZERS, SAMPLINGS, SCHEDULES, TrainRecipe
+from xtrack.model.recipe import OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
 from xtrack.pipeline.errors import InputError
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
@@ -75,6 +75,23 @@ class TrainConfig:
                                   ("--sampling", c.sampling, SAMPLINGS)):
             if val not in allowed:
                 raise InputError(opt, f"{val!r}: expected one of {', '.join(allowed)}")
+        return self
+
+
+@dataclass(frozen=True)
+class TrainRuntime:
+    """How a run is executed, apart from what it trains (may change on --resume, like the device).
+    precision: "fp32" | "bf16" (the forward pass under bfloat16 autocast, ``model.recipe.PRECISIONS``).
+    nproc: data-parallel processes on this node (``xtrack train --nproc``; 1 = one ordinary process)."""
+
+    precision: str = "fp32"
+    nproc: int = 1
+
+    def validate(self) -> TrainRuntime:
+        if self.precision not in PRECISIONS:
+            raise InputError("--precision", f"{self.precision!r}: expected one of {', '.join(PRECISIONS)}")
+        if self.nproc < 1:
+            raise InputError("--nproc", f"out of range: {self.nproc}")
         return self
 
 
