@@ -7,7 +7,7 @@ import sys
 
 import typer
 
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import InputError, reports_errors
 
 app = typer.Typer(
     name="xtrack",
@@ -33,6 +33,8 @@ def guarded(fn):
         try:
             return fn(*args, **kwargs)
         except InputError as e:
+            if not reports_errors():  # another process of a torchrun job printed the same line
+                raise typer.Exit(code=2) from None
             fail(str(e))
         except KeyboardInterrupt:
             fail("interrupted", code=130)

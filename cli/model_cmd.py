@@ -7,8 +7,9 @@ from typing import Annotated
 
 import typer
 
-from xtrack.cli.app import app, guarded
-from xtrack.pipeline.train_config import TrainConfig
+from xtrack.cli.app import app, fail, guarded
+from xtrack.pipeline.errors import InputError, reports_errors
+from xtrack.pipeline.train_config import PRECISIONS, TrainConfig, TrainRuntime
 
 RECIPE = "default: the preset's recipe, see `xtrack models`"
 
@@ -37,6 +38,11 @@ def train_cmd(
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
     device: Annotated[str | None, typer.Option(help=f"auto | cpu | cuda (default {TrainConfig.device})")] = None,
     max_minutes: Annotated[float | None, typer.Option(help="stop cleanly after this many minutes")] = None,
+    precision: Annotated[str, typer.Option(
+        help=f"{' | '.join(PRECISIONS)}: bf16 runs the forward pass under bfloat16 autocast")] = TrainRuntime.precision,
+    nproc: Annotated[int, typer.Option(
+        help="data-parallel processes on this node, started by torchrun (several nodes: run torchrun "
+             "yourself, see the README)")] = TrainRuntime.nproc,
     resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from last.pt")] = False,
     allow_other_data: Annotated[bool, typer.Option(
         "--allow-other-data", help="with --resume: continue on another windows file than the run's")] = False,
@@ -53,9 +59,35 @@ def train_cmd(
     given = {k for k, v in given_vals.items() if v is not None}
     # Unset options keep TrainConfig's own defaults (one place); ``given`` tells --resume what the user set.
     cfg = replace(TrainConfig(), **{k: given_vals[k] for k in given})
-    s = train(windows, out, cfg, resume=resume, given=given, allow_other_data=allow_other_data)
+    runtime = TrainRuntime(precision=precision, nproc=nproc).validate()
+    if runtime.nproc > 1:
+        _launch(runtime.nproc, windows, out, {k: given_vals[k] for k in given}, precision, resume, allow_other_data)
+        return
+    s = train(windows, out, cfg, resume=resume, given=given, allow_other_data=allow_other_data, runtime=runtime)
+    if not reports_errors():  # torchrun job: rank 0 reports
+        return
     typer.echo(f"{s['out']}: {s['epochs_run']} epoch(s) run, now at epoch {s['epoch']}; best val ADE "
                f"{s['best_val_ade']:.4f} m at epoch {s['best_epoch']} (stop: {s['stop_reason']})")
+
+
+def _launch(nproc: int, windows: Path, out: Path, opts: dict, precision: str, resume: bool,
+            allow_other_data: bool) -> None:
+    """``xtrack train`` with the same options in ``nproc`` processes under torchrun (``pipeline.distributed``)."""
+    from xtrack.pipeline.distributed import LaunchFailed, launch, worker_env
+
+    if worker_env() is not None:
+        raise InputError("--nproc", "this process was started by torchrun already; its --nproc-per-node sets "
+                         "the number of processes")
+    args = ["train", str(windows), "--out", str(out), "--precision", precision]
+    for k, v in opts.items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    args += ["--resume"] * resume + ["--allow-other-data"] * allow_other_data
+    try:
+        launch(nproc, args, out)
+    except LaunchFailed as e:
+        if e.code == 2:  # bad input: rank 0 printed the line
+            raise typer.Exit(code=2) from None
+        fail(str(e), e.code)
 
 
 @app.command("models")

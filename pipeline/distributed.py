@@ -8,16 +8,19 @@ WORLD_SIZE and LOCAL_RANK in its environment (:func:`worker_env`), so several no
 directly (``--nnodes / --rdzv-endpoint``, see the README). Backend: NCCL when every process of a node has
 a GPU of its own, gloo otherwise (CPU training; several processes sharing one GPU).
 
-Exit codes of a worker: 0, 2 (bad input; rank 0 printed the one line) or :data:`PEER_LOST` (a collective
-failed because another process died: nothing printed, the launcher names the process that died).
+When a process dies, torchrun's agent stops the others and the launcher prints one line naming it; a
+process whose collective failed meanwhile waits to be stopped rather than print a secondary traceback.
+Bad input: every process finds it, rank 0 prints it, all exit 2.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import os
 import signal
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -28,17 +31,12 @@ import torch.distributed as dist
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.training import autocast
+from xtrack.pipeline.errors import InputError
 
 #: environment variables torchrun sets in every worker
 WORKER_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
-#: exit code of a worker whose collective failed because another process of the job died
-PEER_LOST = 3
-
-
-class PeerLost(Exception):
-    """A collective failed: another process of the job died (the launcher reports which)."""
-
-
+#: seconds a failed process waits for torchrun's agent to stop it (its monitor polls every 0.1 s)
+PEER_GRACE_S = 10.0
 class LaunchFailed(Exception):
     """The job ended because a worker failed; ``str()`` is one line naming it; ``code`` the exit code."""
 
@@ -67,11 +65,6 @@ def worker_env() -> Worker | None:
                   int(os.environ.get("LOCAL_WORLD_SIZE", world)))
 
 
-def is_rank0() -> bool:
-    """True outside torchrun and on global rank 0 (the one process that prints and writes)."""
-    return os.environ.get("RANK", "0") == "0"
-
-
 def backend(device: torch.device, worker: Worker) -> str:
     """NCCL for one GPU per process, gloo otherwise (NCCL refuses two ranks on one GPU)."""
     if device.type == "cuda" and worker.local_world <= torch.cuda.device_count():
@@ -82,11 +75,15 @@ def backend(device: torch.device, worker: Worker) -> str:
 @contextlib.contextmanager
 def process_group(worker: Worker | None, device: torch.device) -> Iterator[None]:
     """Join the job's default process group for the block (nothing without a worker, or when the caller
-    already initialised one); a failed collective inside becomes :class:`PeerLost`."""
+    already initialised one)."""
     if worker is None:
         yield
         return
     own = not dist.is_initialized()
+    if worker.world > 1:
+        # the agent stops the others with SIGTERM when one dies: unwind (temporary checkpoint files are
+        # removed, the progress bar is cleared) instead of dying mid-statement
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
     if own:
         if device.type == "cuda":
             torch.cuda.set_device(device)
@@ -94,11 +91,22 @@ def process_group(worker: Worker | None, device: torch.device) -> Iterator[None]
     try:
         yield
         dist.barrier()  # rank 0 has written its last files before any process reports success
-    except dist.DistError as e:
-        raise PeerLost(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    except InputError:
+        raise  # every process validated the same inputs; rank 0 reports
+    except Exception:
+        # When another process died, this one's next collective fails here; torchrun's agent is about to
+        # stop this process (SIGTERM) and the launcher names the one that died. Waiting for that keeps a
+        # secondary traceback off the console; an error of this process's own is raised after the wait.
+        if worker.world > 1:
+            time.sleep(PEER_GRACE_S)
+        raise
     finally:
         if own:
             dist.destroy_process_group()
+
+
+def _exit_on_sigterm(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _has_unused_parameters(model: torch.nn.Module, probe: WindowBatch, precision: str) -> bool:
@@ -126,7 +134,11 @@ def wrap(model: torch.nn.Module, probe: WindowBatch, precision: str = "fp32") ->
     from torch.nn.parallel import DistributedDataParallel
 
     unused = _has_unused_parameters(model, probe, precision)
-    return DistributedDataParallel(model, broadcast_buffers=False, find_unused_parameters=unused)
+    # torch >= 2.13 renamed the per-forward buffer sync (both keep the broadcast at construction)
+    no_sync = ({"forward_sync_buffers": False}
+               if "forward_sync_buffers" in inspect.signature(DistributedDataParallel).parameters
+               else {"broadcast_buffers": False})
+    return DistributedDataParallel(model, find_unused_parameters=unused, **no_sync)
 
 
 def seed_rank(seed: int, epoch: int, rank: int) -> None:
@@ -155,7 +167,8 @@ def _describe(failures: dict, out: Path | None) -> LaunchFailed:
     fs = sorted(failures.items(), key=lambda kv: (kv[1].timestamp, kv[0]))
     if all(f.exitcode == 2 for _, f in fs):
         return LaunchFailed("", code=2)  # bad input: rank 0 printed it
-    stopped = (PEER_LOST, -signal.SIGTERM, -signal.SIGINT)
+    # what the agent does to the others: SIGTERM (128 + 15 where the process unwound on it) or SIGINT
+    stopped = (-signal.SIGTERM, 128 + signal.SIGTERM, -signal.SIGINT)
     rank, f = next(((r, f) for r, f in fs if f.exitcode not in stopped), fs[0])
     how = (f"was killed by {f.signal_name()}" if f.exitcode < 0 else f"exited with code {f.exitcode}")
     msg = f"training process rank {rank} (pid {f.pid}) {how}; all {len(failures) or 'its'} process(es) stopped"

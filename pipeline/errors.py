@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 
@@ -15,3 +16,9 @@ class InputError(Exception):
 
     def __reduce__(self):  # picklable across process pools (the default would call __init__(message))
         return (type(self), (self.path, self.problem))
+
+
+def reports_errors() -> bool:
+    """Whether this process prints input errors: every ordinary process, and global rank 0 of a torchrun
+    job (all its processes validate the same inputs; one line is enough)."""
+    return os.environ.get("RANK", "0") == "0"

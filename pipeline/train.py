@@ -18,15 +18,18 @@ with ``--resume`` ends with the same weights and metrics as an uninterrupted one
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import polars as pl
 import torch
+from rich.progress import Progress
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.collective import any_rank
@@ -178,9 +181,24 @@ def train(
         if rank == 0:
             print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
         val_b, val_name = train_b, "train"
-    with distributed.process_group(worker, device):
-        return _fit(windows, out, cfg, resume, progress, runtime, worker, device, train_b, val_b, val_name,
-                    init_ck, init_info, windows_hash)
+    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
+    with _kept_on_success(bar), distributed.process_group(worker, device):
+        return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name,
+                    init_ck, init_info, windows_hash, bar)
+
+
+@contextlib.contextmanager
+def _kept_on_success(bar: Progress) -> Iterator[Progress]:
+    """The progress bar for the block: its last frame stays after a completed run; a failed or stopped
+    one (e.g. a data-parallel process stopped because another died) leaves only its error line."""
+    bar.start()
+    try:
+        yield bar
+    except BaseException:
+        bar.live.transient = True
+        bar.live.stop()  # not bar.stop(): that adds an empty line on non-terminals
+        raise
+    bar.stop()
 
 
 def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
@@ -190,9 +208,9 @@ def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
     return batch.to(device)
 
 
-def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, progress: bool, runtime: TrainRuntime,
+def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: TrainRuntime,
          worker: distributed.Worker | None, device: torch.device, train_b: WindowBatch, val_b: WindowBatch,
-         val_name: str, init_ck: dict | None, init_info: dict, windows_hash: str) -> dict:
+         val_name: str, init_ck: dict | None, init_info: dict, windows_hash: str, bar) -> dict:
     """The training loop of :func:`train` (inputs validated; inside the job's process group, if any)."""
     from xtrack.model.registry import build_model, config_from_dict, preset
 
@@ -246,52 +264,50 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, progress: boo
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
     stop = "early_stopping" if bad >= cfg.patience else "epochs"
     epochs_run = 0
-    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and writer, transient=False)
-    with bar:
-        task = bar.add_task("train", total=n_batches, loss=float("nan"))
-        for epoch in range(start_epoch + 1, cfg.epochs + 1):
-            if stop == "early_stopping":
-                break
-            t_ep = time.monotonic()
-            bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
+    task = bar.add_task("train", total=n_batches, loss=float("nan"))
+    for epoch in range(start_epoch + 1, cfg.epochs + 1):
+        if stop == "early_stopping":
+            break
+        t_ep = time.monotonic()
+        bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
 
-            def on_step(i: int, lv: float) -> None:
-                bar.update(task, completed=i, loss=lv)
+        def on_step(i: int, lv: float) -> None:
+            bar.update(task, completed=i, loss=lv)
 
-            if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
-                model.set_epoch(epoch - 1)
-            if world > 1:
-                distributed.seed_rank(cfg.seed, epoch, rank)
-            order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
-            loss, _, timed_out = train_epoch(
-                model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
-                grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), forward=forward,
-                shard=(rank, world), precision=runtime.precision)
-            v_ade, v_fde = evaluate_ade_fde(model, val_dev, device, shard=(rank, world))
-            epochs_run += 1
-            history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
-                            LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
-            improved = v_ade < best_ade
-            if improved:
-                best_ade, best_epoch, bad = v_ade, epoch, 0
-            else:
-                bad += 1
-            if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
-                stop = "max_minutes"
-            elif bad >= cfg.patience:
-                stop = "early_stopping"
-            if writer:
-                ck = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                      "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
-                      "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
-                      "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                      "rng": _rng_state(device),
-                      "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
-                if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
-                    save_checkpoint(ck, out / BEST)
-                save_checkpoint(ck, out / LAST)
-                _write_metrics(history, out, meta)
-            if stop == "max_minutes":
-                break
+        if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
+            model.set_epoch(epoch - 1)
+        if world > 1:
+            distributed.seed_rank(cfg.seed, epoch, rank)
+        order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
+        loss, _, timed_out = train_epoch(
+            model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
+            grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), forward=forward,
+            shard=(rank, world), precision=runtime.precision)
+        v_ade, v_fde = evaluate_ade_fde(model, val_dev, device, shard=(rank, world))
+        epochs_run += 1
+        history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
+                        LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
+        improved = v_ade < best_ade
+        if improved:
+            best_ade, best_epoch, bad = v_ade, epoch, 0
+        else:
+            bad += 1
+        if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
+            stop = "max_minutes"
+        elif bad >= cfg.patience:
+            stop = "early_stopping"
+        if writer:
+            ck = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                  "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
+                  "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
+                  "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
+                  "rng": _rng_state(device),
+                  "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
+            if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
+                save_checkpoint(ck, out / BEST)
+            save_checkpoint(ck, out / LAST)
+            _write_metrics(history, out, meta)
+        if stop == "max_minutes":
+            break
     return {"epochs_run": epochs_run, "epoch": history[-1][EPOCH] if history else start_epoch,
             "best_epoch": best_epoch, "best_val_ade": best_ade, "stop_reason": stop, "out": str(out)}
