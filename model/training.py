@@ -121,6 +121,16 @@ def autocast(precision: str, device: torch.device):
     raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
 
 
+def set_cuda_math(precision: str) -> None:
+    """This process's CUDA float32 arithmetic for ``precision``: "fp32" is IEEE float32 throughout (no TF32 in
+    cuBLAS matmuls or cuDNN, whose LSTMs would otherwise round their float32 matmuls to TF32's 10-bit
+    mantissa), so GPU runs agree with CPU ones to float32 rounding; "bf16" lets what stays float32 use TF32.
+    No effect on CPU computations."""
+    tf32 = precision != "fp32"
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    torch.backends.cudnn.allow_tf32 = tf32
+
+
 def _float32(out: ModelOutput) -> ModelOutput:
     """``out`` with bf16 / fp16 tensors promoted to float32, so that every loss is computed in float32."""
     def up(t):

@@ -27,7 +27,7 @@ import polars as pl
 
 from xtrack.model.base import TrajectoryModel
 from xtrack.model.physics import BASELINES, PhysicsBaseline
-from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_device
+from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_device, set_cuda_math
 from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
@@ -138,6 +138,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     if batch.batch_size == 0:
         raise InputError(windows, f"no windows in split {cfg.split!r}")
     model.to(device)
+    set_cuda_math("fp32")  # IEEE float32 on GPUs too: predictions agree with the CPU's to float32 rounding
     out_t = predict_batched(model, batch, device, cfg.batch_size)
     xy = out_t.xy.numpy()
     if not np.isfinite(xy).all():

@@ -40,6 +40,7 @@ from xtrack.model.training import (
     make_optimizer,
     resolve_device,
     seed_everything,
+    set_cuda_math,
     train_epoch,
 )
 from xtrack.pipeline import distributed, io
@@ -217,6 +218,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
     writer = rank == 0
     seed_everything(cfg.seed)
+    set_cuda_math(runtime.precision)
     last_ck = load_checkpoint(out / LAST) if resume else None
     if init_ck is not None or last_ck is not None:
         # fine-tuning: the source's weights and fitted input normalisation; resuming: the run's own
@@ -252,8 +254,9 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     inputs = {"windows": windows_hash}
     record = {"train": asdict(cfg), "model": asdict(model_cfg), "inputs": inputs, "val_split": val_name,
               **init_info}
-    if runtime.precision != TrainRuntime.precision or world > 1:
-        # how this invocation computed (absent: float32 in one process, as every run before this key existed)
+    if runtime.precision != TrainRuntime.precision or worker is not None:
+        # how this invocation computed (absent: float32 in one ordinary process, as every run before this
+        # key existed)
         record["runtime"] = {"precision": runtime.precision, "world_size": world,
                              "backend": None if worker is None else torch.distributed.get_backend()}
     if writer:
