@@ -87,17 +87,14 @@ def _ddp_worker(preset_name: str, device_kind: str, reps: int, global_batch: int
     """One process of the --ddp measurement: the best over ``reps`` of the slowest rank's step time, s."""
     import torch.distributed as dist
 
-    from xtrack.pipeline.distributed import backend, worker_env, wrap
+    from xtrack.pipeline.distributed import process_group, worker_env, wrap
 
     if threads:
         torch.set_num_threads(threads)
     set_cuda_math(precision)
     worker = worker_env()
     device = torch.device("cuda", worker.local_rank) if device_kind == "cuda" else torch.device("cpu")
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    dist.init_process_group(backend(device, worker))
-    try:
+    with process_group(worker, device):
         share = global_batch // worker.world
         # the same model and global batch on every rank (seeded); each rank trains on its own rows
         model, opt, params, full = _setup(preset_name, device, global_batch)
@@ -107,7 +104,7 @@ def _ddp_worker(preset_name: str, device_kind: str, reps: int, global_batch: int
         sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
         def step():
-            train_step(model, opt, mb, params, clip, forward=ddp, precision=precision)
+            train_step(model, opt, mb, params, clip, loss_fn=ddp)
 
         for _ in range(3):
             step()
@@ -121,8 +118,6 @@ def _ddp_worker(preset_name: str, device_kind: str, reps: int, global_batch: int
             dist.all_reduce(dt, op=dist.ReduceOp.MAX)
             best = min(best, float(dt))
         return best
-    finally:
-        dist.destroy_process_group()
 
 
 def measure_ddp(nproc: int, preset_name: str, device: torch.device, reps: int, global_batch: int,

@@ -140,23 +140,45 @@ def _float32(out: ModelOutput) -> ModelOutput:
                        extra={k: up(v) for k, v in out.extra.items()})
 
 
+def model_loss(model: TrajectoryModel, mb: WindowBatch, precision: str = "fp32") -> torch.Tensor:
+    """The training loss of ``model`` on ``mb`` (a scalar): the forward pass under ``autocast(precision)``,
+    the loss itself in float32."""
+    if precision == "fp32":
+        out = model(mb)
+    else:
+        with autocast(precision, mb.fut_xy.device):
+            out = _float32(model(mb))
+    return model.loss(out, mb)[0]
+
+
+class TrainingLoss(torch.nn.Module):
+    """``model`` and its loss as one module, forward(mb) -> scalar loss: what ``DistributedDataParallel``
+    wraps. DDP follows the autograd graph from the module's outputs to find parameters a step leaves out;
+    from the loss that is exact (the model's other outputs, e.g. CS-LSTM's maneuver logits while it
+    pre-trains on MSE, would otherwise count as used)."""
+
+    def __init__(self, model: TrajectoryModel, precision: str = "fp32"):
+        super().__init__()
+        self.model = model
+        self.precision = precision
+
+    def forward(self, mb: WindowBatch) -> torch.Tensor:
+        return model_loss(self.model, mb, self.precision)
+
+
 def train_step(
     model: TrajectoryModel, optimizer: torch.optim.Optimizer, mb: WindowBatch, params: list[torch.Tensor],
     grad_clip: float = 0.0, scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
-    forward: Callable[[WindowBatch], ModelOutput] | None = None, weight: float = 1.0, precision: str = "fp32",
+    loss_fn: Callable[[WindowBatch], torch.Tensor] | None = None, weight: float = 1.0, precision: str = "fp32",
 ) -> torch.Tensor:
     """One optimiser step on ``mb``; returns the (unweighted) loss, detached, on the model's device.
 
-    ``forward``: what runs the forward pass (a ``DistributedDataParallel`` wrapper of ``model``; default
-    ``model`` itself). ``weight``: factor on the loss before backward (``model.collective.shard_weight``).
+    ``loss_fn``: mb -> loss (a ``DistributedDataParallel`` wrapper of ``TrainingLoss(model, precision)``;
+    default :func:`model_loss`). ``weight``: factor on the loss before backward
+    (``model.collective.shard_weight``).
     """
     optimizer.zero_grad(set_to_none=True)
-    if precision == "fp32":
-        out = (forward or model)(mb)
-    else:
-        with autocast(precision, mb.fut_xy.device):
-            out = _float32((forward or model)(mb))
-    loss, _ = model.loss(out, mb)
+    loss = model_loss(model, mb, precision) if loss_fn is None else loss_fn(mb)
     (loss if weight == 1.0 else loss * weight).backward()
     if grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(params, grad_clip)
@@ -193,7 +215,7 @@ def train_epoch(
     grad_clip: float = 0.0,
     mirror_p: float = 0.0,
     aug_seed: tuple[int, int] = (0, 0),
-    forward: Callable[[WindowBatch], ModelOutput] | None = None,
+    loss_fn: Callable[[WindowBatch], torch.Tensor] | None = None,
     shard: tuple[int, int] = (0, 1),
     precision: str = "fp32",
 ) -> tuple[float, int, bool]:
@@ -204,7 +226,7 @@ def train_epoch(
     exactly like an uninterrupted one), the global gradient norm is clipped to ``grad_clip`` (0 = off) and
     ``scheduler`` (if any) steps after the optimiser.
 
-    Data parallel (``shard`` = (rank, world), world > 1; ``forward`` the DDP wrapper): ``perm`` is the global
+    Data parallel (``shard`` = (rank, world), world > 1; ``loss_fn`` the DDP wrapper, :func:`train_step`): ``perm`` is the global
     order, identical on every rank; each global mini-batch of ``batch_size`` is dealt out ``rank::world``
     (``model.collective.shard_rows``) and each rank's loss weighted by its share, so the averaged gradient
     is that of the single-process mini-batch. A rank whose share is empty (a last mini-batch smaller than
@@ -244,7 +266,7 @@ def train_epoch(
         mb = batch.index(idx)
         if rows is not None:
             mb = mirror(mb, rows)
-        loss = train_step(model, optimizer, mb, params, grad_clip, scheduler, forward, weight, precision)
+        loss = train_step(model, optimizer, mb, params, grad_clip, scheduler, loss_fn, weight, precision)
         n_rank = mb.batch_size if weight != 0.0 else 0
         total += loss.double() * n_rank
         seen += n_rank

@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 
 from xtrack.model.batch import WindowBatch
-from xtrack.model.training import autocast
+from xtrack.model.training import TrainingLoss, model_loss
 from xtrack.pipeline.errors import InputError
 
 #: environment variables torchrun sets in every worker
@@ -87,7 +87,9 @@ def process_group(worker: Worker | None, device: torch.device) -> Iterator[None]
     if own:
         if device.type == "cuda":
             torch.cuda.set_device(device)
-        dist.init_process_group(backend(device, worker))
+        be = backend(device, worker)
+        # NCCL told its device up front: collectives (the barrier too) need not guess it
+        dist.init_process_group(be, **({"device_id": device} if be == "nccl" else {}))
     try:
         yield
         dist.barrier()  # rank 0 has written its last files before any process reports success
@@ -110,27 +112,27 @@ def _exit_on_sigterm(signum: int, frame) -> None:
 
 
 def _has_unused_parameters(model: torch.nn.Module, probe: WindowBatch, precision: str) -> bool:
-    """Whether a loss on ``probe`` leaves a trainable parameter out (DDP must then look for unused ones).
-    Models with a loss schedule (``set_epoch``: CS-LSTM trains its maneuver heads only after MSE
-    pre-training) count as having some. Eval mode: no dropout draws, no step counters."""
+    """Whether a loss on ``probe`` leaves a trainable parameter out (DDP must then look for unused ones
+    every step). Models with a loss schedule (``set_epoch``: CS-LSTM trains its maneuver heads only after
+    MSE pre-training) count as having some. Eval mode: no dropout draws, no step counters."""
     if hasattr(model, "set_epoch"):
         return True
     params = [p for p in model.parameters() if p.requires_grad]
     was = model.training
     model.eval()
     try:
-        with torch.enable_grad(), autocast(precision, probe.fut_xy.device):
-            loss, _ = model.loss(model(probe), probe)
-        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        with torch.enable_grad():
+            grads = torch.autograd.grad(model_loss(model, probe, precision), params, allow_unused=True)
     finally:
         model.train(was)
     return any(g is None for g in grads)
 
 
 def wrap(model: torch.nn.Module, probe: WindowBatch, precision: str = "fp32") -> torch.nn.Module:
-    """``model`` (already on its device) in ``DistributedDataParallel``; rank 0's weights and buffers are
-    broadcast once here. The batch is on the device already, so DDP is given no device ids (it would
-    otherwise copy the inputs); buffers are fixed input statistics, so they are not re-broadcast per step."""
+    """``DistributedDataParallel`` around ``TrainingLoss(model)`` (model already on its device): calling it
+    on a batch gives the loss, whose backward averages the gradients over the processes. Rank 0's weights
+    and buffers are broadcast once here. The batch is on the device already, so DDP is given no device ids
+    (it would otherwise copy the inputs); buffers are fixed input statistics, not re-broadcast per step."""
     from torch.nn.parallel import DistributedDataParallel
 
     unused = _has_unused_parameters(model, probe, precision)
@@ -138,7 +140,7 @@ def wrap(model: torch.nn.Module, probe: WindowBatch, precision: str = "fp32") ->
     no_sync = ({"forward_sync_buffers": False}
                if "forward_sync_buffers" in inspect.signature(DistributedDataParallel).parameters
                else {"broadcast_buffers": False})
-    return DistributedDataParallel(model, find_unused_parameters=unused, **no_sync)
+    return DistributedDataParallel(TrainingLoss(model, precision), find_unused_parameters=unused, **no_sync)
 
 
 def seed_rank(seed: int, epoch: int, rank: int) -> None:

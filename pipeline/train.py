@@ -250,7 +250,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
 
     train_dev, val_dev = _to_device(train_b, device), _to_device(val_b, device)
     # every process holds the same weights (rank 0's, broadcast by DDP) and the same optimiser state
-    forward = None if worker is None else distributed.wrap(model, train_dev.index(slice(0, 2)), runtime.precision)
+    loss_fn = None if worker is None else distributed.wrap(model, train_dev.index(slice(0, 2)), runtime.precision)
     inputs = {"windows": windows_hash}
     record = {"train": asdict(cfg), "model": asdict(model_cfg), "inputs": inputs, "val_split": val_name,
               **init_info}
@@ -284,7 +284,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
         loss, _, timed_out = train_epoch(
             model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
-            grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), forward=forward,
+            grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), loss_fn=loss_fn,
             shard=(rank, world), precision=runtime.precision)
         v_ade, v_fde = evaluate_ade_fde(model, val_dev, device, shard=(rank, world))
         epochs_run += 1

@@ -57,12 +57,12 @@ def windows(tmp_path_factory) -> Path:
     return d / "windows.parquet"
 
 
-def _single(windows: Path, out: Path, epochs: int) -> pl.DataFrame:
+def _single(windows: Path, out: Path, epochs: int, recipe: list[str] = RECIPE) -> pl.DataFrame:
     """The reference: one process, one thread, same global batch."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        r = runner.invoke(app, ["train", str(windows), "--out", str(out), "--epochs", str(epochs), *RECIPE])
+        r = runner.invoke(app, ["train", str(windows), "--out", str(out), "--epochs", str(epochs), *recipe])
     finally:
         torch.set_num_threads(threads)
     assert r.exit_code == 0, r.output
@@ -82,16 +82,21 @@ def _assert_same_curve(a: pl.DataFrame, b: pl.DataFrame) -> None:
             assert math.isclose(x, y, rel_tol=1e-5), (col, a[col].to_list(), b[col].to_list())
 
 
-def test_two_processes_match_one_process(windows, tmp_path):
-    epochs = 3  # 27 optimiser steps
-    ref = _single(windows, tmp_path / "one", epochs)
-    p = _xtrack("train", windows, "--out", tmp_path / "two", "--epochs", epochs, "--nproc", 2, *RECIPE)
+#: CS-LSTM: 1 step per epoch (shards of 13 and 12 rows), MSE pre-training for 5 epochs, then NLL + maneuver
+#: cross-entropy: its maneuver heads sit out the first 5 epochs (DDP must find them unused, then used)
+CS_LSTM = ["--model", "cs-lstm", "--batch-size", "25", "--patience", "1000", "--device", "cpu", "--seed", "3"]
+
+
+@pytest.mark.parametrize(("recipe", "epochs"), [(RECIPE, 3), (CS_LSTM, 7)],
+                         ids=[f"{MODEL}-{3 * STEPS_PER_EPOCH}-steps", "cs-lstm-loss-schedule"])
+def test_two_processes_match_one_process(windows, tmp_path, recipe, epochs):
+    ref = _single(windows, tmp_path / "one", epochs, recipe)
+    p = _xtrack("train", windows, "--out", tmp_path / "two", "--epochs", epochs, "--nproc", 2, *recipe)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
-    assert epochs * STEPS_PER_EPOCH >= 20
     _assert_same_curve(ref, pl.read_parquet(tmp_path / "two" / METRICS_FILE))
     # rank 0 alone reports and writes: one summary line, the run's four files, the runtime it used
-    assert len(out.strip().splitlines()) == 1 and "3 epoch(s) run" in out, out
+    assert len(out.strip().splitlines()) == 1 and f"{epochs} epoch(s) run" in out, out
     assert sorted(f.name for f in (tmp_path / "two").iterdir()) == sorted(f.name for f in (tmp_path / "one").iterdir())
     rec = (tmp_path / "two" / "train_config.json").read_text()
     assert '"world_size": 2' in rec and '"backend": "gloo"' in rec
