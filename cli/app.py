@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
+import time
 
 import typer
 
-from xtrack.pipeline.errors import InputError, reports_errors
+from xtrack.pipeline.errors import REPORT_GRACE_S, InputError, reports_errors
 
 app = typer.Typer(
     name="xtrack",
@@ -33,8 +35,9 @@ def guarded(fn):
         try:
             return fn(*args, **kwargs)
         except InputError as e:
-            if not reports_errors():  # another process of a torchrun job printed the same line
-                raise typer.Exit(code=2) from None
+            if not reports_errors():  # a torchrun job: rank 0 reports it, unless only this process saw it
+                time.sleep(REPORT_GRACE_S)
+                fail(f"rank {os.environ['RANK']}: {e}")
             fail(str(e))
         except KeyboardInterrupt:
             fail("interrupted", code=130)

@@ -31,12 +31,10 @@ import torch.distributed as dist
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.training import TrainingLoss, model_loss
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import REPORT_GRACE_S, InputError
 
 #: environment variables torchrun sets in every worker
 WORKER_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
-#: seconds a failed process waits for torchrun's agent to stop it (its monitor polls every 0.1 s)
-PEER_GRACE_S = 10.0
 class LaunchFailed(Exception):
     """The job ended because a worker failed; ``str()`` is one line naming it; ``code`` the exit code."""
 
@@ -100,7 +98,7 @@ def process_group(worker: Worker | None, device: torch.device) -> Iterator[None]
         # stop this process (SIGTERM) and the launcher names the one that died. Waiting for that keeps a
         # secondary traceback off the console; an error of this process's own is raised after the wait.
         if worker.world > 1:
-            time.sleep(PEER_GRACE_S)
+            time.sleep(REPORT_GRACE_S)
         raise
     finally:
         if own:
@@ -166,9 +164,9 @@ def _quiet_elastic() -> Iterator[None]:
 
 def _describe(failures: dict, out: Path | None) -> LaunchFailed:
     """One line naming the process that ended the job (a worker that died, not the ones stopped after it)."""
+    if 0 in failures and failures[0].exitcode == 2:
+        return LaunchFailed("", code=2)  # bad input: rank 0 printed it (the others may not have got there)
     fs = sorted(failures.items(), key=lambda kv: (kv[1].timestamp, kv[0]))
-    if all(f.exitcode == 2 for _, f in fs):
-        return LaunchFailed("", code=2)  # bad input: rank 0 printed it
     # what the agent does to the others: SIGTERM (128 + 15 where the process unwound on it) or SIGINT
     stopped = (-signal.SIGTERM, 128 + signal.SIGTERM, -signal.SIGINT)
     rank, f = next(((r, f) for r, f in fs if f.exitcode not in stopped), fs[0])

@@ -18,7 +18,14 @@ class InputError(Exception):
         return (type(self), (self.path, self.problem))
 
 
+
+#: seconds a process of a torchrun job that failed waits before reporting: long enough for rank 0 to report
+#: the same input error, or for torchrun's agent (polling every 0.1 s) to stop it after another one died
+REPORT_GRACE_S = 10.0
+
+
 def reports_errors() -> bool:
-    """Whether this process prints input errors: every ordinary process, and global rank 0 of a torchrun
-    job (all its processes validate the same inputs; one line is enough)."""
+    """Whether this process reports input errors at once: every ordinary process, and global rank 0 of a
+    torchrun job (its processes validate the same inputs; one line is enough). The others wait
+    ``REPORT_GRACE_S`` first: where rank 0 found the same error, the agent stops them meanwhile."""
     return os.environ.get("RANK", "0") == "0"
