@@ -64,25 +64,8 @@ done
 step "bench x-track ddp 1 (NCCL on a GPU)" $PY bench/model_speed.py --preset x-track --ddp 1 "${BENCH[@]}"
 
 # a windows file through the real pipeline (the end-to-end test's synthetic tracks, 25 train / 10 val windows)
-$PY - "$WORK" <<'EOF' || exit 1
-import sys
-from pathlib import Path
-sys.path.insert(0, "tests")
-from test_train_predict_evaluate import RATE, REC, _tracks
-from xtrack.pipeline import io
-from xtrack.pipeline.balance import BalanceConfig, balance
-from xtrack.pipeline.derive import derive
-from xtrack.pipeline.schema import RecordingMeta
-from xtrack.pipeline.window import window
-
-d = Path(sys.argv[1])
-io.write_parquet(_tracks(), d / "tracks.parquet", {"stage": "ingest", "config": {}, "inputs": {},
-                 "recordings": {REC: RecordingMeta(REC, RATE, True, "synthetic").to_json()}})
-derive(d / "tracks.parquet", d / "derived.parquet")
-balance(d / "derived.parquet", d / "scenarios.parquet",
-        BalanceConfig(segment_s=10.0, stride_s=0.4, balance=False, split=(5.0, 2.0, 1.0)))
-window(d / "derived.parquet", d / "scenarios.parquet", d / "windows.parquet")
-EOF
+$PY -c "import sys; sys.path.insert(0, 'tests'); from pathlib import Path; \
+from test_train_predict_evaluate import build_windows; build_windows(Path(sys.argv[1]))" "$WORK" || exit 1
 TRAIN=(train "$WORK/windows.parquet" --model x-track --epochs 3 --batch-size 8 --mirror-p 0.5 --device $DEV)
 show_run() {  # the loss curve and the runtime a run recorded
     $PY -c "import json, sys, polars as pl; d = sys.argv[1]; print(pl.read_parquet(d + '/metrics.parquet')); \

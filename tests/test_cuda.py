@@ -21,7 +21,7 @@ from pathlib import Path
 import polars as pl
 import pytest
 import torch
-from test_train_predict_evaluate import RATE, REC, _tracks
+from test_train_predict_evaluate import build_windows
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
@@ -29,12 +29,7 @@ from xtrack.model.registry import build_model, preset, preset_names
 from xtrack.model.slstm import SLSTM
 from xtrack.model.training import make_optimizer, predict_batched, set_cuda_math, train_step
 from xtrack.model.xnet import synthetic_batch
-from xtrack.pipeline import io
-from xtrack.pipeline.balance import BalanceConfig, balance
-from xtrack.pipeline.derive import derive
-from xtrack.pipeline.schema import RecordingMeta
 from xtrack.pipeline.train import METRICS_FILE
-from xtrack.pipeline.window import window
 
 DEVICE = os.environ.get("XTRACK_CUDA_TEST_DEVICE", "cuda")
 pytestmark = pytest.mark.skipif(DEVICE == "cuda" and not torch.cuda.is_available(), reason="no CUDA GPU")
@@ -49,15 +44,7 @@ def _ieee_float32():
 
 @pytest.fixture(scope="module")
 def windows(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("cuda")
-    recs = {REC: RecordingMeta(REC, RATE, True, "synthetic").to_json()}
-    io.write_parquet(_tracks(), d / "tracks.parquet", {"stage": "ingest", "config": {}, "recordings": recs,
-                                                       "inputs": {}})
-    derive(d / "tracks.parquet", d / "derived.parquet")
-    balance(d / "derived.parquet", d / "scenarios.parquet",
-            BalanceConfig(segment_s=10.0, stride_s=0.4, balance=False, split=(5.0, 2.0, 1.0)))
-    window(d / "derived.parquet", d / "scenarios.parquet", d / "windows.parquet")
-    return d / "windows.parquet"
+    return build_windows(tmp_path_factory.mktemp("cuda"))
 
 
 def _train(windows: Path, out: Path, *extra) -> pl.DataFrame:

@@ -20,7 +20,7 @@ import polars as pl
 import psutil
 import pytest
 import torch
-from test_train_predict_evaluate import RATE, REC, _tracks
+from test_train_predict_evaluate import build_windows
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
@@ -30,12 +30,7 @@ from xtrack.model.registry import build_model, preset
 from xtrack.model.slstm import SLSTM
 from xtrack.model.training import make_optimizer, mirror_rows, train_step
 from xtrack.model.xnet import synthetic_batch
-from xtrack.pipeline import io
-from xtrack.pipeline.balance import BalanceConfig, balance
-from xtrack.pipeline.derive import derive
-from xtrack.pipeline.schema import RecordingMeta
 from xtrack.pipeline.train import METRICS_FILE
-from xtrack.pipeline.window import window
 
 MODEL = "x-track-lstm-lstm"  # no dropout: DDP and one process see the same computation
 RECIPE = ["--model", MODEL, "--batch-size", "3", "--mirror-p", "0.5", "--sampling", "balanced",
@@ -46,15 +41,7 @@ runner = CliRunner(env={"COLUMNS": "300"})
 
 @pytest.fixture(scope="module")
 def windows(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("ddp")
-    recs = {REC: RecordingMeta(REC, RATE, True, "synthetic").to_json()}
-    io.write_parquet(_tracks(), d / "tracks.parquet", {"stage": "ingest", "config": {}, "recordings": recs,
-                                                       "inputs": {}})
-    derive(d / "tracks.parquet", d / "derived.parquet")
-    balance(d / "derived.parquet", d / "scenarios.parquet",
-            BalanceConfig(segment_s=10.0, stride_s=0.4, balance=False, split=(5.0, 2.0, 1.0)))
-    window(d / "derived.parquet", d / "scenarios.parquet", d / "windows.parquet")
-    return d / "windows.parquet"
+    return build_windows(tmp_path_factory.mktemp("ddp"))
 
 
 def _single(windows: Path, out: Path, epochs: int, recipe: list[str] = RECIPE) -> pl.DataFrame:

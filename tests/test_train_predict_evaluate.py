@@ -66,17 +66,24 @@ def _tracks() -> pl.DataFrame:
     return pl.concat(parts)
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> dict:
-    d = tmp_path_factory.mktemp("e2e")
-    tracks = _tracks()
+def build_windows(d: Path) -> Path:
+    """The fixture's tracks through ingest-format Parquet, derive, balance and window in folder ``d``;
+    returns ``d / "windows.parquet"`` (also used by test_distributed, test_cuda and bench/gpu_check.sh)."""
     recs = {REC: RecordingMeta(REC, RATE, True, "synthetic").to_json()}
-    io.write_parquet(tracks, d / "tracks.parquet", {"stage": "ingest", "config": {}, "recordings": recs,
-                                                    "inputs": {}})
+    io.write_parquet(_tracks(), d / "tracks.parquet", {"stage": "ingest", "config": {}, "recordings": recs,
+                                                       "inputs": {}})
     derive(d / "tracks.parquet", d / "derived.parquet")
     balance(d / "derived.parquet", d / "scenarios.parquet",
             BalanceConfig(segment_s=10.0, stride_s=0.4, balance=False, split=(5.0, 2.0, 1.0)))
     window(d / "derived.parquet", d / "scenarios.parquet", d / "windows.parquet")
+    return d / "windows.parquet"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("e2e")
+    tracks = _tracks()
+    build_windows(d)
     _, idx, _ = load_windows(d / "windows.parquet")
     counts = dict(idx.group_by(schema.SPLIT).len().iter_rows())
     assert counts == {"train": 25, "val": 10, "test": 5}  # 5 anchors per vehicle, whole vehicles per split
