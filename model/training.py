@@ -215,6 +215,7 @@ def train_epoch(
     grad_clip: float = 0.0,
     mirror_p: float = 0.0,
     aug_seed: tuple[int, int] = (0, 0),
+    after_step: Callable[[torch.nn.Module], None] | None = None,
     loss_fn: Callable[[WindowBatch], torch.Tensor] | None = None,
     shard: tuple[int, int] = (0, 1),
     precision: str = "fp32",
@@ -224,10 +225,10 @@ def train_epoch(
     Per mini-batch: a seeded ``mirror_p`` share of its windows is mirrored (``model.augment``; the draw is
     a function of (seed, epoch) = ``aug_seed`` and the step, :func:`mirror_rows`, so a resumed run augments
     exactly like an uninterrupted one), the global gradient norm is clipped to ``grad_clip`` (0 = off) and
-    ``scheduler`` (if any) steps after the optimiser.
+    ``scheduler`` (if any) steps after the optimiser, then ``after_step(model)`` (e.g. a weight average).
 
-    Data parallel (``shard`` = (rank, world), world > 1; ``loss_fn`` the DDP wrapper, :func:`train_step`): ``perm`` is the global
-    order, identical on every rank; each global mini-batch of ``batch_size`` is dealt out ``rank::world``
+    Data parallel (``shard`` = (rank, world), world > 1; ``loss_fn`` the DDP wrapper, :func:`train_step`):
+    ``perm`` is the global order, identical on every rank; each global mini-batch of ``batch_size`` is dealt out ``rank::world``
     (``model.collective.shard_rows``) and each rank's loss weighted by its share, so the averaged gradient
     is that of the single-process mini-batch. A rank whose share is empty (a last mini-batch smaller than
     ``world``) steps on one row with weight 0. The loss returned is the global one on every rank.
@@ -267,6 +268,8 @@ def train_epoch(
         if rows is not None:
             mb = mirror(mb, rows)
         loss = train_step(model, optimizer, mb, params, grad_clip, scheduler, loss_fn, weight, precision)
+        if after_step is not None:
+            after_step(model)  # every rank alike: the weights are the same everywhere after the step
         n_rank = mb.batch_size if weight != 0.0 else 0
         total += loss.double() * n_rank
         seen += n_rank

@@ -36,6 +36,7 @@ returned by :func:`derive`) and flagged in ``exceeds_bounds``; they are not alte
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -69,12 +70,12 @@ class DeriveConfig:
     def validate(self) -> DeriveConfig:
         if self.polyorder not in (2, 3):
             raise InputError(None, f"--polyorder must be 2 or 3, got {self.polyorder}")
-        if self.window_s is not None and not self.window_s > 0:
-            raise InputError(None, f"--window-s must be > 0, got {self.window_s}")
+        if self.window_s is not None and not 0 < self.window_s < math.inf:
+            raise InputError(None, f"--window-s must be a finite number > 0, got {self.window_s}")
         if not (self.noise_ref_m > 0 and self.max_accel_noise_mps2 > 0):
             raise InputError(None, "the derive noise bound needs positive noise_ref_m and max_accel_noise_mps2")
-        if self.standstill_mps < 0:
-            raise InputError(None, f"standstill speed must be >= 0, got {self.standstill_mps}")
+        if not 0 <= self.standstill_mps < math.inf:
+            raise InputError(None, f"--standstill-mps must be a finite number >= 0, got {self.standstill_mps}")
         return self
 
 
@@ -267,7 +268,13 @@ def _derive_job(path: str, rec_json: dict, cfg: DeriveConfig) -> tuple[pa.Table,
     rec = RecordingMeta.from_json(rec_json)
     # one chunk per column (a recording spans two row groups): the numpy views below are then zero-copy
     # and the table reaches the writer without another copy
-    df, counts = derive_frame(read_recording(path, rec.recording_id).rechunk(), rec, cfg)
+    df = read_recording(path, rec.recording_id).rechunk()
+    bad = df.filter(~(pl.col(schema.X_M).is_finite() & pl.col(schema.Y_M).is_finite()).fill_null(True))
+    if bad.height:  # ingest refuses these; a tracks table made elsewhere may hold them
+        r = bad.row(0, named=True)
+        raise InputError(path, f"recording {rec.recording_id}: {bad.height} row(s) with a non-finite or missing "
+                               f"position, first: track {r[schema.TRACK_ID]} frame {r[schema.FRAME]}")
+    df, counts = derive_frame(df, rec, cfg)
     return df.rechunk().to_arrow(), counts
 
 
@@ -278,7 +285,8 @@ def derive(tracks: str | Path, out: str | Path, cfg: DeriveConfig = DeriveConfig
     "inputs": {"tracks": hash}}. Counts are printed on stderr and returned. Output rows are ordered by recording id, track, frame.
     """
     cfg.validate()
-    tracks = Path(tracks)
+    tracks, out = Path(tracks), Path(out)
+    io.check_output(out, "derive", "derived table", inputs=[tracks])
     meta = io.read_meta(tracks)
     check_columns(tracks, schema.required_names(schema.TRACKS), "tracks table")
     rec_ids = recording_ids(tracks, meta, "tracks table")
@@ -292,7 +300,7 @@ def derive(tracks: str | Path, out: str | Path, cfg: DeriveConfig = DeriveConfig
     # MB at dataset scale) is computed in a thread while the first recordings are derived.
     with ThreadPoolExecutor(1) as hasher, io.ParquetStreamWriter(out, out_meta) as w:
         tracks_hash = hasher.submit(io.hash_file, tracks)
-        for r, (df, c) in zip(rec_ids, map_ordered(_derive_job, jobs, workers, "derive")):
+        for r, (df, c) in zip(rec_ids, map_ordered(_derive_job, jobs, workers, "derive", owner=out)):
             report[r] = c
             for k in total:
                 total[k] += c[k]

@@ -47,6 +47,7 @@ from xtrack.pipeline import distributed, io
 from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
+    build,
     load_checkpoint,
     model_from_checkpoint,
     resolve_run,
@@ -64,6 +65,8 @@ from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
 
 METRICS_FILE = "metrics.parquet"
 CONFIG_FILE = "train_config.json"
+#: every file train writes into its run directory (besides ``io.MANIFEST``)
+RUN_FILES = (CONFIG_FILE, BEST, LAST, METRICS_FILE)
 
 
 def _write_text(text: str, path: Path) -> None:
@@ -152,8 +155,10 @@ def train(
     windows, out = Path(windows), Path(out)
     runtime = runtime.validate()
     worker = distributed.worker_env()
-    rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
+    rank = 0 if worker is None else worker.rank
     given = {f.name for f in fields(TrainConfig)} if given is None else given
+    io.check_output(out, "train", "run directory", kind="dir", files=RUN_FILES,
+                    inputs=[windows, *([Path(cfg.init)] if cfg.init else [])])
     io.check_file(windows)
     if resume:
         cfg = _resolve_resume(out, cfg, given)
@@ -182,9 +187,14 @@ def train(
         if rank == 0:
             print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
         val_b, val_name = train_b, "train"
+    select_last = val_b.batch_size < cfg.min_val_windows
+    if select_last and rank == 0:
+        print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
+              f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
+
     bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
     with _kept_on_success(bar), distributed.process_group(worker, device):
-        return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name,
+        return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name, select_last,
                     init_ck, init_info, windows_hash, bar)
 
 
@@ -211,12 +221,13 @@ def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
 
 def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: TrainRuntime,
          worker: distributed.Worker | None, device: torch.device, train_b: WindowBatch, val_b: WindowBatch,
-         val_name: str, init_ck: dict | None, init_info: dict, windows_hash: str, bar) -> dict:
+         val_name: str, select_last: bool, init_ck: dict | None, init_info: dict, windows_hash: str,
+         bar: Progress) -> dict:
     """The training loop of :func:`train` (inputs validated; inside the job's process group, if any)."""
-    from xtrack.model.registry import build_model, config_from_dict, preset
-
     rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
     writer = rank == 0
+    from xtrack.model.registry import config_from_dict, preset
+
     seed_everything(cfg.seed)
     set_cuda_math(runtime.precision)
     last_ck = load_checkpoint(out / LAST) if resume else None
@@ -225,9 +236,11 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         src = init_ck if last_ck is None else last_ck
         model = model_from_checkpoint(src, cfg.init if last_ck is None else out / LAST)
         model_cfg = config_from_dict(dict(src["config"]))
+        if last_ck is not None and "train_state_dict" in last_ck:  # with a weight average: the raw weights
+            model.load_state_dict(last_ck["train_state_dict"])
     else:
         model_cfg = preset(cfg.model)
-        model = build_model(model_cfg)
+        model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
@@ -235,10 +248,18 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     total_steps = n_batches * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio))
+    ema = None
+    if cfg.ema_epochs > 0:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        decay = 1.0 - 1.0 / (cfg.ema_epochs * n_batches)
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(max(0.0, decay)), use_buffers=True)
     history: list[dict] = []
     start_epoch, best_ade, best_epoch, bad = 0, math.inf, 0, 0
     if last_ck is not None:
         ck = last_ck
+        if ema is not None:
+            ema.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["optimizer"])
         if "scheduler" in ck:
             sched.load_state_dict(ck["scheduler"])
@@ -261,6 +282,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
                              "backend": None if worker is None else torch.distributed.get_backend()}
     if writer:
         out.mkdir(parents=True, exist_ok=True)
+        io.write_manifest(out, "train", RUN_FILES)
         _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
     meta = {"stage": "train", "config": asdict(cfg), "model": asdict(model_cfg), "inputs": inputs}
 
@@ -284,13 +306,15 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
         loss, _, timed_out = train_epoch(
             model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
-            grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch), loss_fn=loss_fn,
+            grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch),
+            after_step=None if ema is None else ema.update_parameters, loss_fn=loss_fn,
             shard=(rank, world), precision=runtime.precision)
-        v_ade, v_fde = evaluate_ade_fde(model, val_dev, device, shard=(rank, world))
+        scored = model if ema is None else ema.module  # what best.pt and predict will use
+        v_ade, v_fde = evaluate_ade_fde(scored, val_dev, device, shard=(rank, world))
         epochs_run += 1
         history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
                         LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
-        improved = v_ade < best_ade
+        improved = v_ade < best_ade or select_last
         if improved:
             best_ade, best_epoch, bad = v_ade, epoch, 0
         else:
@@ -300,12 +324,15 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         elif bad >= cfg.patience:
             stop = "early_stopping"
         if writer:
-            ck = {"state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            ck = {"state_dict": {k: v.detach().cpu() for k, v in scored.state_dict().items()},
                   "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
                   "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
                   "rng": _rng_state(device),
                   "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
+            if ema is not None:
+                ck["train_state_dict"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+                ck["ema"] = {k: v.detach().cpu() for k, v in ema.state_dict().items()}
             if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
                 save_checkpoint(ck, out / BEST)
             save_checkpoint(ck, out / LAST)

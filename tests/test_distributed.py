@@ -30,7 +30,8 @@ from xtrack.model.registry import build_model, preset
 from xtrack.model.slstm import SLSTM
 from xtrack.model.training import make_optimizer, mirror_rows, train_step
 from xtrack.model.xnet import synthetic_batch
-from xtrack.pipeline.train import METRICS_FILE
+from xtrack.pipeline import io
+from xtrack.pipeline.train import METRICS_FILE, RUN_FILES
 
 MODEL = "x-track-lstm-lstm"  # no dropout: DDP and one process see the same computation
 RECIPE = ["--model", MODEL, "--batch-size", "3", "--mirror-p", "0.5", "--sampling", "balanced",
@@ -109,7 +110,7 @@ def test_killed_rank_ends_job_and_resume_continues(windows, tmp_path):
     assert f"rank 1 (pid {rank1[0].pid}) was killed by SIGKILL" in lines[0] and "--resume" in lines[0]
     assert not any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers)
     # rank 0 unwound cleanly: only the run's own files, no temporary checkpoint left behind
-    assert sorted(f.name for f in out.iterdir()) == ["best.pt", "last.pt", "metrics.parquet", "train_config.json"]
+    assert sorted(f.name for f in out.iterdir()) == sorted([*RUN_FILES, io.MANIFEST])
     done = torch.load(out / "last.pt", weights_only=True)["epoch"]
     before = pl.read_parquet(out / METRICS_FILE)
     assert before.height == done >= 1

@@ -10,6 +10,7 @@ still a dependency.
 from __future__ import annotations
 
 import ast
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -154,8 +155,16 @@ def test_model_import_does_not_load_polars():
 
 
 def test_wheel_installs_only_the_xtrack_import_name(tmp_path):
+    # build from a copy: setuptools writes build/ and *.egg-info into the source tree it builds
+    src = tmp_path / "src"
+    for item in (*FOLDERS, "pyproject.toml", "README.md"):
+        p = REPO / item
+        if p.is_dir():
+            shutil.copytree(p, src / item, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+        else:
+            shutil.copy2(p, src / item)
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                        "-w", str(tmp_path), str(REPO)], capture_output=True, text=True)
+                        "-w", str(tmp_path), str(src)], capture_output=True, text=True)
     if r.returncode != 0 and "No module named" in r.stderr:
         pytest.skip(f"cannot build a wheel here: {r.stderr.strip().splitlines()[-1]}")
     assert r.returncode == 0, r.stderr

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from xtrack.cli.main import app
 from xtrack.orchestrate.run import artifact_paths
-from xtrack.pipeline import simulate as sim
 from xtrack.pipeline.attention import sidecar_path
+from xtrack.pipeline.sim import SimConfig, simulate
 from xtrack.pipeline.stamps import stamp_path
 
 pytestmark = pytest.mark.skipif(not HAVE_SUMO, reason="SUMO not installed (pip install 'xtrack[sim]')")
@@ -26,7 +26,7 @@ MODELS = "x-track,cv"
 @pytest.fixture(scope="module")
 def highd_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "highd"
-    sim.simulate(sim.SimConfig(minutes=1.5, seed=3), out)
+    simulate(SimConfig(minutes=1.5, seed=3), out)
     return out
 
 
@@ -69,6 +69,16 @@ def test_run_twice_skips_everything_and_a_source_change_reruns_from_ingest(highd
     # nothing was rewritten: same report bytes
     assert json.loads((p["report"] / "metrics.json").read_text()) == report
 
+    # a copied workdir is as fresh as the original; a stage re-run there writes the same bytes, so the
+    # stages after it stay fresh (no artifact holds the workdir's own path)
+    moved = tmp_path / "elsewhere" / "wd"
+    shutil.copytree(wd, moved)
+    stamp_path(moved / "predictions" / "x-track.parquet").unlink()
+    third = _run(src, moved)
+    assert third.exit_code == 0, third.output
+    assert _stage_lines(third.output, "run ") == ["predict"]  # (predict:x-track; the name is cut at ":")
+    assert (moved / "predictions" / "x-track.parquet").read_bytes() == (p["predictions"] / "x-track.parquet").read_bytes()
+
     # change the source's content (one position by 1 cm): everything re-runs, starting at ingest
     tracks_csv = next(src.glob("*_tracks.csv"))
     lines = tracks_csv.read_text().splitlines()
@@ -76,10 +86,32 @@ def test_run_twice_skips_everything_and_a_source_change_reruns_from_ingest(highd
     cols[2] = f"{float(cols[2]) + 0.01:.4f}"
     lines[1] = ",".join(cols)
     tracks_csv.write_text("\n".join(lines) + "\n")
-    third = _run(src, wd)
-    assert third.exit_code == 0, third.output
-    assert _stage_lines(third.output, "run ")[:2] == ["ingest", "derive"]
-    assert _stage_lines(third.output, "skip") == []
+    fourth = _run(src, wd)
+    assert fourth.exit_code == 0, fourth.output
+    assert _stage_lines(fourth.output, "run ")[:2] == ["ingest", "derive"]
+    assert _stage_lines(fourth.output, "skip") == []
+
+
+def _snapshot(wd: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(wd)): f.read_bytes() for f in sorted(wd.rglob("*")) if f.is_file()}
+
+
+def test_bad_options_are_refused_before_anything_is_removed(highd_dir, tmp_path):
+    """A bad value of any stage's option (a negative seed, a device that is not there) stops `run` before
+    it runs or removes anything: every artifact and stamp stays byte-identical."""
+    import torch
+
+    wd = tmp_path / "wd"
+    ok = _run(highd_dir, wd)
+    assert ok.exit_code == 0, ok.output
+    before = _snapshot(wd)
+    assert "windows.parquet" in before and "viz.rrd" in before
+    bad_opts = [("--seed", "-1")] + ([] if torch.cuda.is_available() else [("--device", "cuda")])
+    for opt in bad_opts:
+        bad = _run(highd_dir, wd, *opt)
+        assert bad.exit_code == 2, bad.output
+        assert "Traceback" not in bad.output and "[run ]" not in bad.output, bad.output
+        assert _snapshot(wd) == before, opt
 
 
 def test_failed_stage_keeps_earlier_artifacts_and_removes_later(highd_dir, tmp_path):
@@ -88,20 +120,19 @@ def test_failed_stage_keeps_earlier_artifacts_and_removes_later(highd_dir, tmp_p
     assert ok.exit_code == 0, ok.output
     p = artifact_paths(wd)
     assert (p["predictions"] / "x-track.parquet").exists()
-    windows_before = p["windows"].read_bytes()
-    # Training on CUDA fails on this CPU-only machine: the train stage (config changed) fails cleanly.
-    import torch
-
-    if torch.cuda.is_available():
-        pytest.skip("needs a machine without CUDA to provoke the failure")
-    bad = _run(highd_dir, wd, "--device", "cuda")
+    # A recording of 6 s holds no 8 s window: ingest and derive re-run on it, balance fails at run time.
+    short = tmp_path / "short"
+    simulate(SimConfig(minutes=0.1, seed=3), short)
+    bad = _run(short, wd)
     assert bad.exit_code == 2, bad.output
-    assert "Traceback" not in bad.output
-    assert p["windows"].read_bytes() == windows_before  # earlier artifacts intact
-    assert not (p["runs"] / "x-track").exists()  # the failed stage and everything after it are gone
+    assert "Traceback" not in bad.output and "no track holds a full" in bad.output
+    assert [s.split(" in ")[0] for s in _stage_lines(bad.output, "done")] == ["ingest", "derive"]
+    for key in ("tracks", "derived"):  # the earlier artifacts: rebuilt from the new source and stamped
+        assert p[key].exists() and stamp_path(p[key]).exists()
+    for key in ("scenarios", "windows", "report", "viz"):  # the failed stage and everything after it
+        assert not p[key].exists() and not stamp_path(p[key]).exists(), key
+    assert not (p["runs"] / "x-track").exists()
     assert not (p["predictions"] / "x-track.parquet").exists()
-    assert not p["report"].exists()
-    assert not p["viz"].exists()
 
 
 def test_unknown_model_is_a_clear_error(tmp_path, highd_dir):
