@@ -5,7 +5,8 @@ what is left for what is right:
 
 * local y of positions, headings, yaw rates, lane offsets: sign flipped (hist, future, initial state);
 * neighbour slots: left preceding / alongside / following (3, 4, 5) <-> right ones (6, 7, 8);
-* CS-LSTM social-grid cells: column 0 (left lane) <-> column 2 (right lane), rows kept;
+* CS-LSTM social-grid cells: column 0 (left lane) <-> column 2 (right lane), rows kept (``grid_cell`` values
+  and the cell axis of ``grid_hist`` / ``grid_mask``);
 * maneuver labels: lane_change_left <-> lane_change_right.
 
 Traffic with a keep-right rule is not left-right symmetric, so the mirrored windows are a different
@@ -19,21 +20,24 @@ import dataclasses
 import torch
 
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import MANEUVERS
+from xtrack.model.constants import GRID_CELLS, GRID_COLS, MANEUVERS
 
 #: slot permutation of the mirror image: slot s of the mirrored window is slot MIRROR_SLOTS[s] of the window
 MIRROR_SLOTS = (0, 1, 2, 6, 7, 8, 3, 4, 5)
 #: maneuver index permutation (keep, left, right) -> (keep, right, left)
 MIRROR_MANEUVERS = (0, 2, 1)
+#: social-grid cell permutation: cell c of the mirrored window is cell MIRROR_CELLS[c] of the window
+MIRROR_CELLS = tuple(c - c % GRID_COLS + (GRID_COLS - 1 - c % GRID_COLS) for c in range(GRID_CELLS))
 assert MANEUVERS[1].endswith("left") and MANEUVERS[2].endswith("right")
 
 # (field, index of the lateral channel along the last dim, or None when the whole tensor is lateral)
 _LATERAL = (
     ("hist_traj", 1), ("hist_kin", 1), ("fut_xy", 1), ("fut_kin", 1), ("fut_state", 1),
-    ("hist_heading", None), ("hist_lane_offset", None),
+    ("hist_heading", None), ("hist_lane_offset", None), ("grid_hist", 1),
 )
 _SLOT_FIELDS = ("hist_traj", "hist_kin", "hist_mask", "slot_valid", "slot_ghost", "grid_cell", "hist_heading",
                 "hist_lane_offset", "hist_lane_known", "slot_size")
+_CELL_FIELDS = ("grid_hist", "grid_mask")
 
 
 def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
@@ -42,6 +46,7 @@ def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
     B = batch.batch_size
     sel = torch.ones(B, dtype=torch.bool, device=batch.fut_xy.device) if rows is None else rows
     perm = torch.tensor(MIRROR_SLOTS, device=sel.device)
+    cells = torch.tensor(MIRROR_CELLS, device=sel.device)
     new = {}
     for f in dataclasses.fields(batch):
         v = getattr(batch, f.name)
@@ -50,6 +55,8 @@ def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
         m = v.clone()
         if f.name in _SLOT_FIELDS:
             m[sel] = m[sel][:, perm]
+        elif f.name in _CELL_FIELDS:
+            m[sel] = m[sel][:, cells]
         new[f.name] = m
     for name, ch in _LATERAL:
         t = new[name]
@@ -62,7 +69,7 @@ def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
     init[sel, 3] = -init[sel, 3]  # heading
     g = new["grid_cell"]
     gs = g[sel]
-    new["grid_cell"][sel] = torch.where(gs >= 0, gs - gs % 3 + (2 - gs % 3), gs)
+    new["grid_cell"][sel] = torch.where(gs >= 0, cells[gs.clamp_min(0)], gs)
     man = new["maneuver"]
     man[sel] = torch.tensor(MIRROR_MANEUVERS, device=man.device)[man[sel]]
     return dataclasses.replace(batch, **new)

@@ -19,8 +19,12 @@ inclusive; T_f future steps after t0, spaced ``dt_s``):
     hist_lane_offset (B, S, T_h) float32  offset from the lane centre line, m, + right of travel (0: unknown)
     hist_lane_known  (B, S, T_h) bool     hist_lane_offset is known (the source has lane geometry)
     slot_size        (B, S, 2)   float32  length_m, width_m of the slot's vehicle (0 for absent slots)
+    grid_hist   (B, G, T_h, 4) float32  CS-LSTM social grid (G = 39 = 13 rows x 3 lanes, cell row*3+col, see
+                                        ``model.constants``): history of the vehicle in each cell at t0, the
+                                        hist_traj features; filled from every vehicle in the grid's extent
+    grid_mask   (B, G, T_h)    bool     grid_hist sample holds data; a cell is occupied iff grid_mask[..., -1]
 
-The last four are optional when constructing a batch by hand (zeros / False).
+The last six are optional when constructing a batch by hand (zeros / False).
 
 Local frame: x along the road's direction of travel, y to the right of travel; heading measured from x
 towards y, so a positive yaw rate turns right.
@@ -31,6 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import torch
+
+from xtrack.model.constants import GRID_CELLS
 
 TENSOR_FIELDS = (
     "hist_traj",
@@ -48,6 +54,8 @@ TENSOR_FIELDS = (
     "hist_lane_offset",
     "hist_lane_known",
     "slot_size",
+    "grid_hist",
+    "grid_mask",
 )
 
 
@@ -68,6 +76,8 @@ class WindowBatch:
     hist_lane_offset: torch.Tensor | None = None
     hist_lane_known: torch.Tensor | None = None
     slot_size: torch.Tensor | None = None
+    grid_hist: torch.Tensor | None = None
+    grid_mask: torch.Tensor | None = None
     dt_s: float = 0.2
 
     def __post_init__(self) -> None:
@@ -80,6 +90,16 @@ class WindowBatch:
             self.hist_lane_known = torch.zeros(like.shape[:3], dtype=torch.bool, device=like.device)
         if self.slot_size is None:
             self.slot_size = like.new_zeros((*like.shape[:2], 2))
+        B, T_h = like.shape[0], like.shape[2]
+        if self.grid_hist is None:
+            self.grid_hist = like.new_zeros((B, GRID_CELLS, T_h, 4))
+        if self.grid_mask is None:
+            self.grid_mask = torch.zeros((B, GRID_CELLS, T_h), dtype=torch.bool, device=like.device)
+
+    @property
+    def grid_occupied(self) -> torch.Tensor:
+        """(B, G) bool: the cell holds a vehicle at t0."""
+        return self.grid_mask[:, :, -1]
 
     @property
     def batch_size(self) -> int:
@@ -120,6 +140,8 @@ class WindowBatch:
             "hist_lane_offset": ((B, S, T_h), torch.float32),
             "hist_lane_known": ((B, S, T_h), torch.bool),
             "slot_size": ((B, S, 2), torch.float32),
+            "grid_hist": ((B, GRID_CELLS, T_h, 4), torch.float32),
+            "grid_mask": ((B, GRID_CELLS, T_h), torch.bool),
         }
         for name, (shape, dtype) in expect.items():
             t = getattr(self, name)
@@ -130,11 +152,11 @@ class WindowBatch:
         if B and not bool(self.slot_valid[:, 0].all()):
             raise ValueError("slot_valid: the target slot 0 must always be valid")
         for name in ("hist_traj", "hist_kin", "fut_xy", "fut_kin", "fut_state", "init_state", "hist_heading",
-                     "hist_lane_offset", "slot_size"):
+                     "hist_lane_offset", "slot_size", "grid_hist"):
             if not bool(torch.isfinite(getattr(self, name)).all()):
                 raise ValueError(f"{name}: contains NaN or inf")
-        if B and (self.grid_cell.min() < -1 or self.grid_cell.max() > 38):
-            raise ValueError("grid_cell: values outside -1..38")
+        if B and (self.grid_cell.min() < -1 or self.grid_cell.max() >= GRID_CELLS):
+            raise ValueError(f"grid_cell: values outside -1..{GRID_CELLS - 1}")
         return self
 
     @classmethod

@@ -21,3 +21,14 @@ MANEUVERS: tuple[str, ...] = ("keep_lane", "lane_change_left", "lane_change_righ
 #: The physics baselines (``model.physics``): constant velocity, constant acceleration, constant turn
 #: rate and acceleration.
 PHYSICS_BASELINES: tuple[str, ...] = ("cv", "ca", "ctra")
+
+#: CS-LSTM's social grid (Deo & Trivedi 2018), as in its public code: 13 rows of 15 ft along the road
+#: (centred on -90, -75, ..., +90 ft of longitudinal offset from the target, row 0 furthest behind) x 3
+#: columns (left lane, own lane, right lane); a vehicle is in the grid when |offset| < 90 ft.
+#: Cell index = row * GRID_COLS + col.
+FT_M: float = 0.3048
+GRID_ROWS: int = 13
+GRID_COLS: int = 3
+GRID_CELLS: int = GRID_ROWS * GRID_COLS
+GRID_CELL_FT: float = 15.0
+GRID_HALF_EXTENT_FT: float = 90.0

@@ -33,7 +33,13 @@ import polars as pl
 
 # Physical bounds (the paper's feasibility limits), slot count and maneuver classes are defined with the
 # models (which must not import polars) and shared from there.
-from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, N_SLOTS, YAW_RATE_MAX_RPS  # noqa: F401
+from xtrack.model.constants import (  # noqa: F401
+    A_LON_MAX_MPS2,
+    GRID_CELLS,
+    MANEUVERS,
+    N_SLOTS,
+    YAW_RATE_MAX_RPS,
+)
 
 # ----------------------------------------------------------------------------------------------------
 # Canonical tracks table.
@@ -167,7 +173,7 @@ HIST_MASK = "hist_mask"  # (S, T_h) bool: sample is real data (or a ghost copy, 
 SLOT_VALID = "slot_valid"  # (S,) bool: slot takes part in interaction (real neighbour, or ghost)
 SLOT_GHOST = "slot_ghost"  # (S,) bool: slot is a ghost filled with the target's motion features
 SLOT_TRACK_ID = "slot_track_id"  # (S,) int64: track id per slot, -1 for none
-GRID_CELL = "grid_cell"  # (S,) int64: CS-LSTM 13x3 social-grid cell (row*3+col), -1 outside / none
+GRID_CELL = "grid_cell"  # (S,) int64: social-grid cell (row*3+col) holding the slot's vehicle, -1 none
 FUT_XY = "fut_xy"  # (T_f, 2) float32: ground-truth future centre, local frame, m
 FUT_KIN = "fut_kin"  # (T_f, 2) float32: ground-truth a_lon_mps2, yaw_rate_rps (local sign)
 FUT_STATE = "fut_state"  # (T_f, 2) float32: ground-truth speed_mps, heading_rad (local)
@@ -182,6 +188,11 @@ HIST_HEADING = "hist_heading"  # (S, T_h) float32: heading_rad, local frame (0 w
 HIST_LANE_OFFSET = "hist_lane_offset"  # (S, T_h) float32: lane_offset_m, + right of travel (0 where unknown)
 HIST_LANE_KNOWN = "hist_lane_known"  # (S, T_h) bool: hist_lane_offset is known
 SLOT_SIZE = "slot_size"  # (S, 2) float32: length_m, width_m of the slot's vehicle (0 for absent slots)
+# CS-LSTM's social grid (G = GRID_CELLS = 13 x 3 cells, ``model.constants``) filled from every vehicle in
+# its extent at t0, not only the 8 slot neighbours:
+GRID_TRACK_ID = "grid_track_id"  # (G,) int64: track id of the vehicle in each cell at t0, -1 = empty
+GRID_HIST = "grid_hist"  # (G, T_h, 4) float32: that vehicle's local x_m, y_m, speed_mps, a_lon_mps2 (0: no data)
+GRID_MASK = "grid_mask"  # (G, T_h) bool: grid_hist sample holds data (False everywhere for an empty cell)
 
 #: name -> (numpy dtype string, shape with symbolic dims 'S', 'T_h', 'T_f')
 WINDOW_ARRAYS: dict[str, tuple[str, tuple]] = {
@@ -203,6 +214,9 @@ WINDOW_ARRAYS: dict[str, tuple[str, tuple]] = {
     HIST_LANE_OFFSET: ("float32", ("S", "T_h")),
     HIST_LANE_KNOWN: ("bool", ("S", "T_h")),
     SLOT_SIZE: ("float32", ("S", 2)),
+    GRID_TRACK_ID: ("int64", (GRID_CELLS,)),
+    GRID_HIST: ("float32", (GRID_CELLS, "T_h", 4)),
+    GRID_MASK: ("bool", (GRID_CELLS, "T_h")),
 }
 #: scalar columns of windows.parquet besides the arrays
 WINDOW_SCALARS: tuple[Column, ...] = (

@@ -28,13 +28,20 @@ Arrays (``schema.WINDOW_ARRAYS``, stored flat as ``pl.Array(dtype, prod(shape))`
 * init_state (4,) = local x, y, speed, local heading of the target at t0
 * fut_xy (T_f, 2) local raw centre; fut_kin (T_f, 2) = a_lon, local yaw rate; fut_state (T_f, 2) = speed,
   local heading
-* grid_cell (S,): the CS-LSTM 13x3 social grid at t0. Column 0/1/2 = left lane / own lane / right lane
-  (left_* slots -> 0, preceding/following -> 1, right_* slots -> 2). Row from the neighbour's longitudinal
-  offset ``dlon`` = local x of the neighbour minus local x of the target at t0, in feet (0.3048 m/ft):
-  ``row = floor((dlon_ft + 97.5) / 15)``, i.e. 15 ft cells centred on -90, -75, ..., +90 ft, so **row 0 is
-  the furthest behind (-90 ft), row 6 alongside, row 12 the furthest ahead (+90 ft)**; rows outside
-  0..12 give -1. ``cell = row*3 + col``. The target slot itself, ghosts and absent slots are -1 (as in
-  CS-LSTM the target is not part of its own social grid).
+* the CS-LSTM social grid at t0 (``model.constants``: 13 rows of 15 ft x 3 lanes), filled, as in the
+  reference code's ``preprocess_data.m``, from **every** vehicle at frame t0 of the target's recording
+  (not only the 8 slots) that drives in the target's direction (driving directions less than 90 deg apart)
+  in the target's lane (column 1) or a lane whose ``lane_id`` differs by one (column 0 when it is to the
+  left of the target at t0, local y < 0, else column 2: lane numbering runs either way across sources),
+  with longitudinal offset ``dlon`` (local x of the vehicle minus local x of the target at t0) within
+  ``|dlon| < 90 ft``: ``row = round((dlon_ft + 90) / 15)`` (halves round up), so **row 0 is the furthest
+  behind (-90 ft), row 6 alongside, row 12 the furthest ahead (+90 ft)**; ``cell = row*3 + col``. A cell
+  holds one vehicle (the reference keeps whichever it met last): the one nearest the cell's centre, ties
+  to the smaller track id. A vehicle whose kinematics at t0 are null is left out.
+  grid_track_id (G,) = each cell's track id (-1 empty); grid_hist (G, T_h, 4) / grid_mask (G, T_h) = that
+  vehicle's history, exactly like hist_traj / hist_mask of a slot (partial histories stay partial; the
+  reference drops a neighbour without a full history). grid_cell (S,) = the cell holding slot s's vehicle
+  (-1: slot 0, ghosts, absent slots and vehicles outside the grid).
 
 Metadata: {"stage": "window", "config", "recordings", "inputs", "t_hist", "t_fut", "dt_s", "rate_hz",
 "ghost_mode", "history_s", "future_s", "array_shapes": {name: concrete shape}}.
@@ -50,28 +57,25 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_CELLS, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import heading_to_local, source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import map_ordered
 
-FT_M = 0.3048
-GRID_ROWS, GRID_COLS = 13, 3
 GHOST, MASK = "ghost", "mask"
 
 #: derived columns the window stage reads
 NEEDED = [
     schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.X_M, schema.Y_M, schema.SPEED_MPS,
     schema.HEADING_RAD, schema.A_LON_MPS2, schema.YAW_RATE_RPS, schema.DRIVING_DIR_RAD,
-    schema.LENGTH_M, schema.WIDTH_M, *schema.NEIGHBOUR_COLUMNS,
+    schema.LENGTH_M, schema.WIDTH_M, schema.LANE_ID, *schema.NEIGHBOUR_COLUMNS,
 ]
 #: optional derived columns (read as null where an older file lacks them)
 OPTIONAL = [schema.LANE_OFFSET_M]
 SCEN_NEEDED = [schema.SCENARIO_ID, schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MANEUVER,
                schema.SPLIT]
-#: grid column per slot (slot 0 = target is not gridded)
-SLOT_GRID_COL = np.array([-1, 1, 1, 0, 0, 0, 2, 2, 2])
 CHUNK = 8192  # scenarios per vectorised block: bounds memory at ~100 MB per block
 
 
@@ -142,15 +146,80 @@ def window_frame(
                 else pl.Series(np.full(derived.height, np.nan)))
     feats[schema.LANE_OFFSET_M] = lane_off.cast(pl.Float64).fill_null(np.nan).to_numpy()
     nb = np.stack([derived[c].fill_null(-1).to_numpy() for c in schema.NEIGHBOUR_COLUMNS], axis=1)  # (N, 8)
+    lane = derived[schema.LANE_ID].fill_null(-(2**31)).to_numpy().astype(np.int64)
+    by_frame = np.argsort(frame, kind="stable")  # the rows of every frame, for the social grid
     ys = y_sign_for(y_axis_up)
+    rows = _Rows(track, frame, feats, lane, by_frame, frame[by_frame])
     parts = []
     for lo in range(0, scen.height, CHUNK):
         sc = scen.slice(lo, CHUNK)
-        parts.append(_window_block(track, frame, feats, nb, sc, ys, d, t_hist, t_fut, ghost, path))
+        parts.append(_window_block(rows, nb, sc, ys, d, t_hist, t_fut, ghost, path))
     return pl.concat(parts) if parts else pl.DataFrame()
 
 
-def _window_block(track, frame, feats, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.DataFrame:
+class _Rows:
+    """One recording's derived rows (sorted by track, frame) as numpy arrays, plus a by-frame order."""
+
+    def __init__(self, track, frame, feats, lane, by_frame, frame_sorted):
+        self.track, self.frame, self.feats, self.lane = track, frame, feats, lane
+        self.by_frame, self.frame_sorted = by_frame, frame_sorted
+
+
+def _hist_traj(feats, ih, origin, rot, ys):
+    """History features of rows ``ih`` (B, K, T_h) (-1 = absent) in each window's local frame.
+
+    Returns (traj (B, K, T_h, 4) local x, y (m), speed (m/s), a_lon (m/s^2), zero where masked; mask
+    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy (B, K, T_h, 2) unmasked).
+    """
+    mask = (ih >= 0) & ~np.isnan(feats[schema.SPEED_MPS][np.maximum(ih, 0)])
+    g = np.maximum(ih, 0)
+    xy = np.stack([feats[schema.X_M][g], feats[schema.Y_M][g]], axis=-1)
+    lxy = source_to_local(xy, origin[:, None, None, :], rot[:, None, None], ys)
+    traj = np.stack([lxy[..., 0], lxy[..., 1], feats[schema.SPEED_MPS][g], feats[schema.A_LON_MPS2][g]], axis=-1)
+    return np.where(mask[..., None], traj, 0.0), mask, lxy
+
+
+def grid_row(dlon_m: np.ndarray) -> np.ndarray:
+    """Social-grid row of a longitudinal offset (m): round((dlon_ft + 90) / 15), halves up; -1 where
+    |dlon| >= 90 ft (outside the grid)."""
+    ft = np.asarray(dlon_m, dtype=np.float64) / FT_M
+    row = np.floor((ft + GRID_HALF_EXTENT_FT) / GRID_CELL_FT + 0.5)
+    return np.where(np.abs(ft) < GRID_HALF_EXTENT_FT, row, -1).astype(np.int64)
+
+
+def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarray:
+    """(B, G) int64 track id of the vehicle in each social-grid cell at t0 (-1 empty); see the module
+    docstring for the rule. ``ht``: target row at t0; ``tgt_xy`` (B, 2): its local position there."""
+    B = tgt.shape[0]
+    lo = np.searchsorted(rows.frame_sorted, t0, "left")
+    cnt = np.searchsorted(rows.frame_sorted, t0, "right") - lo
+    pb = np.repeat(np.arange(B), cnt)  # (P,) window of every (window, vehicle at its t0) pair
+    r = rows.by_frame[np.arange(pb.size) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+    f = rows.feats
+    xy = np.stack([f[schema.X_M][r], f[schema.Y_M][r]], axis=-1)
+    lxy = source_to_local(xy, origin[pb], rot[pb], ys)
+    dlon, dlat = lxy[:, 0] - tgt_xy[pb, 0], lxy[:, 1] - tgt_xy[pb, 1]
+    row = grid_row(dlon)
+    dl = rows.lane[r] - rows.lane[ht[pb]]
+    col = np.where(dl == 0, 1, np.where(np.abs(dl) == 1, np.where(dlat < 0, 0, 2), -1))
+    same_dir = np.cos(f[schema.DRIVING_DIR_RAD][r] - f[schema.DRIVING_DIR_RAD][ht[pb]]) > 0
+    ok = ((rows.track[r] != tgt[pb]) & same_dir & (row >= 0) & (col >= 0)
+          & ~np.isnan(f[schema.SPEED_MPS][r]))
+    sel = np.flatnonzero(ok)
+    cell = row[sel] * GRID_COLS + col[sel]
+    off_centre = np.abs(dlon[sel] / FT_M - (row[sel] * GRID_CELL_FT - GRID_HALF_EXTENT_FT))
+    tid = rows.track[r[sel]]
+    o = np.lexsort((tid, off_centre, cell, pb[sel]))  # per (window, cell): nearest the centre first
+    first = np.ones(o.size, bool)
+    first[1:] = (pb[sel][o][1:] != pb[sel][o][:-1]) | (cell[o][1:] != cell[o][:-1])
+    o = o[first]
+    grid = np.full((B, GRID_CELLS), -1, np.int64)
+    grid[pb[sel][o], cell[o]] = tid[o]
+    return grid
+
+
+def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.DataFrame:
+    track, frame, feats = rows.track, rows.frame, rows.feats
     B, S = sc.height, schema.N_SLOTS
     tgt = sc[schema.TRACK_ID].to_numpy()
     t0 = sc[schema.T0_FRAME].to_numpy()
@@ -173,21 +242,14 @@ def _window_block(track, frame, feats, nb, sc, ys, d, t_hist, t_fut, ghost, path
         b = int(np.flatnonzero(bad)[0])
         raise InputError(path, f"scenario {sc[schema.SCENARIO_ID][b]}: track {tgt[b]} lacks derived rows for "
                                f"frames {hist_frames[b, 0]}..{fut_frames[b, -1]} around t0 {t0[b]}")
-    # a real neighbour's sample with null kinematics (a too-short segment) counts as missing
-    mask = (ih >= 0) & ~np.isnan(feats[schema.SPEED_MPS][np.maximum(ih, 0)])
-    g = np.maximum(ih, 0)
-
     origin = np.stack([feats[schema.X_M][ih[:, 0, 0]], feats[schema.Y_M][ih[:, 0, 0]]], axis=1)  # (B, 2)
     rot = feats[schema.DRIVING_DIR_RAD][ih[:, 0, 0]]  # (B,)
-    xy = np.stack([feats[schema.X_M][g], feats[schema.Y_M][g]], axis=-1)  # (B, S, T_h, 2)
-    lxy = source_to_local(xy, origin[:, None, None, :], rot[:, None, None], ys)
-    speed = feats[schema.SPEED_MPS][g]
+    # a real neighbour's sample with null kinematics (a too-short segment) counts as missing
+    hist_traj, mask, lxy = _hist_traj(feats, ih, origin, rot, ys)
+    g = np.maximum(ih, 0)
     a_lon = feats[schema.A_LON_MPS2][g]
     yaw = ys * feats[schema.YAW_RATE_RPS][g]
-    hist_traj = np.stack([lxy[..., 0], lxy[..., 1], speed, a_lon], axis=-1)
-    hist_kin = np.stack([a_lon, yaw], axis=-1)
-    hist_traj = np.where(mask[..., None], hist_traj, 0.0)
-    hist_kin = np.where(mask[..., None], hist_kin, 0.0)
+    hist_kin = np.where(mask[..., None], np.stack([a_lon, yaw], axis=-1), 0.0)
     hist_heading = np.where(mask, heading_to_local(feats[schema.HEADING_RAD][g], rot[:, None, None], ys), 0.0)
     off = feats[schema.LANE_OFFSET_M][g]
     lane_known = mask & np.isfinite(off)
@@ -209,13 +271,14 @@ def _window_block(track, frame, feats, nb, sc, ys, d, t_hist, t_fut, ghost, path
         size = np.where(gh[:, :, None], size[:, :1], size)
         mask = np.where(gh[:, :, None], mask[:, :1], mask)
 
-    # social grid at t0 (last history step)
-    dlon_ft = (lxy[:, :, -1, 0] - lxy[:, :1, -1, 0]) / FT_M  # (B, S)
-    row = np.floor((dlon_ft + 97.5) / 15.0)
-    grid = np.where(real & (row >= 0) & (row < GRID_ROWS) & (SLOT_GRID_COL[None, :] >= 0),
-                    row * GRID_COLS + SLOT_GRID_COL[None, :], -1).astype(np.int64)
-
+    # social grid at t0 (last history step), from every vehicle in its extent
     ht = ih[:, 0, -1]  # target row at t0
+    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, lxy[:, 0, -1])
+    ig = _lookup(track, frame, grid_tid[:, :, None], hist_frames[:, None, :])  # (B, G, T_h)
+    grid_hist, grid_mask, _ = _hist_traj(feats, ig, origin, rot, ys)
+    in_cell = (grid_tid[:, None, :] == slot_ids[:, 1:, None]) & real[:, 1:, None]  # (B, S-1, G)
+    grid = np.concatenate([np.full((B, 1), -1), np.where(in_cell.any(-1), in_cell.argmax(-1), -1)], 1)
+
     init_xy = lxy[:, 0, -1]
     init_h = heading_to_local(feats[schema.HEADING_RAD][ht], rot, ys)
     init_state = np.stack([init_xy[:, 0], init_xy[:, 1], feats[schema.SPEED_MPS][ht], init_h], axis=1)
@@ -234,6 +297,7 @@ def _window_block(track, frame, feats, nb, sc, ys, d, t_hist, t_fut, ghost, path
         schema.HIST_FRAMES: hist_frames, schema.FUT_FRAMES: fut_frames,
         schema.HIST_HEADING: hist_heading, schema.HIST_LANE_OFFSET: hist_lane_offset,
         schema.HIST_LANE_KNOWN: lane_known, schema.SLOT_SIZE: size,
+        schema.GRID_TRACK_ID: grid_tid, schema.GRID_HIST: grid_hist, schema.GRID_MASK: grid_mask,
     }
     man = sc[schema.MANEUVER]
     unknown = ~man.is_in(list(schema.MANEUVERS))
@@ -299,7 +363,8 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
         "t_hist": t_hist, "t_fut": t_fut, "dt_s": 1.0 / cfg.rate_hz, "rate_hz": cfg.rate_hz,
         "ghost_mode": cfg.neighbours, "history_s": bcfg["history_s"], "future_s": bcfg["future_s"],
         "array_shapes": {k: list(v) for k, v in array_shapes(t_hist, t_fut).items()},
-        "grid": {"rows": GRID_ROWS, "cols": GRID_COLS, "cell_ft": 15.0, "row0": "furthest behind (-90 ft)"},
+        "grid": {"rows": GRID_ROWS, "cols": GRID_COLS, "cell_ft": GRID_CELL_FT, "half_extent_ft": GRID_HALF_EXTENT_FT,
+                 "row0": "furthest behind (-90 ft)", "col0": "left lane"},
     }
     n = 0
     with io.ParquetStreamWriter(out, meta) as w:

@@ -29,6 +29,7 @@ _BATCH_COLUMNS = {
     "init_state": schema.INIT_STATE,
     "hist_heading": schema.HIST_HEADING, "hist_lane_offset": schema.HIST_LANE_OFFSET,
     "hist_lane_known": schema.HIST_LANE_KNOWN, "slot_size": schema.SLOT_SIZE,
+    "grid_hist": schema.GRID_HIST, "grid_mask": schema.GRID_MASK,
 }
 
 
@@ -45,7 +46,8 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
     batch: WindowBatch (B rows; shapes in ``model.batch``), validated, ``dt_s`` from the metadata.
     index: pl.DataFrame, one row per window in the same order: ``schema.WINDOW_SCALARS`` columns plus
         ``origin_x_m``, ``origin_y_m`` (source frame, m), ``fut_frames`` (Array of T_f source frames) and
-        ``slot_track_id`` (Array of S track ids, -1 = none or ghost; the batch holds no ids).
+        ``slot_track_id`` (Array of S track ids, -1 = none or ghost; the batch holds no ids) and
+        ``grid_track_id`` (Array of G = 39 social-grid cells' track ids, -1 = empty).
     meta: the file's metadata (``t_hist``, ``t_fut``, ``dt_s``, ``rate_hz``, ``ghost_mode``, ``recordings``,
         ``array_shapes``, ...).
     """
@@ -80,5 +82,5 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
     origin = arrays[schema.ORIGIN_XY]
     index = df.select(schema.names(schema.WINDOW_SCALARS)).with_columns(
         pl.Series(ORIGIN_X_M, origin[:, 0]), pl.Series(ORIGIN_Y_M, origin[:, 1]), df[schema.FUT_FRAMES],
-        df[schema.SLOT_TRACK_ID])
+        df[schema.SLOT_TRACK_ID], df[schema.GRID_TRACK_ID])
     return batch, index, meta

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+import torch
 from test_derive import make_tracks, rec, write_tracks
 
 from xtrack.pipeline import io, schema
@@ -103,16 +104,17 @@ def test_lateral_move_to_the_right_of_travel_is_positive_local_y(tmp_path, y_up)
 
 
 def neighbourhood():
-    """Target 1 at 20 m/s in lane 2 with preceding 2 (+30 m), left-alongside 3 (0 m, appears at 3.5 s),
-    right-following 4 (-40 m). Other slots empty. y-up source driving along +x (right of travel = -y)."""
+    """Target 1 at 20 m/s in lane 2 with preceding 2 (+30 m), left-alongside 3 (0 m, lane 1, appears at
+    3.5 s), right-following 4 (-40 m, lane 3). Other slots empty. y-up source driving along +x (right of
+    travel = -y)."""
     f = np.arange(250)
     t = f / 25
     nbs = {schema.PRECEDING_ID: 2, schema.LEFT_ALONGSIDE_ID: 3, schema.RIGHT_FOLLOWING_ID: 4}
     parts = [
-        make_tracks("r", 1, f, 20 * t, 0.0, neighbours=nbs),
-        make_tracks("r", 2, f, 30 + 20 * t, 0.0),
-        make_tracks("r", 3, f[f >= 88], 20 * t[f >= 88], 3.5),
-        make_tracks("r", 4, f, -40 + 20 * t, -3.5),
+        make_tracks("r", 1, f, 20 * t, 0.0, lane=2, neighbours=nbs),
+        make_tracks("r", 2, f, 30 + 20 * t, 0.0, lane=2),
+        make_tracks("r", 3, f[f >= 88], 20 * t[f >= 88], 3.5, lane=1),
+        make_tracks("r", 4, f, -40 + 20 * t, -3.5, lane=3),
     ]
     return parts, [rec("r", 25.0, True)]
 
@@ -134,8 +136,8 @@ def test_neighbour_slots_order_masks_and_grid(tmp_path):
     np.testing.assert_allclose(b.hist_traj[0, 4, -1, 1].item(), -3.5, atol=1e-6)
     np.testing.assert_allclose(b.hist_traj[0, 8, :, 1].numpy(), 3.5, atol=1e-6)
     assert (b.hist_traj[0, 4, :13] == 0).all()
-    # grid: 30 m = 98.4 ft ahead -> row floor(195.9/15) = 13 -> outside (-1); alongside 0 ft -> row 6, col 0
-    # -> 18; right following -40 m = -131 ft -> outside; target itself is not gridded
+    # grid: 30 m = 98.4 ft ahead -> beyond 90 ft, outside (-1); alongside 0 ft -> row 6, col 0 -> 18;
+    # right following -40 m = -131 ft -> outside; target itself is not gridded
     np.testing.assert_array_equal(b.grid_cell[0].numpy(), [-1, -1, -1, -1, 18, -1, -1, -1, -1])
 
 
@@ -144,9 +146,9 @@ def test_grid_rows_from_longitudinal_offset(tmp_path):
     t = f / 25
     nbs = {schema.PRECEDING_ID: 2, schema.FOLLOWING_ID: 3, schema.RIGHT_PRECEDING_ID: 4}
     parts = [make_tracks("r", 1, f, 20 * t, 0.0, neighbours=nbs),
-             make_tracks("r", 2, f, 20 * t + 80 * 0.3048, 0.0),   # +80 ft -> row floor(177.5/15) = 11
-             make_tracks("r", 3, f, 20 * t - 50 * 0.3048, 0.0),   # -50 ft -> row floor(47.5/15) = 3
-             make_tracks("r", 4, f, 20 * t + 10 * 0.3048, 3.5)]   # +10 ft -> row 7, col 2
+             make_tracks("r", 2, f, 20 * t + 80 * 0.3048, 0.0),   # +80 ft -> row round(170/15) = 11
+             make_tracks("r", 3, f, 20 * t - 50 * 0.3048, 0.0),   # -50 ft -> row round(40/15) = 3
+             make_tracks("r", 4, f, 20 * t + 10 * 0.3048, 3.5, lane=2)]   # +10 ft -> row 7, col 2
     out, _, _ = build(tmp_path, parts, [rec("r", 25.0, False)], [("r", 1, 100, 4.0, schema.KEEP_LANE, "val")])
     b, _, _ = load_windows(out)
     np.testing.assert_array_equal(b.grid_cell[0, :4].numpy(), [-1, 11 * 3 + 1, 3 * 3 + 1, -1])
@@ -210,3 +212,70 @@ def test_errors(tmp_path):
     with pytest.raises(InputError, match="not a windows artifact"):
         load_windows(derived)
     assert not out.exists()
+
+
+def test_social_grid_holds_every_vehicle_in_its_extent(tmp_path):
+    """A hand-built scene: the 13 x 3 grid is filled from every vehicle at t0 in the target's lane or a
+    lane next to it (driving its way, |offset| < 90 ft), not only from the 8 slots. highD frame (y down:
+    driving along +x, +y is right of travel); lane ids 2 | 3 (target) | 4 | 5 from left to right."""
+    f = np.arange(250)
+    t = f / 25
+    ft = 0.3048
+
+    def car(tid, dx_ft, lane, frames=f, direction=0.0, **kw):
+        tt = frames / 25
+        sign = -1.0 if direction else 1.0
+        x = 80 + sign * 20 * (tt - 4) + dx_ft * ft  # at t0 (t = 4 s) dx_ft ahead of the target
+        return make_tracks("r", tid, frames, x, (lane - 3) * 3.5, lane=lane, driving_dir=direction, **kw)
+
+    parts = [
+        make_tracks("r", 1, f, 20 * t, 0.0, lane=3, neighbours={schema.PRECEDING_ID: 2}),
+        car(2, 40, 3),      # the only slot neighbour: preceding, row round(130/15) = 9 -> cell 28
+        car(3, -30, 3),     # own lane, in no slot: row 4 -> cell 13
+        car(4, 75, 2),      # left lane, in no slot: row 11 -> cell 33
+        car(5, -89, 4),     # right lane, just inside: row 0 -> cell 2
+        car(6, 91, 4),      # right lane, just outside the 90 ft extent
+        car(7, 0, 5),       # two lanes to the right: not in the grid
+        car(8, 0, 2, direction=math.pi),  # left lane id, other carriageway direction: not in the grid
+        car(9, 3, 2),       # left lane alongside, 3 ft from the cell centre  -> cell 18 (row 6, col 0)
+        car(10, -6, 2),     # same cell, 6 ft from its centre: loses the cell to 9
+        car(11, 60, 3, frames=f[f >= 60]),  # own lane, partial history: row 10 -> cell 31
+    ]
+    out, _, _ = build(tmp_path, parts, [rec("r", 25.0, False)], [("r", 1, 100, 4.0, schema.KEEP_LANE, "test")],
+                      neighbours="mask")
+    b, idx, meta = load_windows(out)
+    grid_tid = np.asarray(idx[schema.GRID_TRACK_ID][0].to_list())
+    expect = np.full(39, -1)
+    expect[[28, 13, 33, 2, 18, 31]] = [2, 3, 4, 5, 9, 11]
+    np.testing.assert_array_equal(grid_tid, expect)
+    np.testing.assert_array_equal(b.grid_occupied[0].numpy(), expect >= 0)
+    np.testing.assert_array_equal(b.grid_cell[0].numpy(), [-1, 28, -1, -1, -1, -1, -1, -1, -1])
+    # the histories are the cell vehicles' own, in the window's local frame, masked like a slot's
+    x0 = b.init_state[0, 0].item()
+    np.testing.assert_allclose(b.grid_hist[0, 13, -1, 0].item() - x0, -30 * ft, atol=1e-4)
+    np.testing.assert_allclose(b.grid_hist[0, 33, :, 1].numpy(), -3.5, atol=1e-5)  # left of travel
+    np.testing.assert_allclose(b.grid_hist[0, 2, :, 2].numpy(), 20.0, atol=1e-3)  # speed
+    assert b.grid_mask[0, [2, 13, 18, 28, 33]].all()
+    np.testing.assert_array_equal(b.grid_mask[0, 31].numpy(), np.arange(16) >= 7)  # frames 60, 65, ..., 100
+    assert (b.grid_hist[0, 31, :7] == 0).all() and not b.grid_mask[0, expect < 0].any()
+    assert meta["array_shapes"][schema.GRID_HIST] == [39, 16, 4]
+
+
+def test_mirror_swaps_grid_columns_and_lateral_sign():
+    from xtrack.model.augment import MIRROR_CELLS, mirror
+    from xtrack.model.xnet import synthetic_batch
+
+    b = synthetic_batch(4, seed=2)
+    g = torch.Generator().manual_seed(0)
+    b.grid_hist = torch.randn(b.grid_hist.shape, generator=g)
+    b.grid_mask = torch.rand(b.grid_mask.shape, generator=g) < 0.3
+    m = mirror(b)
+    # cell (row, col) of the mirror image is cell (row, 2 - col) of the window, with y negated
+    assert MIRROR_CELLS[0] == 2 and MIRROR_CELLS[19] == 19 and MIRROR_CELLS[38] == 36
+    perm = torch.tensor(MIRROR_CELLS)
+    assert torch.equal(m.grid_mask, b.grid_mask[:, perm])
+    assert torch.equal(m.grid_hist[..., 1], -b.grid_hist[:, perm][..., 1])
+    assert torch.equal(m.grid_hist[..., [0, 2, 3]], b.grid_hist[:, perm][..., [0, 2, 3]])
+    back = mirror(m)
+    assert torch.equal(back.grid_hist, b.grid_hist) and torch.equal(back.grid_mask, b.grid_mask)
+    assert torch.equal(back.grid_cell, b.grid_cell)
