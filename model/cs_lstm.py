@@ -1,59 +1,76 @@
 """CS-LSTM baseline: convolutional social pooling with a maneuver-conditioned LSTM decoder.
 
 Deo & Trivedi, "Convolutional Social Pooling for Vehicle Trajectory Prediction", CVPR-W 2018
-(public code: nachiket92/conv-social-pooling, ``model.py`` / ``train.py`` / ``utils.py``).
+(public code: nachiket92/conv-social-pooling, ``model.py`` / ``train.py`` / ``utils.py`` /
+``preprocess_data.m``).
 
-Shapes: B windows, S = 9 slots (0 = target), T_h history steps, T_f future steps, C encoder width.
+Shapes: B windows, S = 9 slots (0 = target), G = 39 social-grid cells, T_h history steps, T_f future steps.
 
-Follows the paper / its code:
+What the reference code does, and this module follows:
+  * inputs: every vehicle's (x, y) history relative to the target's position at t0 (``getHistory``:
+    ``vehTrack - refPos``), 3 s at 5 Hz;
   * one LSTM encoder (input embedding 32 + LeakyReLU(0.1), hidden 64) shared by the target and neighbours;
-  * neighbour encodings placed in the 13 x 3 social grid (rows along the road, columns left/own/right
-    lane), then 3x3 conv (64) -> LeakyReLU -> 3x1 conv (16) -> LeakyReLU -> max pool (2, 1), padding (1, 0)
-    -> 5 x 1 x 16 = 80 social features;
+  * the social grid (``preprocess_data.m``): 13 rows of 15 ft along the road x 3 lanes (left / own /
+    right, by lane id), holding **every** vehicle within 90 ft - filled by the window stage
+    (``grid_hist`` / ``grid_mask``, see ``pipeline.window``), not only the 8 slot neighbours; the
+    neighbours' encodings are scattered into it (zeros elsewhere), then 3x3 conv (64) -> LeakyReLU ->
+    3x1 conv (16) -> LeakyReLU -> max pool (2, 1), padding (1, 0) -> 5 x 1 x 16 = 80 social features;
   * the target's dynamics encoding: linear 64 -> 32 + LeakyReLU, concatenated with the social features;
   * lateral (keep / left / right) and longitudinal (normal / braking) maneuver heads (softmax);
   * decoder LSTM (hidden 128) fed, at every future step, the context concatenated with the one-hot lateral
     and longitudinal maneuver; a linear layer gives (mu_x, mu_y, sigma_x, sigma_y, rho) per step with
-    exp() on the sigmas and tanh() on rho;
-  * longitudinal label "braking" when the mean future speed < 0.8 x the speed at t0;
-  * training: MSE on the means (decoded with the true maneuver) for the first ``pretrain_epochs`` epochs,
-    then bivariate-Gaussian NLL + lateral + longitudinal cross-entropy;
-  * point prediction = the mean trajectory of the most likely maneuver (max of p_lat * p_lon).
+    exp() on the sigmas and tanh() on rho (``outputActivation``);
+  * longitudinal label "braking" when the mean future speed < 0.8 x the speed at t0 (the reference compares
+    the mean speed over the next 5 s with that over the last 3 s; the ratio is the same);
+  * training (``train.py``): Adam lr 1e-3, batch 128, gradient norm clipped at 10, 5 epochs of MSE on the
+    means decoded with the true maneuver (``maskedMSE``), then 3 epochs of bivariate-Gaussian NLL + lateral
+    + longitudinal cross-entropy, then the last weights are kept (``RECIPES["cs-lstm"]``);
+  * point prediction (``evaluate.py``): the mean trajectory of the most likely maneuver (argmax of p_lat
+    and of p_lon).
 
-Choices made here (not in the paper):
-  * inputs are the X-TRAJ features [x, y, v, a_lon] normalised with ``norm_traj`` (the paper uses x, y
-    only, in feet); samples outside ``hist_mask`` are zeroed after normalisation;
-  * positions are metres in the local frame; the decoder predicts the displacement from the target's t0
-    position in units of the fitted position std (``traj_std[:2]``), so outputs start at a sensible scale;
-    sigmas are scaled the same way;
+Where this code departs from the reference, and why:
+  * the output parameterisation (``model.baseline_parts``): the reference's mu is the displacement from
+    the t0 position in feet straight from a linear layer (an untrained model stands still); here the same
+    linear output is read as a standardised mean velocity, so training starts at the data's mean motion
+    (``output="displacement"``, the default) or at constant velocity (``output="cv"``, preset
+    ``cs-lstm-cv``); sigmas are scaled the same way (metres);
+  * positions in metres divided by a fixed 25 m / 4 m (the reference feeds raw feet);
+  * a grid cell holds one vehicle, the one nearest its centre (the reference: whichever it met last); a
+    neighbour with a partial history keeps it, masked (the reference drops such neighbours);
   * the Gaussian NLL is the textbook one with sigma as a standard deviation (the reference ``maskedNLL``
-    treats its "sigma" as an inverse std; the two are the same model reparametrised);
-  * maneuver losses are categorical cross-entropy on logits (the reference applies BCE to softmax outputs);
-  * all 6 maneuver-conditioned trajectories are decoded in every forward pass (teacher-forcing the true
-    maneuver in the loss then just selects one of them), so ``out.xy`` never depends on ground truth;
-  * neighbours sharing a grid cell are summed; ghost slots, invalid slots and slots with ``grid_cell`` -1
-    are left out of the grid (the grid is defined by real positions);
+    treats its "sigma" as an inverse std; the same model reparametrised); maneuver losses are categorical
+    cross-entropy on logits (the reference applies BCE to softmax outputs);
+  * in training mode only the true maneuver's trajectory is decoded (the reference's ``train_flag``);
+    in evaluation all 6 are, and ``out.xy`` (the most likely one) never depends on ground truth;
+  * the kept checkpoint is the one with the best validation ADE (``xtrack train``; the reference keeps the
+    last weights of its fixed schedule: with ``patience`` = ``epochs`` no epoch is skipped);
   * the MSE -> NLL switch: the training driver calls :meth:`CSLSTM.set_epoch` each epoch. If it never
     does, the model counts its own training ``loss`` calls (with grad enabled) and switches after
     ``pretrain_steps`` of them (default 2000; 0 = straight to NLL). The count is a buffer, so it is saved
     in checkpoints and a resumed run continues the schedule.
+
+Note on the recipe: the reference's 8 epochs are ~370 000 optimiser steps on its 5.9 M NGSIM windows; on
+US-101's cross-validation folds (300-2300 training windows) they are 24-150 steps, too few to learn
+highway displacements from standing still or from the mean motion. The constant-velocity anchor
+(``cs-lstm-cv``, the same recipe) is what makes the difference on this data (docs/results.md).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, TrajectoryModel
+from xtrack.model.base import ModelOutput
+from xtrack.model.baseline_parts import BaselineModel, encode_grid, grid_image, repeat_decode
 from xtrack.model.batch import WindowBatch
+from xtrack.model.constants import GRID_ROWS
+from xtrack.model.recipe import TrainRecipe
 
 ARCH = "cs-lstm"
-GRID_ROWS = 13
-GRID_COLS = 3
 N_LAT = 3  # index order = model.constants.MANEUVERS: keep, left, right
 N_LON = 2  # 0 = normal, 1 = braking
 LOG_2PI = math.log(2.0 * math.pi)
@@ -63,6 +80,7 @@ LOG_2PI = math.log(2.0 * math.pi)
 class CSLSTMConfig:
     """Layer sizes follow the reference code's defaults.
 
+    inputs / output: see ``model.baseline_parts`` ("xy" | "xyva"; "displacement" | "cv").
     pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (reference: 5).
     pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
         (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start).
@@ -70,6 +88,8 @@ class CSLSTMConfig:
     """
 
     arch: str = ARCH
+    inputs: str = "xy"
+    output: str = "displacement"
     input_embedding: int = 32
     encoder_hidden: int = 64
     dyn_embedding: int = 32
@@ -81,28 +101,12 @@ class CSLSTMConfig:
     brake_ratio: float = 0.8
 
 
-PRESETS: dict[str, CSLSTMConfig] = {ARCH: CSLSTMConfig()}
-
-
-# ----------------------------------------------------------------------------------------------------
-# helpers shared by the baselines (two_channel.py and mha_lstm.py import these)
-def masked_history(model: TrajectoryModel, batch: WindowBatch) -> torch.Tensor:
-    """(B, S, T_h, 4) normalised X-TRAJ features, zero where ``hist_mask`` is False."""
-    return model.norm_traj(batch.hist_traj) * batch.hist_mask[..., None].to(batch.hist_traj.dtype)
-
-
-def repeat_decode(lstm: nn.LSTM, head: nn.Module, context: torch.Tensor, t_fut: int) -> torch.Tensor:
-    """Decode as the reference code does: the same context is the LSTM input at every step.
-
-    context: (N, D) -> (N, t_fut, head.out_features).
-    """
-    h, _ = lstm(context[:, None, :].expand(-1, t_fut, -1))  # (N, T_f, H); batch_first LSTM
-    return head(h)
-
-
-def position_scale(model: TrajectoryModel) -> torch.Tensor:
-    """(2,) metres per unit of decoder output: the fitted std of local x, y."""
-    return model.traj_std[:2]
+_REF = CSLSTMConfig()
+PRESETS: dict[str, CSLSTMConfig] = {ARCH: _REF, "cs-lstm-cv": replace(_REF, output="cv")}
+#: the reference ``train.py``: Adam (lr 1e-3), batch 128, clip 10, 5 + 3 epochs, the last weights kept
+_REF_RECIPE = TrainRecipe(epochs=8, batch_size=128, lr=1e-3, optimizer="adam", grad_clip=10.0,
+                          schedule="constant", patience=8)
+RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
 
 
 def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
@@ -113,20 +117,6 @@ def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
     v0 = batch.init_state[:, 2]
     v_fut = batch.fut_state[:, :, 0].mean(1)
     return ((v0 > 0.1) & (v_fut < brake_ratio * v0)).long()
-
-
-def social_grid(enc: torch.Tensor, cell: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-    """Scatter slot encodings into the social grid.
-
-    enc: (B, S, C) encodings; cell: (B, S) int64 row*3 + col (-1 none); keep: (B, S) bool.
-    Returns (B, 13, 3, C): grid[b, row, col] = sum of enc[b, s] over kept slots s with that cell.
-    """
-    B, S, C = enc.shape
-    keep = keep & (cell >= 0)
-    idx = torch.where(keep, cell, torch.zeros_like(cell))  # dropped slots add zeros to cell 0
-    grid = enc.new_zeros(B, GRID_ROWS * GRID_COLS, C)
-    grid.scatter_add_(1, idx[..., None].expand(B, S, C), enc * keep[..., None].to(enc.dtype))
-    return grid.view(B, GRID_ROWS, GRID_COLS, C)
 
 
 def bivariate_nll(params: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -143,15 +133,29 @@ def bivariate_nll(params: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     return 0.5 * quad + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + LOG_2PI
 
 
+class LSTMEncoder(nn.Module):
+    """The references' history encoder: Linear(F, E) + LeakyReLU(0.1) -> LSTM(E, H); (N, T_h, F) -> (N, H)
+    last hidden state."""
+
+    def __init__(self, n_in: int, embed: int, hidden: int) -> None:
+        super().__init__()
+        self.ip_emb = nn.Linear(n_in, embed)
+        self.lstm = nn.LSTM(embed, hidden, batch_first=True)
+        self.hidden = hidden
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _, (h, _) = self.lstm(F.leaky_relu(self.ip_emb(x), 0.1))
+        return h[-1]
+
+
 # ----------------------------------------------------------------------------------------------------
-class CSLSTM(TrajectoryModel):
+class CSLSTM(BaselineModel):
     """forward(batch) -> ModelOutput(xy (B, T_f, 2) m, extra: see :meth:`forward`)."""
 
     def __init__(self, cfg: CSLSTMConfig) -> None:
-        super().__init__()
+        super().__init__(cfg.inputs, cfg.output)
         self.cfg = cfg
-        self.ip_emb = nn.Linear(4, cfg.input_embedding)
-        self.enc_lstm = nn.LSTM(cfg.input_embedding, cfg.encoder_hidden, batch_first=True)
+        self.enc = LSTMEncoder(self.n_inputs, cfg.input_embedding, cfg.encoder_hidden)
         self.dyn_emb = nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding)
         self.soc_conv = nn.Conv2d(cfg.encoder_hidden, cfg.soc_conv_depth, 3)
         self.conv_3x1 = nn.Conv2d(cfg.soc_conv_depth, cfg.conv_3x1_depth, (3, 1))
@@ -183,53 +187,60 @@ class CSLSTM(TrajectoryModel):
         return int(self.train_steps) >= self.cfg.pretrain_steps
 
     # -- model -------------------------------------------------------------------------------------
-    def encode(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (context (B, 112), slot encodings (B, S, 64), social grid (B, 13, 3, 64))."""
-        B, S, T_h, _ = batch.hist_traj.shape
-        x = self.act(self.ip_emb(masked_history(self, batch)))  # (B, S, T_h, 32)
-        _, (h, _) = self.enc_lstm(x.reshape(B * S, T_h, -1))
-        enc = h[-1].view(B, S, -1)  # (B, S, 64)
-        keep = batch.slot_valid & ~batch.slot_ghost
-        keep = keep & (torch.arange(S, device=keep.device) > 0)  # the target is not its own neighbour
-        grid = social_grid(enc, batch.grid_cell, keep)  # (B, 13, 3, 64)
-        soc = grid.permute(0, 3, 1, 2)  # (B, 64, 13, 3)
-        soc = self.soc_maxpool(self.act(self.conv_3x1(self.act(self.soc_conv(soc)))))  # (B, 16, 5, 1)
-        dyn = self.act(self.dyn_emb(enc[:, 0]))  # (B, 32)
-        return torch.cat([soc.reshape(B, -1), dyn], 1), enc, grid
+    def encode(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (context (B, 112), social grid (B, 64, 13, 3) of the neighbours' encodings)."""
+        tgt = self.features(batch.hist_traj[:, :1], batch.hist_mask[:, :1], batch)[:, 0]  # (B, T_h, F)
+        grid_x = self.features(batch.grid_hist, batch.grid_mask, batch)  # (B, G, T_h, F)
+        cells = encode_grid(self.enc, grid_x, batch.grid_occupied, self.cfg.encoder_hidden)  # (B, G, 64)
+        grid = grid_image(cells)
+        soc = self.soc_maxpool(self.act(self.conv_3x1(self.act(self.soc_conv(grid)))))  # (B, 16, 5, 1)
+        dyn = self.act(self.dyn_emb(self.enc(tgt)))  # (B, 32)
+        return torch.cat([soc.flatten(1), dyn], 1), grid
 
     def forward(self, batch: WindowBatch) -> ModelOutput:
         """xy (B, T_f, 2) m: mean of the most likely maneuver. extra:
         ``traj_modes`` (B, 6, T_f, 5) mu_x, mu_y, sigma_x, sigma_y (m), rho per maneuver mode
         (mode = lon * 3 + lat); ``lat_prob`` (B, 3); ``lon_prob`` (B, 2); ``mode_prob`` (B, 6).
+
+        While training (``self.training`` and grad enabled) only the true maneuver's trajectory is decoded,
+        as in the reference (``train_flag``): ``traj_modes`` is then (B, 1, T_f, 5) and ``xy`` its mean.
         """
         B, T_f = batch.batch_size, batch.t_fut
-        ctx, _, _ = self.encode(batch)
+        ctx, _ = self.encode(batch)
         lat_logit, lon_logit = self.op_lat(ctx), self.op_lon(ctx)
-        n_modes = self.mode_onehot.shape[0]
-        dec_in = torch.cat([ctx[:, None].expand(-1, n_modes, -1),
-                            self.mode_onehot[None].expand(B, -1, -1)], 2)  # (B, 6, 117)
+        if self.training and torch.is_grad_enabled():
+            onehot = self.mode_onehot[self.true_mode(batch)][:, None]  # (B, 1, 5)
+        else:
+            onehot = self.mode_onehot[None].expand(B, -1, -1)  # (B, 6, 5)
+        n_modes = onehot.shape[1]
+        dec_in = torch.cat([ctx[:, None].expand(-1, n_modes, -1), onehot], 2)  # (B, M, 117)
         raw = repeat_decode(self.dec_lstm, self.op, dec_in.reshape(B * n_modes, -1), T_f)
         raw = raw.view(B, n_modes, T_f, 5)
-        scale = position_scale(self)
-        mu = batch.init_state[:, None, None, :2] + raw[..., :2] * scale
-        sig = torch.exp(raw[..., 2:4].clamp(-10.0, 10.0)) * scale
+        mu = self.positions(raw[..., :2], batch)
+        sig = torch.exp(raw[..., 2:4].clamp(-10.0, 10.0)) * self.scale(batch)
         modes = torch.cat([mu, sig, torch.tanh(raw[..., 4:5])], -1)
         lat_p, lon_p = lat_logit.softmax(1), lon_logit.softmax(1)
-        mode_p = (lon_p[:, :, None] * lat_p[:, None, :]).reshape(B, n_modes)
-        best = mode_p.argmax(1)
+        mode_p = (lon_p[:, :, None] * lat_p[:, None, :]).reshape(B, N_LON * N_LAT)
+        best = mode_p.argmax(1) if n_modes > 1 else torch.zeros_like(mode_p[:, 0], dtype=torch.long)
         xy = mu[torch.arange(B, device=mu.device), best]
         extra = {"traj_modes": modes, "lat_prob": lat_p, "lon_prob": lon_p, "mode_prob": mode_p,
                  "lat_logit": lat_logit, "lon_logit": lon_logit}
         return ModelOutput(xy=xy, extra=extra)
+
+    def true_mode(self, batch: WindowBatch) -> torch.Tensor:
+        """(B,) int64 mode index lon * 3 + lat of the observed maneuver."""
+        return lon_maneuver(batch, self.cfg.brake_ratio) * N_LAT + batch.maneuver
 
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """MSE (m^2) of the true maneuver's mean while pre-training; afterwards mean per-step NLL
         + lateral CE + longitudinal CE."""
         lat = batch.maneuver
         lon = lon_maneuver(batch, self.cfg.brake_ratio)
-        true_mode = lon * N_LAT + lat
+        modes = out.extra["traj_modes"]
         B = batch.batch_size
-        pred = out.extra["traj_modes"][torch.arange(B, device=lat.device), true_mode]  # (B, T_f, 5)
+        # all 6 modes (evaluation) or only the true one (training)
+        true_mode = lon * N_LAT + lat if modes.shape[1] > 1 else torch.zeros_like(lat)
+        pred = modes[torch.arange(B, device=lat.device), true_mode]  # (B, T_f, 5)
         mse = ((pred[..., :2] - batch.fut_xy) ** 2).sum(-1).mean()
         nll_phase = self.use_nll
         if self.training and torch.is_grad_enabled():

@@ -1,66 +1,94 @@
 """Two-Channel baseline: GRU encoders + graph attention over the star graph + LSTM decoder.
 
 Mo, Xing, Lv, "Graph and Recurrent Neural Network-based Vehicle Trajectory Prediction for Highway
-Driving", ITSC 2021.
+Driving", ITSC 2021 (public code: Xiaoyu006/SATP-with-GNN, ``stp_base_model.py`` / ``stp_g_model.py`` /
+``stp_gr_model.py`` / ``stp_data_pre.py`` / ``train.py`` / ``utils.py``, the single-target "GR" model).
 
 Shapes: B windows, S = 9 slots (0 = target), T_h history steps, T_f future steps.
 
-Follows the paper:
-  * a recurrent channel: one GRU encoder (shared weights) over every vehicle's history;
-  * a graph channel: two GAT layers with 3 heads over the star graph target <- neighbours;
-  * the target's interaction feature concatenated with its own GRU encoding;
-  * a 2-layer LSTM decoder emitting future positions; MSE loss on positions.
+What the reference code does, and this module follows:
+  * nodes: the target and up to 8 surrounding vehicles (same-lane preceding / following; in each adjacent
+    lane the nearest one and its preceding / following) - the window stage's 8 slots; their (x, y)
+    histories relative to the target's position at t0, 3 s at 5 Hz;
+  * a recurrent channel: Linear(2, 16) + LeakyReLU(0.1) -> GRU(16, 32) -> LeakyReLU -> Linear(32, 32) +
+    LeakyReLU, shared by every vehicle;
+  * a graph channel: the star graph with edges both ways between the target and each neighbour
+    (``turn_data_item_to_pyg``) plus GATConv's self loops; GATConv(32, 32, 3 heads, concat) ->
+    GATConv(96, 32, 3 heads, concat), no activation between them, then the target's node through
+    Linear(96, 32) + LeakyReLU;
+  * the decoder: [target's recurrent encoding; its graph encoding] (64) repeated at every future step into
+    a 2-layer LSTM (hidden 64) and a linear layer to (x, y);
+  * the loss (``maskedMSE``): mean over steps of 20 x (lateral error)^2 + 0.5 x (longitudinal error)^2 (the
+    reference's x is NGSIM's lateral ``Local_X``);
+  * training (``train.py``, single target): Adam lr 1e-3 (constant), batch 16, gradient norm clipped at 10,
+    50 epochs, the weights with the best validation error kept (``RECIPES["two-channel"]``).
 
-Choices made here (not fixed by the paper):
-  * inputs: the X-TRAJ features [x, y, v, a_lon] normalised with ``norm_traj`` (zero outside
-    ``hist_mask``), embedded by linear 32 + LeakyReLU(0.1) before the GRU (hidden 64);
-  * GAT widths: 32 per head, heads concatenated (96) with ELU between the layers; PyG's self loops;
-    only ``slot_valid`` neighbours get an edge into the target, so masked slots cannot reach it;
-  * decoder: the context is repeated as the LSTM input at every future step (as in CS-LSTM's code),
-    hidden 128, linear to (dx, dy) in units of the fitted position std, added to the t0 position;
-  * MSE = mean over batch and steps of the squared Euclidean error (m^2).
+Where this code departs from the reference, and why:
+  * the output parameterisation (``model.baseline_parts``): the reference's linear layer gives the
+    position relative to the t0 position directly (an untrained model stands still); here the same output
+    is read as a standardised mean velocity (``output="displacement"``, default) or as a residual on
+    constant velocity (``output="cv"``, preset ``two-channel-cv``);
+  * positions in metres divided by a fixed 25 m / 4 m (the reference feeds raw feet);
+  * 25 future steps at 0.2 s (the reference predicts 10 at 0.5 s): the project's protocol;
+  * a neighbour with a partial history keeps it, masked (the reference drops the whole sample); ghost and
+    absent slots are not nodes (the reference has no ghosts; it just has fewer nodes);
+  * the kept checkpoint is chosen by validation ADE (the reference: RMSE at the last step).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch_geometric.nn import GATConv
 
-from xtrack.model.base import ModelOutput, TrajectoryModel
+from xtrack.model.base import ModelOutput
+from xtrack.model.baseline_parts import BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
-from xtrack.model.cs_lstm import masked_history, position_scale, repeat_decode
+from xtrack.model.recipe import TrainRecipe
 
 ARCH = "two-channel"
 
 
 @dataclass(frozen=True)
 class TwoChannelConfig:
+    """Sizes follow the reference's ``train.py`` (single target). inputs / output: see
+    ``model.baseline_parts``. loss_weight_lon / _lat: weights of the squared longitudinal / lateral error."""
+
     arch: str = ARCH
-    input_embedding: int = 32
-    encoder_hidden: int = 64
-    gat_hidden: int = 32  # per head
+    inputs: str = "xy"
+    output: str = "displacement"
+    input_embedding: int = 16
+    encoder_hidden: int = 32
+    dyn_embedding: int = 32
     gat_heads: int = 3
-    decoder_hidden: int = 128
+    decoder_hidden: int = 64
     decoder_layers: int = 2
+    loss_weight_lon: float = 0.5
+    loss_weight_lat: float = 20.0
 
 
-PRESETS: dict[str, TwoChannelConfig] = {ARCH: TwoChannelConfig()}
+_REF = TwoChannelConfig()
+PRESETS: dict[str, TwoChannelConfig] = {ARCH: _REF, "two-channel-cv": replace(_REF, output="cv")}
+#: the reference ``train.py`` (single target): Adam lr 1e-3 constant, batch 16, clip 10, 50 epochs, best val
+_REF_RECIPE = TrainRecipe(epochs=50, batch_size=16, lr=1e-3, optimizer="adam", grad_clip=10.0,
+                          schedule="constant", patience=50)
+RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
 
 
-def star_edges(slot_valid: torch.Tensor) -> torch.Tensor:
-    """(2, E) edge_index over the B*S flattened slots: every valid neighbour slot -> its target (slot 0).
+def star_edges(nodes: torch.Tensor) -> torch.Tensor:
+    """(2, E) edge_index over the B*S flattened slots: target <-> every neighbour node, both ways.
 
-    slot_valid: (B, S) bool. Node id = b * S + s. Source row 0, target row 1 (PyG convention).
+    nodes: (B, S) bool, the slots that are graph nodes (slot 0 is the target). Node id = b * S + s.
+    Rows: source, target (PyG convention); neighbour -> target edges first.
     """
-    B, S = slot_valid.shape
-    nb = slot_valid.clone()
+    B, S = nodes.shape
+    nb = nodes.clone()
     nb[:, 0] = False
     b, s = torch.nonzero(nb, as_tuple=True)
-    return torch.stack([b * S + s, b * S])
+    src, dst = b * S + s, b * S
+    return torch.stack([torch.cat([src, dst]), torch.cat([dst, src])])
 
 
 def target_attention(edge_index: torch.Tensor, alpha: torch.Tensor, B: int, S: int) -> torch.Tensor:
@@ -73,41 +101,43 @@ def target_attention(edge_index: torch.Tensor, alpha: torch.Tensor, B: int, S: i
     return att.view(B, S, -1)
 
 
-class TwoChannel(TrajectoryModel):
+class TwoChannel(BaselineModel):
     """forward(batch) -> ModelOutput(xy (B, T_f, 2) m, attention [(B, S, 3)] * 2)."""
 
     def __init__(self, cfg: TwoChannelConfig) -> None:
-        super().__init__()
+        super().__init__(cfg.inputs, cfg.output)
         self.cfg = cfg
-        self.ip_emb = nn.Linear(4, cfg.input_embedding)
+        self.ip_emb = nn.Linear(self.n_inputs, cfg.input_embedding)
         self.enc = nn.GRU(cfg.input_embedding, cfg.encoder_hidden, batch_first=True)
-        width = cfg.gat_hidden * cfg.gat_heads
-        self.gat1 = GATConv(cfg.encoder_hidden, cfg.gat_hidden, heads=cfg.gat_heads, concat=True)
-        self.gat2 = GATConv(width, cfg.gat_hidden, heads=cfg.gat_heads, concat=True)
-        self.dec = nn.LSTM(width + cfg.encoder_hidden, cfg.decoder_hidden, num_layers=cfg.decoder_layers,
-                           batch_first=True)
+        self.dyn_emb = nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding)
+        width = cfg.encoder_hidden * cfg.gat_heads
+        self.gat1 = GATConv(cfg.dyn_embedding, cfg.encoder_hidden, heads=cfg.gat_heads, concat=True)
+        self.gat2 = GATConv(width, cfg.encoder_hidden, heads=cfg.gat_heads, concat=True)
+        self.nbrs_fc = nn.Linear(width, cfg.encoder_hidden)
+        self.dec = nn.LSTM(cfg.dyn_embedding + cfg.encoder_hidden, cfg.decoder_hidden,
+                           num_layers=cfg.decoder_layers, batch_first=True)
         self.op = nn.Linear(cfg.decoder_hidden, 2)
         self.act = nn.LeakyReLU(0.1)
 
     def forward(self, batch: WindowBatch) -> ModelOutput:
         B, S, T_h, _ = batch.hist_traj.shape
-        x = self.act(self.ip_emb(masked_history(self, batch)))  # (B, S, T_h, 32)
+        x = self.act(self.ip_emb(self.features(batch.hist_traj, batch.hist_mask, batch)))  # (B, S, T_h, 16)
         _, h = self.enc(x.reshape(B * S, T_h, -1))
-        enc = h[-1]  # (B*S, 64)
-        ei = star_edges(batch.slot_valid)
+        enc = self.act(self.dyn_emb(self.act(h[-1])))  # (B*S, 32)
+        ei = star_edges(batch.slot_valid & ~batch.slot_ghost)
         g1, (ei1, a1) = self.gat1(enc, ei, return_attention_weights=True)
-        g2, (ei2, a2) = self.gat2(F.elu(g1), ei, return_attention_weights=True)  # (B*S, 96)
+        g2, (ei2, a2) = self.gat2(g1, ei, return_attention_weights=True)  # (B*S, 96)
         tgt = torch.arange(B, device=enc.device) * S
-        ctx = torch.cat([g2[tgt], enc[tgt]], 1)  # (B, 160)
-        d = repeat_decode(self.dec, self.op, ctx, batch.t_fut)  # (B, T_f, 2)
-        xy = batch.init_state[:, None, :2] + d * position_scale(self)
+        ctx = torch.cat([enc[tgt], self.act(self.nbrs_fc(g2[tgt]))], 1)  # (B, 64)
+        raw = repeat_decode(self.dec, self.op, ctx, batch.t_fut)  # (B, T_f, 2)
         att = [target_attention(ei1, a1, B, S), target_attention(ei2, a2, B, S)]
-        return ModelOutput(xy=xy, attention=att)
+        return ModelOutput(xy=self.positions(raw, batch), attention=att)
 
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        """Mean squared Euclidean position error, m^2."""
-        mse = ((out.xy - batch.fut_xy) ** 2).sum(-1).mean()
-        return mse, {"mse": float(mse.detach())}
+        """The reference's weighted MSE (m^2): mean over windows and steps of w_lon e_x^2 + w_lat e_y^2."""
+        e2 = (out.xy - batch.fut_xy) ** 2
+        loss = (self.cfg.loss_weight_lon * e2[..., 0] + self.cfg.loss_weight_lat * e2[..., 1]).mean()
+        return loss, {"mse": float(e2.detach().sum(-1).mean()), "weighted_mse": float(loss.detach())}
 
 
 def build(cfg: TwoChannelConfig) -> TwoChannel:

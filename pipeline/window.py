@@ -57,7 +57,8 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_CELLS, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
+from xtrack.model.constants import GRID_CELL_FT, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
+from xtrack.model.grid import assign_cells, grid_row
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import heading_to_local, source_to_local, y_sign_for
@@ -179,14 +180,6 @@ def _hist_traj(feats, ih, origin, rot, ys):
     return np.where(mask[..., None], traj, 0.0), mask, lxy
 
 
-def grid_row(dlon_m: np.ndarray) -> np.ndarray:
-    """Social-grid row of a longitudinal offset (m): round((dlon_ft + 90) / 15), halves up; -1 where
-    |dlon| >= 90 ft (outside the grid)."""
-    ft = np.asarray(dlon_m, dtype=np.float64) / FT_M
-    row = np.floor((ft + GRID_HALF_EXTENT_FT) / GRID_CELL_FT + 0.5)
-    return np.where(np.abs(ft) < GRID_HALF_EXTENT_FT, row, -1).astype(np.int64)
-
-
 def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarray:
     """(B, G) int64 track id of the vehicle in each social-grid cell at t0 (-1 empty); see the module
     docstring for the rule. ``ht``: target row at t0; ``tgt_xy`` (B, 2): its local position there."""
@@ -206,16 +199,7 @@ def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarra
     ok = ((rows.track[r] != tgt[pb]) & same_dir & (row >= 0) & (col >= 0)
           & ~np.isnan(f[schema.SPEED_MPS][r]))
     sel = np.flatnonzero(ok)
-    cell = row[sel] * GRID_COLS + col[sel]
-    off_centre = np.abs(dlon[sel] / FT_M - (row[sel] * GRID_CELL_FT - GRID_HALF_EXTENT_FT))
-    tid = rows.track[r[sel]]
-    o = np.lexsort((tid, off_centre, cell, pb[sel]))  # per (window, cell): nearest the centre first
-    first = np.ones(o.size, bool)
-    first[1:] = (pb[sel][o][1:] != pb[sel][o][:-1]) | (cell[o][1:] != cell[o][:-1])
-    o = o[first]
-    grid = np.full((B, GRID_CELLS), -1, np.int64)
-    grid[pb[sel][o], cell[o]] = tid[o]
-    return grid
+    return assign_cells(pb[sel], row[sel], col[sel], dlon[sel], rows.track[r[sel]], B)
 
 
 def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.DataFrame:
