@@ -49,10 +49,11 @@ Where this code departs from the reference, and why:
     ``pretrain_steps`` of them (default 2000; 0 = straight to NLL). The count is a buffer, so it is saved
     in checkpoints and a resumed run continues the schedule.
 
-Note on the recipe: the reference's 8 epochs are ~370 000 optimiser steps on its 5.9 M NGSIM windows; on
-US-101's cross-validation folds (300-2300 training windows) they are 24-150 steps, too few to learn
-highway displacements from standing still or from the mean motion. The constant-velocity anchor
-(``cs-lstm-cv``, the same recipe) is what makes the difference on this data (docs/results.md).
+Presets: ``cs-lstm`` = the reference (output "displacement", its recipe); ``cs-lstm-cv`` = the output
+anchored on constant velocity and 40 epochs instead of 8. The reference's 8 epochs are ~370 000 optimiser
+steps on its 5.9 M NGSIM windows; on US-101's cross-validation folds (300-2300 training windows) they are
+24-150 steps, too few to learn highway displacements from standing still or from the mean motion, and
+still few for a residual on constant velocity (docs/results.md has both measured).
 """
 
 from __future__ import annotations
@@ -106,7 +107,10 @@ PRESETS: dict[str, CSLSTMConfig] = {ARCH: _REF, "cs-lstm-cv": replace(_REF, outp
 #: the reference ``train.py``: Adam (lr 1e-3), batch 128, clip 10, 5 + 3 epochs, the last weights kept
 _REF_RECIPE = TrainRecipe(epochs=8, batch_size=128, lr=1e-3, optimizer="adam", grad_clip=10.0,
                           schedule="constant", patience=8)
-RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
+#: cs-lstm-cv: the same with 40 epochs (5 MSE + 35 NLL), the best validation epoch kept. On the simulated
+#: highway the reference's 8 epochs had their best validation ADE at epoch 2 of 8; over 40, at epoch 40.
+_CV_RECIPE = replace(_REF_RECIPE, epochs=40, patience=40)
+RECIPES: dict[str, TrainRecipe] = {ARCH: _REF_RECIPE, "cs-lstm-cv": _CV_RECIPE}
 
 
 def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
