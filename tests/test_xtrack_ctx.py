@@ -242,8 +242,9 @@ def _synthetic_windows(path: Path, n: int = 48) -> None:
               "fut_xy": schema.FUT_XY, "fut_kin": schema.FUT_KIN, "fut_state": schema.FUT_STATE,
               "init_state": schema.INIT_STATE, "hist_heading": schema.HIST_HEADING,
               "hist_lane_offset": schema.HIST_LANE_OFFSET, "hist_lane_known": schema.HIST_LANE_KNOWN,
-              "slot_size": schema.SLOT_SIZE}
+              "slot_size": schema.SLOT_SIZE, "grid_hist": schema.GRID_HIST, "grid_mask": schema.GRID_MASK}
     arrays = {col: getattr(b, f).numpy() for f, col in fields.items()}
+    arrays[schema.GRID_TRACK_ID] = np.full((n, schema.GRID_CELLS), -1)
     arrays[schema.SLOT_TRACK_ID] = np.where(b.slot_valid.numpy(), np.arange(schema.N_SLOTS)[None], -1)
     arrays[schema.ORIGIN_XY] = np.zeros((n, 2))
     arrays[schema.HIST_FRAMES] = np.arange(b.t_hist)[None].repeat(n, 0)
