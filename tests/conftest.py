@@ -19,3 +19,15 @@ def us101_dir() -> Path:
     if not US101_DIR.is_dir() or not any(US101_DIR.glob("*.xml")):
         pytest.skip(f"real US-101 CommonRoad data not found at {US101_DIR}")
     return US101_DIR
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """The CI box is small and shared: one intra-op thread is several times faster than two there for
+    these small models. Use with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -28,6 +28,8 @@ FT = 0.3048
 MODULES = {"cs-lstm": cs_lstm, "two-channel": two_channel, "mha-lstm": mha_lstm}
 PRESETS = [(name, mod) for mod in MODULES.values() for name in mod.PRESETS]
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def _build(name: str, batch: WindowBatch, seed: int = 0) -> TrajectoryModel:
     torch.manual_seed(seed)
@@ -40,15 +42,6 @@ def _build(name: str, batch: WindowBatch, seed: int = 0) -> TrajectoryModel:
 @pytest.fixture(scope="module")
 def batch() -> WindowBatch:
     return highway_batch(48, seed=0)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The CI box is small and shared: one intra-op thread is several times faster than two there."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 # ----------------------------------------------------------------------------------------------------

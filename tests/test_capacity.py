@@ -31,6 +31,8 @@ STEPS = {"cs-lstm": 150, "two-channel": 250, "mha-lstm": 150, "cs-lstm-cv": 100,
 DEFAULT_STEPS = 50
 LEARNED = preset_names()
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def _steps(name: str) -> int:
     return STEPS.get(name, DEFAULT_STEPS)
@@ -39,14 +41,6 @@ def _steps(name: str) -> int:
 @pytest.fixture(scope="module")
 def batch():
     return highway_batch(N_WINDOWS, seed=0)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _errors(xy, batch) -> tuple[float, float]:
