@@ -1,0 +1,91 @@
+"""Print docs/results.md's tables (the paper's layout) from the ``report/metrics.json`` of two reports.
+
+    python docs/results_tables.py --sim sim/run/report/metrics.json --real us101/cv-all/report/metrics.json
+
+Table I: ADE / FDE (m) at the 5 s horizon, both data sets side by side (the paper's Table I).
+Table II: RMSE (m) at 1..5 s, one block per data set (the paper's Table II).
+Table III: feasibility (share of infeasible predictions, within the trajectory / at the junction with t0).
+Table IV: 95 % bootstrap intervals of ADE / FDE and the paired differences to CV (metrics.md table D).
+Rows follow ``ORDER`` (the paper's presets, ablations, X-TRACK-ctx, the baselines, physics); models missing
+from a report print as "-".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+ORDER = (
+    "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
+    "x-track-ctx", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
+    "cs-lstm", "cs-lstm-cv", "two-channel", "two-channel-cv", "mha-lstm", "mha-lstm-cv",
+    "cv", "ca", "ctra",
+)
+
+
+def _models(path: str) -> dict[str, dict]:
+    with open(path) as f:
+        return {m["model"]: m for m in json.load(f)["models"]}
+
+
+def _f(x, nd: int = 3) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _ci(ci) -> str:
+    return "-" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sim", required=True)
+    ap.add_argument("--real", required=True)
+    a = ap.parse_args()
+    sets = {"simulated highway": _models(a.sim), "US-101": _models(a.real)}
+    names = [n for n in ORDER if any(n in s for s in sets.values())]
+    names += sorted({n for s in sets.values() for n in s} - set(names))
+
+    print("### Table I: ADE / FDE (m), 5 s horizon\n")
+    print("| Model | sim ADE | sim FDE | US-101 ADE | US-101 FDE |")
+    print("|---|---|---|---|---|")
+    for n in names:
+        row = [_f(sets[k].get(n, {}).get(m)) for k in sets for m in ("ade", "fde")]
+        print(f"| {n} | " + " | ".join(row) + " |")
+
+    for k, s in sets.items():
+        print(f"\n### Table II: RMSE (m) by prediction horizon - {k}\n")
+        print("| Model | 1 s | 2 s | 3 s | 4 s | 5 s |")
+        print("|---|---|---|---|---|---|")
+        for n in names:
+            r = s.get(n, {}).get("rmse", {})
+            print(f"| {n} | " + " | ".join(_f(r.get(f"{h}s")) for h in range(1, 6)) + " |")
+
+    print("\n### Table III: infeasible predictions (share; within the trajectory / at the junction with t0)\n")
+    print("| Model | sim infeasible | sim within | sim junction | US-101 infeasible | US-101 within | US-101 junction |")
+    print("|---|---|---|---|---|---|---|")
+    for n in names:
+        row = []
+        for s in sets.values():
+            fe = s.get(n, {}).get("feasibility", {})
+            row += [_f(fe.get(c), 2) for c in ("infeasible_share", "within_infeasible_share",
+                                                 "junction_infeasible_share")]
+        print(f"| {n} | " + " | ".join(row) + " |")
+
+    for k, s in sets.items():
+        print(f"\n### Table IV: 95 % bootstrap intervals and paired differences to CV - {k}\n")
+        print("| Model | ADE [95 % CI] | FDE [95 % CI] | ADE - CV [95 % CI] | FDE - CV [95 % CI] |")
+        print("|---|---|---|---|---|")
+        for n in names:
+            m = s.get(n)
+            if m is None:
+                continue
+            iv, vs = m.get("intervals", {}), m.get("vs_cv", {})
+            cells = [f"{_f(m['ade'])} {_ci(iv.get('ade'))}", f"{_f(m['fde'])} {_ci(iv.get('fde'))}"]
+            for metric in ("ade", "fde"):
+                d = vs.get(metric)
+                cells.append("-" if d is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
+            print(f"| {n} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
