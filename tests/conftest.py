@@ -50,3 +50,15 @@ def stage_artifacts(tmp_path_factory) -> dict[str, Path]:
     predict(d / "windows.parquet", d / "cv.parquet", PredictConfig(source="cv"))
     names = ("tracks", "derived", "scenarios", "windows", "pred", "cv")
     return {n: d / f"{n}.parquet" for n in names} | {"run": d / "run", "dir": d}
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """The CI box is small and shared: one intra-op thread is several times faster than two there for
+    these small models. Use with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
