@@ -21,6 +21,12 @@ def train_cmd(
     model: Annotated[str | None, typer.Option("--model", help=f"model preset (default {TrainConfig.model})")] = None,
     init: Annotated[str | None, typer.Option(
         "--init", help="start from this run directory, .pt checkpoint or 'pretrained' (fine-tune)")] = None,
+    modes: Annotated[int | None, typer.Option(
+        help="train a multi-modal variant with K modes, each through the kinematic layer, e.g. --modes 6 "
+             "(kinematic presets; default: the preset's, 1 for the paper's)")] = None,
+    mode_kind: Annotated[str | None, typer.Option(
+        help="free (learned modes, winner-takes-all) | maneuver (keep/left/right x hold/brake, needs "
+             "--modes 6) (default: free)")] = None,
     epochs: Annotated[int | None, typer.Option(help=f"total epochs ({RECIPE})")] = None,
     batch_size: Annotated[int | None, typer.Option(help=f"windows per step ({RECIPE})")] = None,
     lr: Annotated[float | None, typer.Option(help=f"peak learning rate ({RECIPE})")] = None,
@@ -50,7 +56,7 @@ def train_cmd(
 
     from xtrack.pipeline.train import train
 
-    given_vals = {"model": model, "init": init, "epochs": epochs, "batch_size": batch_size, "lr": lr,
+    given_vals = {"model": model, "init": init, "modes": modes, "mode_kind": mode_kind, "epochs": epochs, "batch_size": batch_size, "lr": lr,
                   "optimizer": optimizer, "weight_decay": weight_decay, "grad_clip": grad_clip,
                   "schedule": schedule, "warmup_frac": warmup_frac, "mirror_p": mirror_p, "sampling": sampling,
                   "seed": seed, "device": device, "patience": patience, "max_minutes": max_minutes,

@@ -7,7 +7,8 @@ normalisation is saved inside the state dict) and returns a :class:`ModelOutput`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import nn
@@ -16,17 +17,64 @@ from xtrack.model.batch import WindowBatch
 
 
 @dataclass
+class Modes:
+    """K modes of B windows. xy (B, K, T_f, 2) local m; prob (B, K) (sums to 1 per window); controls
+    (B, K, T_f, 2) bounded (a_lon m/s^2, yaw rate rad/s) and states (B, K, T_f, 2) rollout speed m/s /
+    heading rad, or None; scale (B, K, T_f, 2) Laplace scale of x / y, m, or None; lateral (B, K) int64
+    index into MANEUVERS and braking (B, K) bool of maneuver-conditioned modes, or None."""
+
+    xy: torch.Tensor
+    prob: torch.Tensor
+    controls: torch.Tensor | None = None
+    states: torch.Tensor | None = None
+    scale: torch.Tensor | None = None
+    lateral: torch.Tensor | None = None
+    braking: torch.Tensor | None = None
+
+    @property
+    def count(self) -> int:
+        return self.xy.shape[1]
+
+    def _map(self, f: Callable[[torch.Tensor], torch.Tensor]) -> Modes:
+        return Modes(**{fl.name: None if getattr(self, fl.name) is None else f(getattr(self, fl.name))
+                        for fl in fields(self)})
+
+    def cpu(self) -> Modes:
+        """Every tensor on the CPU, floats as float32 (what predict writes)."""
+        return self._map(lambda t: (t.float() if t.is_floating_point() else t).cpu())
+
+    def by_probability(self) -> Modes:
+        """The same modes reordered per window, most likely first (ties keep the model's order)."""
+        order = torch.sort(self.prob, dim=1, descending=True, stable=True).indices  # (B, K)
+
+        def take(t: torch.Tensor) -> torch.Tensor:
+            idx = order.view(*order.shape, *[1] * (t.ndim - 2)).expand(*order.shape, *t.shape[2:])
+            return torch.gather(t, 1, idx)
+
+        return self._map(take)
+
+    @staticmethod
+    def cat(parts: list[Modes]) -> Modes:
+        """Concatenate the windows of several ``Modes`` (same K and fields)."""
+        return Modes(**{fl.name: None if getattr(parts[0], fl.name) is None
+                        else torch.cat([getattr(p, fl.name) for p in parts]) for fl in fields(Modes)})
+
+
+@dataclass
 class ModelOutput:
     """xy: (B, T_f, 2) predicted centre, local frame, m.
     controls: (B, T_f, 2) predicted (a_lon_mps2, yaw_rate_rps) or None (position-output models).
     attention: per GAT layer, (B, S, H) attention of the target over slots (0 = self loop), or None.
     extra: model-specific tensors (e.g. CS-LSTM maneuver probabilities).
+    modes: a multi-modal model's K modes (:class:`Modes`, in the model's own mode order; ``model.modes``); then xy,
+    controls and extra["states"] are those of the most likely mode.
     """
 
     xy: torch.Tensor
     controls: torch.Tensor | None = None
     attention: list[torch.Tensor] | None = None
     extra: dict[str, torch.Tensor] = field(default_factory=dict)
+    modes: Modes | None = None
 
 
 class TrajectoryModel(nn.Module):

@@ -8,6 +8,18 @@ Shapes: N scenarios, T future steps spaced ``dt_s`` seconds (step k at t0 + k dt
 * Feasibility: from the predicted positions (with the initial state at t0 prepended) the implied speed,
   heading, longitudinal acceleration, yaw rate and jerk; a prediction is infeasible if any step has
   |a_lon| > A_LON_MAX_MPS2 or |yaw rate| > YAW_RATE_MAX_RPS.
+
+Multi-modal (K modes per window with probabilities; a single-mode model is K = 1 with probability 1):
+* minADE_K = mean over windows of the smallest ADE of any of its K modes; minFDE_K likewise with the FDE
+  (each minimum taken on its own, the nuScenes convention); miss rate = share of windows whose minFDE_K
+  exceeds ``MISS_THRESHOLD_M`` (2 m, final displacement).
+* NLL = -log of the mixture density of the whole true trajectory, sum_k p_k prod_{t, axis} Laplace(truth |
+  mode k's position, its scale), divided by T: nats per future position (models that give scales only).
+* Brier score of the maneuver probability: sum over the lateral classes of (p_c - [c is the truth])^2, in
+  [0, 2] (models whose modes carry a maneuver: p_c = the summed probability of the modes of class c). Its
+  reference is the constant forecast of the evaluated windows' own class frequencies f (climatology):
+  any constant forecast q scores ||q - f||^2 + 1 - ||f||^2 on these windows, so f is the best one and
+  beating it beats the training class frequencies too.
 """
 
 from __future__ import annotations
@@ -19,9 +31,13 @@ from dataclasses import dataclass
 
 import torch
 
-from xtrack.model.constants import A_LON_MAX_MPS2, YAW_RATE_MAX_RPS
+from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, YAW_RATE_MAX_RPS
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3, 4, 5)
+#: a window is a miss when the final displacement of its best mode exceeds this (Argoverse's 2 m)
+MISS_THRESHOLD_M = 2.0
+#: equal-width probability bins of the reliability diagrams
+RELIABILITY_BINS = 10
 
 # Below this implied speed (m/s) the heading of a step is undefined (a stopped vehicle), so its yaw rate
 # is taken as 0 instead of the noise of atan2 on a ~zero displacement.
@@ -172,8 +188,9 @@ def feasibility(pred_xy: torch.Tensor, init_state: torch.Tensor, dt_s: float) ->
 @dataclass
 class EvalInputs:
     """What a metric sees of one model's predictions on N windows (T future steps, dt_s apart):
-    pred_xy / true_xy (N, T, 2) float64 local m; init_state (N, 4); maneuver (N,) int64 index into
-    MANEUVERS. Shared intermediate results are computed once (cached properties)."""
+    pred_xy / true_xy (N, T, 2) float64 local m (pred_xy: the most likely mode); init_state (N, 4);
+    maneuver (N,) int64 index into MANEUVERS. Shared intermediate results are computed once (cached
+    properties)."""
 
     pred_xy: torch.Tensor
     true_xy: torch.Tensor
@@ -182,6 +199,14 @@ class EvalInputs:
     dt_s: float
     #: (N, L, S, H) attention weights of the model's L layers over the S slots (0 for invalid slots), if any
     attention: torch.Tensor | None = None
+    #: (N, K, T, 2) every mode, most likely first (modes_xy[:, 0] = pred_xy); None = one mode, pred_xy
+    modes_xy: torch.Tensor | None = None
+    #: (N, K) mode probabilities (None: the one mode has probability 1)
+    mode_prob: torch.Tensor | None = None
+    #: (N, K, T, 2) Laplace scale of each mode's x / y, m, if the model gives scales
+    modes_scale: torch.Tensor | None = None
+    #: (N, C) probability of each lateral maneuver class, if the model gives one
+    maneuver_prob: torch.Tensor | None = None
 
     @functools.cached_property
     def err(self) -> torch.Tensor:
@@ -198,9 +223,59 @@ class EvalInputs:
         return self.err[:, k] if 0 <= k < self.err.shape[1] else None
 
     def subset(self, rows: torch.Tensor) -> EvalInputs:
-        att = None if self.attention is None else self.attention[rows]
+        def sel(t):
+            return None if t is None else t[rows]
+
         return EvalInputs(self.pred_xy[rows], self.true_xy[rows], self.init_state[rows], self.maneuver[rows],
-                          self.dt_s, att)
+                          self.dt_s, sel(self.attention), sel(self.modes_xy), sel(self.mode_prob),
+                          sel(self.modes_scale), sel(self.maneuver_prob))
+
+    @property
+    def n_modes(self) -> int:
+        return 1 if self.modes_xy is None else self.modes_xy.shape[1]
+
+    @functools.cached_property
+    def mode_err(self) -> torch.Tensor:
+        """(N, K, T) Euclidean error of every mode, m."""
+        if self.modes_xy is None:
+            return self.err[:, None]
+        return displacement_errors(self.modes_xy, self.true_xy[:, None])
+
+    @functools.cached_property
+    def probs(self) -> torch.Tensor:
+        """(N, K) mode probabilities (ones for a single-mode model)."""
+        if self.mode_prob is None:
+            return self.pred_xy.new_ones(self.pred_xy.shape[0], self.n_modes)
+        return self.mode_prob
+
+    def nll(self) -> torch.Tensor | None:
+        """(N,) mixture negative log-likelihood of the true trajectory, nats per future position (module
+        docstring); None without scales."""
+        if self.modes_scale is None or self.modes_xy is None:
+            return None
+        b = self.modes_scale.double()
+        e = (self.true_xy[:, None] - self.modes_xy).abs().double()
+        log_k = -(torch.log(2.0 * b) + e / b).sum((2, 3))  # (N, K) log density of the trajectory per mode
+        log_p = torch.logsumexp(torch.log(self.probs.double().clamp_min(1e-300)) + log_k, 1)
+        return -log_p / self.true_xy.shape[1]
+
+    def maneuver_onehot(self) -> torch.Tensor:
+        n_cls = len(MANEUVERS)
+        return torch.nn.functional.one_hot(self.maneuver, n_cls).double()
+
+    def brier(self) -> torch.Tensor | None:
+        """(N,) Brier score of the maneuver probability; None where the model gives none."""
+        if self.maneuver_prob is None:
+            return None
+        return (self.maneuver_prob.double() - self.maneuver_onehot()).square().sum(1)
+
+    def brier_climatology(self) -> torch.Tensor | None:
+        """(N,) Brier score of the constant forecast of these windows' class frequencies (the reference;
+        reported beside the models that give a maneuver probability)."""
+        if self.maneuver_prob is None:
+            return None
+        y = self.maneuver_onehot()
+        return (y.mean(0, keepdim=True) - y).square().sum(1)
 
     def attention_entropy(self, layer: int) -> torch.Tensor | None:
         """(M,) normalised entropy of layer ``layer`` (1-based) per window, mean over heads: 1 = uniform over
@@ -267,6 +342,9 @@ TABLES: dict[str, tuple[str, str]] = {
           "junction: its start against the state observed at t0)", "models"),
     "E": ("attention over the neighbour slots: normalised entropy, mean over heads and windows with at "
           "least two valid slots (1 = uniform, 0 = one slot takes all)", "models"),
+    "M": ("multi-modal: K modes, best-of-K displacement (min over a window's modes), miss rate (minFDE_K > "
+          f"{MISS_THRESHOLD_M:g} m), mixture NLL of the truth (nats per position; models with scales), Brier "
+          "score of the lateral maneuver probability and of the constant class-frequency forecast", "models"),
 }
 
 
@@ -295,7 +373,46 @@ METRICS: tuple[Metric, ...] = (
            lambda e: e.feas["max_abs_yaw_rate"], agg="max"),
     Metric(("attention", "entropy_layer1"), "layer 1", "E", lambda e: e.attention_entropy(1)),
     Metric(("attention", "entropy_layer2"), "layer 2", "E", lambda e: e.attention_entropy(2)),
+    Metric(("modes",), "K", "M", lambda e: torch.full((e.pred_xy.shape[0],), float(e.n_modes)), agg="max"),
+    Metric(("min_ade",), "minADE_K", "M", lambda e: e.mode_err.mean(2).amin(1), per_maneuver=True),
+    Metric(("min_fde",), "minFDE_K", "M", lambda e: e.mode_err[:, :, -1].amin(1), per_maneuver=True, interval=True),
+    Metric(("miss_rate",), f"miss rate ({MISS_THRESHOLD_M:g} m)", "M",
+           lambda e: e.mode_err[:, :, -1].amin(1) > MISS_THRESHOLD_M, per_maneuver=True),
+    Metric(("nll",), "NLL (nats/position)", "M", lambda e: e.nll()),
+    Metric(("maneuver_brier",), "Brier (maneuver)", "M", lambda e: e.brier()),
+    Metric(("maneuver_brier_climatology",), "Brier (class frequencies)", "M", lambda e: e.brier_climatology()),
 )
+
+
+def reliability(prob: torch.Tensor, outcome: torch.Tensor, bins: int = RELIABILITY_BINS) -> dict:
+    """Reliability diagram data of probabilities prob (M,) for events outcome (M,) bool: per equal-width bin
+    {"n": count, "predicted": mean probability, "observed": frequency of the event} (None for empty bins)
+    and the expected calibration error "ece" = sum_bins n / M |predicted - observed|."""
+    p, y = prob.double().flatten(), outcome.double().flatten()
+    idx = (p * bins).long().clamp(0, bins - 1)
+    n = torch.bincount(idx, minlength=bins).double()
+    sp = torch.bincount(idx, weights=p, minlength=bins)
+    sy = torch.bincount(idx, weights=y, minlength=bins)
+    keep = n > 0
+    pred = torch.where(keep, sp / n.clamp_min(1), torch.nan)
+    obs = torch.where(keep, sy / n.clamp_min(1), torch.nan)
+    ece = float(((pred - obs).abs() * n)[keep].sum() / max(p.numel(), 1)) if p.numel() else math.nan
+    return {"bins": bins, "n": n.long().tolist(), "predicted": [None if not k else float(v) for k, v in zip(keep, pred)],
+            "observed": [None if not k else float(v) for k, v in zip(keep, obs)], "ece": ece}
+
+
+def reliabilities(inputs: EvalInputs) -> dict:
+    """{"maneuver": reliability of the maneuver probabilities (every window and class, one against the
+    rest), "modes": reliability of the mode probabilities for the event "this mode has the window's
+    smallest ADE"}, each only where the model gives them (maneuver probabilities; K > 1 modes)."""
+    out = {}
+    if inputs.maneuver_prob is not None:
+        out["maneuver"] = reliability(inputs.maneuver_prob, inputs.maneuver_onehot() > 0.5)
+    if inputs.n_modes > 1:
+        ade_k = inputs.mode_err.mean(2)  # (N, K)
+        best = torch.nn.functional.one_hot(ade_k.argmin(1), inputs.n_modes) > 0
+        out["modes"] = reliability(inputs.probs, best)
+    return out
 
 
 def per_window_values(inputs: EvalInputs, metrics: tuple[Metric, ...] = METRICS) -> dict[str, torch.Tensor]:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from xtrack.model.augment import mirror
-from xtrack.model.base import ModelOutput, TrajectoryModel
+from xtrack.model.base import ModelOutput, Modes, TrajectoryModel
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import MANEUVERS
 from xtrack.model.metrics import ade, displacement_errors, fde
@@ -170,10 +170,11 @@ def predict_batched(
     Returns xy (B, T_f, 2) float32 and controls (B, T_f, 2) float32 or None; with ``details`` also the
     attention (per layer (B, S, H) float32, or None when the model has none) and every ``extra`` tensor
     whose first dimension is the chunk's batch (e.g. X-TRACK's rollout ``states`` (B, T_f, 2)), each
-    concatenated over the chunks. ``details=False`` (validation during training) keeps only xy and controls.
+    concatenated over the chunks, and a multi-modal model's ``modes`` (float32). ``details=False``
+    (validation during training) keeps only xy and controls.
     """
     model.eval()
-    xs, cs, atts, extras = [], [], [], []
+    xs, cs, atts, extras, modes = [], [], [], [], []
     with torch.inference_mode():
         for start in range(0, batch.batch_size, batch_size):
             mb = batch.index(slice(start, start + batch_size)).to(device)
@@ -184,6 +185,7 @@ def predict_batched(
                 atts.append([a.float().cpu() for a in out.attention] if out.attention else None)
                 extras.append({k: v.cpu() for k, v in out.extra.items()
                                if torch.is_tensor(v) and v.shape[:1] == (mb.batch_size,)})
+                modes.append(None if out.modes is None else out.modes.cpu())
     if not xs:
         return ModelOutput(xy=torch.zeros(0, batch.t_fut, 2), controls=None)
     controls = None if any(c is None for c in cs) else torch.cat(cs)
@@ -191,7 +193,8 @@ def predict_batched(
     if atts and all(a is not None for a in atts):
         attention = [torch.cat(layer) for layer in zip(*atts)]
     extra = {k: torch.cat([e[k] for e in extras]) for k in extras[0] if all(k in e for e in extras)} if extras else {}
-    return ModelOutput(xy=torch.cat(xs), controls=controls, attention=attention, extra=extra)
+    all_modes = Modes.cat(modes) if modes and all(m is not None for m in modes) else None
+    return ModelOutput(xy=torch.cat(xs), controls=controls, attention=attention, extra=extra, modes=all_modes)
 
 
 def evaluate_ade_fde(

@@ -49,6 +49,7 @@ from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
 from xtrack.model.kinematic import KinematicLayer, rollout
+from xtrack.model.modes import ModeHead, check_modes
 from xtrack.model.slstm import FORGET_GATES, SLSTM
 
 RNN_KINDS = ("slstm", "lstm")
@@ -66,6 +67,8 @@ class XNetConfig:
     slstm_heads / forget_gate: sLSTM block-diagonal heads and forget-gate kind ("sigmoid" | "exp").
     beta_x, beta_y, alpha_dyn: loss weights.  output_activation: LeakyReLU after the output layer.
     xy_output: X-TRAJ output read as "abs" positions or per-step "delta" displacements.
+    modes / mode_kind: 1 = single-mode (the paper); K > 1 = K modes of kind "free" | "maneuver"
+    (``model.modes``; X-TRACK only: every mode goes through the kinematic layer).
     """
 
     arch: str = "xnet"
@@ -87,10 +90,15 @@ class XNetConfig:
     output_activation: bool = False
     xy_output: str = "delta"
     negative_slope: float = 0.1
+    modes: int = 1
+    mode_kind: str = "free"
 
     def __post_init__(self) -> None:
         if self.arch != "xnet":
             raise ValueError(f"arch {self.arch!r}: XNetConfig needs 'xnet'")
+        check_modes(self.modes, self.mode_kind)
+        if self.modes > 1 and not self.kinematic:
+            raise ValueError("modes > 1 needs kinematic=True (every mode goes through the kinematic layer)")
         for name, val, ok in (("encoder", self.encoder, RNN_KINDS), ("decoder", self.decoder, RNN_KINDS),
                               ("features", self.features, tuple(FEATURES)),
                               ("forget_gate", self.forget_gate, FORGET_GATES),
@@ -109,6 +117,9 @@ PRESETS: dict[str, XNetConfig] = {
     "x-track-lstm-slstm": replace(_X_TRACK, encoder="lstm", decoder="slstm"),
     "x-track-slstm-slstm": replace(_X_TRACK, encoder="slstm", decoder="slstm"),
     "x-track-rel": replace(_X_TRACK, features="kin+rel"),
+    # multi-modal X-TRACK (model.modes, not in the paper): 6 free / 6 maneuver-conditioned modes
+    "x-track-mm": replace(_X_TRACK, modes=6),
+    "x-track-man": replace(_X_TRACK, modes=6, mode_kind="maneuver"),
 }
 
 
@@ -168,7 +179,10 @@ class XNet(TrajectoryModel):
         self.encoder = _rnn(cfg.encoder, cfg.embed_size, cfg.encoder_size, cfg)
         self.interaction = StarGAT(cfg.encoder_size, cfg.gat_channels, cfg.gat_heads, cfg.interaction_size,
                                    cfg.negative_slope)
-        self.decoder = _rnn(cfg.decoder, cfg.encoder_size + cfg.interaction_size, cfg.decoder_size, cfg)
+        ctx_size = cfg.encoder_size + cfg.interaction_size
+        self.mode_head = ModeHead(ctx_size, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
+        extra_in = self.mode_head.extra_input if self.mode_head is not None else 0
+        self.decoder = _rnn(cfg.decoder, ctx_size + extra_in, cfg.decoder_size, cfg)
         self.head = nn.Linear(cfg.decoder_size, 2)
         self.kinematic = KinematicLayer() if cfg.kinematic else None
         # X-TRAJ "delta": the head's output is a standardised per-step displacement (target normalisation
@@ -212,10 +226,9 @@ class XNet(TrajectoryModel):
         enc = enc_rows.new_zeros(B * S, enc_rows.shape[1]).index_copy(0, rows, enc_rows).view(B, S, -1)
         inter, att = self.interaction(enc, batch.slot_valid)  # (B, H_int)
         ctx = torch.cat((enc[:, 0], inter), -1)[:, None]  # (B, 1, H_enc + H_int)
-        dec, _ = self.decoder(ctx, steps=T_f)  # (B, T_f, H_dec)
-        out = self.head(dec)  # (B, T_f, 2)
-        if cfg.output_activation:
-            out = F.leaky_relu(out, cfg.negative_slope)
+        if self.mode_head is not None:
+            return self.mode_head(ctx[:, 0], batch, lambda c: self._decode(c[:, None], T_f), self.kinematic, att)
+        _, out = self._decode(ctx, T_f)  # (B, T_f, 2)
         if self.kinematic is not None:
             xy, states, controls = self.kinematic(out, batch.init_state, batch.dt_s)
             return ModelOutput(xy=xy, controls=controls, attention=att, extra={"states": states})
@@ -223,8 +236,27 @@ class XNet(TrajectoryModel):
             out = batch.init_state[:, None, :2] + torch.cumsum(out * self.delta_std + self.delta_mean, 1)
         return ModelOutput(xy=out, attention=att)
 
+    def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """ctx (N, 1, C') -> (decoder states (N, T_f, H_dec), head output (N, T_f, 2))."""
+        dec, _ = self.decoder(ctx, steps=t_fut)
+        out = self.head(dec)
+        if self.cfg.output_activation:
+            out = F.leaky_relu(out, self.cfg.negative_slope)
+        return dec, out
+
+    def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
+        """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""
+        cfg = self.cfg
+        err = (xy - batch.fut_xy[:, None]).square().mean(-2)  # (B, K, 2) MSE of x, y over the horizon
+        total = cfg.beta_x * err[..., 0] + cfg.beta_y * err[..., 1]
+        if cfg.alpha_dyn:
+            total = total + cfg.alpha_dyn * (controls - batch.fut_kin[:, None]).square().mean(-2).sum(-1)
+        return total
+
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.cfg
+        if out.modes is not None:
+            return self.mode_head.loss(out, batch, lambda xy, c: self.window_loss(xy, c, batch))
         err = (out.xy - batch.fut_xy).square().mean((0, 1))  # (2,) MSE of x, y
         e = err.detach()
         total = cfg.beta_x * err[0] + cfg.beta_y * err[1]

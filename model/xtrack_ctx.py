@@ -60,6 +60,7 @@ from xtrack.model.base import ModelOutput, TrajectoryModel
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
+from xtrack.model.modes import ModeHead, check_modes
 from xtrack.model.recipe import TrainRecipe
 from xtrack.model.slstm import SLSTM
 
@@ -77,7 +78,8 @@ class CtxConfig:
     """Every hyper-parameter of X-TRACK-ctx. embed / encoder / decoder sizes; heads: attention heads;
     interaction_layers: stacked target-query attention layers; dropout on the context; control_scales:
     (a_lon m/s^2, yaw rate rad/s) per unit of head output; fde_weight, alpha_dyn: loss weights
-    (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth."""
+    (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth. modes / mode_kind:
+    1 = single-mode; K > 1 = K modes of kind "free" | "maneuver" (``model.modes``)."""
 
     arch: str = ARCH
     encoder: str = "lstm"
@@ -92,10 +94,13 @@ class CtxConfig:
     fde_weight: float = 0.5
     alpha_dyn: float = 0.0
     smooth_m: float = 0.1
+    modes: int = 1
+    mode_kind: str = "free"
 
     def __post_init__(self) -> None:
         if self.arch != ARCH:
             raise ValueError(f"arch {self.arch!r}: CtxConfig needs {ARCH!r}")
+        check_modes(self.modes, self.mode_kind)
         if self.encoder not in ENCODERS:
             raise ValueError(f"encoder {self.encoder!r}: expected one of {ENCODERS}")
         if self.interaction not in INTERACTIONS:
@@ -112,6 +117,9 @@ PRESETS: dict[str, CtxConfig] = {
     "x-track-ctx-noint": replace(_CTX, interaction="none"),  # ablation: no neighbour interaction
     "x-track-ctx-slstm": replace(_CTX, encoder="slstm"),  # ablation: the paper's sLSTM encoder
     "x-track-ctx-gat": replace(_CTX, interaction="gat"),  # PyG GATConv with edge features instead
+    # multi-modal (model.modes): 6 free modes; 6 maneuver-conditioned modes (keep/left/right x hold/brake)
+    "x-track-ctx-mm": replace(_CTX, modes=6),
+    "x-track-ctx-man": replace(_CTX, modes=6, mode_kind="maneuver"),
 }
 _RECIPE = TrainRecipe(epochs=40, batch_size=64, lr=2e-3, optimizer="adamw", weight_decay=1e-4, grad_clip=1.0,
                       schedule="cosine", warmup_frac=0.05, min_lr_ratio=0.02, patience=12, min_val_windows=100)
@@ -226,7 +234,9 @@ class XTrackCtx(TrajectoryModel):
         self.gat = _StarGATEdges(H, cfg.heads, len(EDGE_FEATURES)) if cfg.interaction == "gat" else None
         self.drop = nn.Dropout(cfg.dropout)
         ctx = H + (H if n_layers or self.gat is not None else 0)
-        self.decoder = nn.LSTM(ctx, cfg.decoder_size, batch_first=True)
+        self.mode_head = ModeHead(ctx, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
+        extra_in = self.mode_head.extra_input if self.mode_head is not None else 0
+        self.decoder = nn.LSTM(ctx + extra_in, cfg.decoder_size, batch_first=True)
         self.head = nn.Linear(cfg.decoder_size, 2)
         nn.init.zeros_(self.head.weight)  # residual controls: untrained = zero controls = constant velocity
         nn.init.zeros_(self.head.bias)
@@ -269,13 +279,31 @@ class XTrackCtx(TrajectoryModel):
         else:
             ctx = enc[:, 0]
         ctx = self.drop(ctx)
-        dec, _ = self.decoder(ctx[:, None, :].expand(-1, T_f, -1))  # (B, T_f, D)
-        u = self.head(dec) * self.control_scale  # (B, T_f, 2) raw controls, physical units
+        if self.mode_head is not None:
+            return self.mode_head(ctx, batch, lambda c: self._decode(c, T_f), self.kinematic, att or None)
+        _, u = self._decode(ctx, T_f)  # (B, T_f, 2) raw controls, physical units
         xy, states, controls = self.kinematic(u, batch.init_state, batch.dt_s)
         return ModelOutput(xy=xy, controls=controls, attention=att or None, extra={"states": states})
 
+    def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """ctx (N, C') -> (decoder states (N, T_f, D), raw controls (N, T_f, 2) in physical units)."""
+        dec, _ = self.decoder(ctx[:, None, :].expand(-1, t_fut, -1))
+        return dec, self.head(dec) * self.control_scale
+
+    def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
+        """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""
+        cfg = self.cfg
+        s = cfg.smooth_m
+        d = torch.sqrt((xy - batch.fut_xy[:, None]).square().sum(-1) + s * s) - s  # (B, K, T_f)
+        total = d.mean(-1) + cfg.fde_weight * d[..., -1]
+        if cfg.alpha_dyn:
+            total = total + cfg.alpha_dyn * ((controls - batch.fut_kin[:, None]) / self.control_scale).square().mean((-1, -2))
+        return total
+
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.cfg
+        if out.modes is not None:
+            return self.mode_head.loss(out, batch, lambda xy, c: self.window_loss(xy, c, batch))
         s = cfg.smooth_m
         d = torch.sqrt((out.xy - batch.fut_xy).square().sum(-1) + s * s) - s  # (B, T_f) m
         ade, fde = d.mean(), d[:, -1].mean()

@@ -1,7 +1,8 @@
 """The ``evaluate`` stage: predictions joined with the windows' ground truth -> the paper's metrics.
 
 Joins every prediction row to its window on (recording_id, track_id, t0_frame) and its ground-truth step
-(``fut_xy[step - 1]``, local frame). Each model is evaluated on the windows it predicted; when models
+(``fut_xy[step - 1]``, local frame). The point-forecast metrics score mode 0 (the most likely); the
+multi-modal ones (table M) every mode of a window with its probability. Each model is evaluated on the windows it predicted; when models
 cover different window sets a warning is printed (the paper's tables need the same set).
 
 Report directory (written atomically)::
@@ -12,6 +13,8 @@ Report directory (written atomically)::
                           overall and per maneuver, C: feasibility within / at the junction) and table D:
                           95 % bootstrap intervals and paired differences to CV
     rmse_vs_horizon.png   RMSE against horizon, one line per model
+    reliability.png       reliability diagrams of the maneuver and mode probabilities (only when some model
+                          gives them; the bins are in metrics.json under each model's "reliability")
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from xtrack.model.metrics import (
     bootstrap_interval,
     paired_interval,
     per_window_values,
+    reliabilities,
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
@@ -45,7 +49,12 @@ _FILE = "__file"
 METRICS_JSON = "metrics.json"
 METRICS_MD = "metrics.md"
 PLOT = "rmse_vs_horizon.png"
-PRED_REQUIRED = [*KEYS, schema.STEP, schema.X_LOCAL_M, schema.Y_LOCAL_M, schema.MODEL]
+RELIABILITY_PLOT = "reliability.png"
+PRED_REQUIRED = [*KEYS, schema.MODE, schema.MODE_PROB, schema.STEP, schema.X_LOCAL_M, schema.Y_LOCAL_M, schema.MODEL]
+#: optional prediction columns evaluate reads where a file has them (multi-modal models)
+PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MODE_MANEUVER]
+#: tolerance of "the mode probabilities of a window sum to 1"
+PROB_SUM_TOL = 1e-6
 #: the model every other is compared with (paired bootstrap differences)
 BASELINE_REFERENCE = "cv"
 #: seed of the bootstrap resampling (fixed: the same predictions give the same intervals)
@@ -53,14 +62,19 @@ BOOTSTRAP_SEED = 0
 
 
 def _read_predictions(paths: list[Path]) -> pl.DataFrame:
+    """Every file's required columns (and the optional mode columns, null where a file lacks them)."""
     frames = []
+    cols = tuple(c for c in schema.PREDICTIONS if c.name in PRED_REQUIRED)
+    opt = tuple(c for c in schema.PREDICTIONS_OPTIONAL if c.name in PRED_MODE_OPTIONAL)
     for i, p in enumerate(paths):
-        df, _ = io.read_parquet(p, columns=PRED_REQUIRED, required=PRED_REQUIRED, what="predictions file")
+        df, _ = io.read_parquet(p, required=PRED_REQUIRED, what="predictions file")
+        have = set(df.columns)
         if df.height == 0:
             raise InputError(p, "predictions file has no rows")
+        df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
+                                             if c.name not in have]), cols + opt)
         frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
-    return pl.concat([schema.conform(f, tuple(c for c in schema.PREDICTIONS if c.name in PRED_REQUIRED),
-                                     extra=True) for f in frames])
+    return pl.concat(frames)
 
 
 def _round(obj):
@@ -82,15 +96,20 @@ def _set(d: dict, key: tuple[str, ...], value) -> None:
 
 def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torch.Tensor,
                   maneuver: np.ndarray, dt_s: float, attention: torch.Tensor | None = None,
+                  modes_xy: torch.Tensor | None = None, mode_prob: torch.Tensor | None = None,
+                  modes_scale: torch.Tensor | None = None, maneuver_prob: torch.Tensor | None = None,
                   ) -> tuple[dict, dict[str, torch.Tensor]]:
-    """Metrics of one model: pred_xy / true_xy (N, T_f, 2) local m, init_state (N, 4), maneuver (N,) idx,
-    attention (N, L, S, H) or None.
+    """Metrics of one model: pred_xy / true_xy (N, T_f, 2) local m (pred_xy: the most likely mode),
+    init_state (N, 4), maneuver (N,) idx, attention (N, L, S, H) or None; a multi-modal model's modes_xy
+    (N, K, T_f, 2), mode_prob (N, K), modes_scale (N, K, T_f, 2) and maneuver_prob (N, C) where it gives them.
 
     Returns (the model's metrics.json entry: {"n_windows", one key path per ``model.metrics.METRICS``
-    entry (e.g. "ade", "rmse": {"1s".."5s"}, "feasibility": {...}), "per_maneuver": {name: {"n", ...}}},
-    the per-window values {metric name: (N,)} for intervals).
+    entry (e.g. "ade", "rmse": {"1s".."5s"}, "feasibility": {...}), "per_maneuver": {name: {"n", ...}},
+    "reliability" (where the model gives probabilities, ``model.metrics.reliabilities``)}, the per-window
+    values {metric name: (N,)} for intervals).
     """
-    inputs = EvalInputs(pred_xy, true_xy, init_state, torch.as_tensor(maneuver), dt_s, attention)
+    inputs = EvalInputs(pred_xy, true_xy, init_state, torch.as_tensor(maneuver), dt_s, attention, modes_xy,
+                        mode_prob, modes_scale, maneuver_prob)
     values = per_window_values(inputs)
     out: dict = {"n_windows": int(pred_xy.shape[0])}
     by_name = {m.name: m for m in METRICS}
@@ -105,7 +124,41 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
                 _set(entry, by_name[name].key, aggregate(v[sel], by_name[name].agg))
         per[man] = entry
     out["per_maneuver"] = per
+    rel = reliabilities(inputs)
+    if rel:
+        out["reliability"] = rel
     return out, values
+
+
+def _mode_inputs(part: pl.DataFrame, k: int, t_fut: int, path: Path, model: str) -> dict:
+    """The mode probabilities (N, K), Laplace scales (N, K, T_f, 2) and maneuver probabilities (N, C) of one
+    model's rows ``part`` (sorted by window, mode, step), each only where the model gives them. InputError
+    when a window's probabilities are not constant over its steps, do not sum to 1 or are not sorted most
+    likely first (the predictions contract)."""
+    prob = part[schema.MODE_PROB].to_numpy().reshape(-1, k, t_fut)
+    if not np.isfinite(prob).all() or (prob < 0).any() or (prob != prob[..., :1]).any():
+        raise InputError(path, f"model {model!r}: mode_prob must be finite, >= 0 and the same at every step of a mode")
+    prob = prob[..., 0]  # (N, K)
+    if (np.abs(prob.sum(1) - 1.0) > PROB_SUM_TOL).any():
+        raise InputError(path, f"model {model!r}: mode probabilities of a window do not sum to 1")
+    if (np.diff(prob, axis=1) > 0).any():
+        raise InputError(path, f"model {model!r}: modes are not numbered most likely first")
+    out: dict = {"mode_prob": torch.from_numpy(prob).double() if k > 1 else None}
+    sc = part.select(schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M)
+    if sc.null_count().sum_horizontal()[0] == 0:
+        scale = sc.to_numpy().reshape(-1, k, t_fut, 2)
+        if not (np.isfinite(scale).all() and (scale > 0).all()):
+            raise InputError(path, f"model {model!r}: Laplace scales must be finite and > 0")
+        out["modes_scale"] = torch.from_numpy(scale).double()
+    man = part[schema.MODE_MANEUVER]
+    if man.null_count() == 0:
+        lat = man.to_numpy().reshape(-1, k, t_fut)[..., 0]
+        unknown = set(lat.reshape(-1).tolist()) - set(schema.MANEUVERS)
+        if unknown:
+            raise InputError(path, f"model {model!r}: unknown mode_maneuver {sorted(unknown)[0]!r}")
+        p = np.stack([(prob * (lat == c)).sum(1) for c in schema.MANEUVERS], 1)  # (N, C)
+        out["maneuver_prob"] = torch.from_numpy(p).double()
+    return out
 
 
 def _intervals(values: dict[str, dict[str, torch.Tensor]], rows: dict[str, np.ndarray], seed: int) -> dict:
@@ -208,30 +261,40 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
     bad_step = joined.filter((pl.col(schema.STEP) < 1) | (pl.col(schema.STEP) > t_fut))
     if bad_step.height:
         raise InputError(pred_paths[bad_step[_FILE][0]], f"step outside 1..{t_fut} (e.g. {bad_step[schema.STEP][0]})")
-    dup = joined.select(schema.MODEL, _ROW, schema.STEP).is_duplicated()
+    bad_mode = joined.filter(pl.col(schema.MODE) < 0)
+    if bad_mode.height:
+        raise InputError(pred_paths[bad_mode[_FILE][0]], f"negative mode number (e.g. {bad_mode[schema.MODE][0]})")
+    dup = joined.select(schema.MODEL, _ROW, schema.MODE, schema.STEP).is_duplicated()
     if dup.any():
         r = joined.filter(dup).row(0, named=True)
         raise InputError(pred_paths[r[_FILE]], f"model {r[schema.MODEL]!r} predicts the same window step "
                          "more than once (same model name in two files? use predict --name)")
-    counts = joined.group_by(schema.MODEL, _ROW).agg(pl.len().alias("n"), pl.col(_FILE).first())
-    short = counts.filter(pl.col("n") != t_fut)
+    # K modes per model: every window must have each of the modes 0..K-1 at every step
+    n_modes = joined.group_by(schema.MODEL).agg((pl.col(schema.MODE).max() + 1).alias("_k"))
+    counts = (joined.group_by(schema.MODEL, _ROW).agg(pl.len().alias("n"), pl.col(_FILE).first())
+              .join(n_modes, on=schema.MODEL))
+    short = counts.filter(pl.col("n") != t_fut * pl.col("_k"))
     if short.height:
         r = short.row(0, named=True)
         raise InputError(pred_paths[r[_FILE]], f"model {r[schema.MODEL]!r} has incomplete predictions for "
-                         f"{short.height} window(s) (expected {t_fut} steps each)")
+                         f"{short.height} window(s) (expected {t_fut} steps for each of its {r['_k']} mode(s))")
 
     maneuver_all = batch.maneuver.numpy()
     models = []
     window_sets = {}
     values = {}
     for name in sorted(joined[schema.MODEL].unique().to_list()):  # loop over models, not rows
-        part = joined.filter(pl.col(schema.MODEL) == name).sort(_ROW, schema.STEP)
-        rows = part[_ROW].to_numpy().reshape(-1, t_fut)[:, 0]
-        xy = part.select(schema.X_LOCAL_M, schema.Y_LOCAL_M).to_numpy().reshape(-1, t_fut, 2)
+        part = joined.filter(pl.col(schema.MODEL) == name).sort(_ROW, schema.MODE, schema.STEP)
+        k = int(n_modes.filter(pl.col(schema.MODEL) == name)["_k"][0])
+        path = pred_paths[int(part[_FILE][0])]
+        rows = part[_ROW].to_numpy().reshape(-1, k * t_fut)[:, 0]
+        xy = part.select(schema.X_LOCAL_M, schema.Y_LOCAL_M).to_numpy().reshape(-1, k, t_fut, 2)
         r = torch.from_numpy(rows)
-        att = _attention(pred_paths[int(part[_FILE][0])], name, idx, rows)
-        m, values[name] = model_metrics(torch.from_numpy(xy).double(), batch.fut_xy[r].double(),
-                                        batch.init_state[r].double(), maneuver_all[rows], dt_s, att)
+        att = _attention(path, name, idx, rows)
+        modes = _mode_inputs(part, k, t_fut, path, name)
+        m, values[name] = model_metrics(torch.from_numpy(xy[:, 0]).double(), batch.fut_xy[r].double(),
+                                        batch.init_state[r].double(), maneuver_all[rows], dt_s, att,
+                                        modes_xy=torch.from_numpy(xy).double() if k > 1 else None, **modes)
         models.append({"model": name, **m})
         window_sets[name] = rows
     for m in models:
@@ -355,6 +418,50 @@ def plot_rmse(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+#: (reliability entry, panel title) of the reliability diagrams
+RELIABILITY_PANELS = (("maneuver", "lateral maneuver probability\n(every window and class, one vs rest)"),
+                      ("modes", "mode probability\n(event: the mode has the smallest ADE)"))
+
+
+def plot_reliability(report: dict, path: Path) -> bool:
+    """Reliability diagrams (predicted probability vs observed frequency per bin, marker area ~ windows in
+    the bin, ECE in the legend) of every model that gives probabilities; False (nothing written) if none."""
+    ms = [m for m in report["models"] if m.get("reliability")]
+    if not ms:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(RELIABILITY_PANELS), figsize=(10, 4.5), dpi=100)
+    colors = plt.get_cmap("tab10").colors
+    for ax, (key, title) in zip(axes, RELIABILITY_PANELS):
+        ax.plot([0, 1], [0, 1], color="0.6", ls=":", lw=1)
+        for i, m in enumerate(ms):
+            r = m["reliability"].get(key)
+            if not r:
+                continue
+            pts = [(p, o, n) for p, o, n in zip(r["predicted"], r["observed"], r["n"]) if p is not None]
+            p, o, n = (np.asarray(v, dtype=np.float64) for v in zip(*pts))
+            ece = "-" if r["ece"] is None else f"{r['ece']:.3f}"
+            ax.plot(p, o, color=colors[i % 10], lw=1, label=f"{m['model']} (ECE {ece})")
+            ax.scatter(p, o, s=8 + 200 * n / n.sum(), color=colors[i % 10])
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_aspect("equal")
+        ax.set_xlabel("predicted probability")
+        ax.set_ylabel("observed frequency")
+        ax.set_title(title, fontsize=9)
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return True
+
+
 def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path) -> tuple[dict, str]:
     """Compute the report and write ``out/`` atomically. Returns (rounded report, markdown)."""
     report = _round(compute(pred_paths, windows))
@@ -363,4 +470,5 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path)
         (tmp / METRICS_JSON).write_text(json.dumps(report, indent=2) + "\n")
         (tmp / METRICS_MD).write_text(md)
         plot_rmse(report, tmp / PLOT)
+        plot_reliability(report, tmp / RELIABILITY_PLOT)
     return report, md

@@ -21,13 +21,16 @@ encoding ``json``, schema encoding ``jsonschema``), chunks are zstd-compressed, 
     speed is above 0.5 m/s, else the driving direction; size length x width x 1.5 m; colour by class.
     Frame id ``map`` (the recording's source frame; y up for CommonRoad/SUMO, y down for highD).
 ``/predictions/<model>`` (schema ``foxglove.SceneUpdate``), only with predictions
-    At each t0 frame's log time, one entity per target (id ``<recording_id>/<track_id>``) holding a
-    LINE_STRIP of the predicted centres (source frame, z = 0.2 m), lifetime = the prediction horizon.
+    At each t0 frame's log time, one entity per target (id ``<recording_id>/<track_id>``) holding one
+    LINE_STRIP of the predicted centres per mode (source frame, z = 0.2 m; opacity 0.25 + 0.75 p and
+    thickness 0.1 + 0.2 p m for a mode of probability p), lifetime = the prediction horizon.
 ``/predictions_raw/<model>`` (schema ``xtrack.PredictionSet``), only with predictions
     The same predictions as data, one message per (recording, target, t0)::
 
-        {"recording_id", "track_id", "t0_frame", "model", "rows": [{step, frame, t_s, x_m, y_m,
-         x_local_m, y_local_m[, a_lon_mps2, yaw_rate_rps]}, ...]}
+        {"recording_id", "track_id", "t0_frame", "model", "rows": [{mode, mode_prob, step, frame, t_s,
+         x_m, y_m, x_local_m, y_local_m[, a_lon_mps2, yaw_rate_rps, ...optional columns]}, ...]}
+
+    rows sorted by mode (most likely first), then step: every mode of a multi-modal model.
 
     read back by :func:`xtrack.pipeline.ingest.mcap.read_predictions`.
 

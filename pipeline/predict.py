@@ -1,6 +1,9 @@
 """The ``predict`` stage: a trained run (its best.pt) or a physics baseline over windows.parquet.
 
-Output ``schema.PREDICTIONS``, one row per (window, future step), sorted like the windows then by step.
+Output ``schema.PREDICTIONS``, one row per (window, mode, future step), sorted like the windows, then by
+mode (most likely first), then by step. Single-mode models write mode 0 with probability 1; a multi-modal
+model (``ModelOutput.modes``) writes its K modes with their probabilities, each mode's controls, rollout
+states and Laplace scales, and the maneuver of maneuver-conditioned modes.
 ``x_m, y_m`` are in the recording's source frame (``pipeline.frames.local_to_source`` with the window's
 origin, rot_rad, y_sign); ``x_local_m, y_local_m`` are the model's local output. Optional columns
 (``schema.PREDICTIONS_OPTIONAL``): ``a_lon_mps2, yaw_rate_rps`` for models that output controls (X-TRACK and
@@ -25,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from xtrack.model.base import TrajectoryModel
+from xtrack.model.base import ModelOutput, TrajectoryModel
 from xtrack.model.physics import BASELINES, PhysicsBaseline
 from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_device
 from xtrack.pipeline import attention as attn
@@ -78,43 +81,94 @@ def origins(index: pl.DataFrame) -> np.ndarray:
     return np.stack([index[ORIGIN_X_M].to_numpy(), index[ORIGIN_Y_M].to_numpy()], axis=-1).astype(np.float64)
 
 
+@dataclass
+class ModeColumns:
+    """What a multi-modal model adds to the predictions of N windows with K modes: prob (N, K) (most likely
+    first), scale (N, K, T_f, 2) Laplace scale of local x / y in m or None, lateral (N, K) int64 index into
+    MANEUVERS and braking (N, K) bool of maneuver-conditioned modes, or None."""
+
+    prob: np.ndarray
+    scale: np.ndarray | None = None
+    lateral: np.ndarray | None = None
+    braking: np.ndarray | None = None
+
+
 def predictions_frame(
     index: pl.DataFrame, xy_local: np.ndarray, controls: np.ndarray | None, dt_s: float, name: str,
-    states: np.ndarray | None = None,
+    states: np.ndarray | None = None, modes: ModeColumns | None = None,
 ) -> pl.DataFrame:
-    """Long predictions table from local predictions xy_local (N, T_f, 2) m, controls (N, T_f, 2) (a_lon m/s^2,
-    yaw rate rad/s) or None and rollout states (N, T_f, 2) (speed m/s, local heading rad) or None."""
-    n, t_fut = xy_local.shape[:2]
+    """Long predictions table, one row per (window, mode, step), from local predictions xy_local (N, T_f, 2)
+    or (N, K, T_f, 2) m, controls (a_lon m/s^2, yaw rate rad/s) and rollout states (speed m/s, local heading
+    rad) of the same shape or None, and, for K > 1 modes, their ``modes`` columns (modes sorted most likely
+    first). Without ``modes`` every window has one mode, 0, of probability 1."""
+    if xy_local.ndim == 3:  # single-mode: K = 1
+        xy_local, controls, states = (None if a is None else a[:, None] for a in (xy_local, controls, states))
+    n, k, t_fut = xy_local.shape[:3]
+    prob = np.ones((n, 1)) if modes is None else modes.prob
+    if prob.shape != (n, k):
+        raise ValueError(f"mode probabilities {prob.shape}, expected {(n, k)}")
+    per = k * t_fut  # rows per window
     src = local_to_source(
         xy_local.astype(np.float64),
-        origins(index)[:, None, :],
-        index[schema.ROT_RAD].to_numpy()[:, None],
-        index[schema.Y_SIGN].to_numpy()[:, None],
-    )  # (N, T_f, 2)
+        origins(index)[:, None, None, :],
+        index[schema.ROT_RAD].to_numpy()[:, None, None],
+        index[schema.Y_SIGN].to_numpy()[:, None, None],
+    )  # (N, K, T_f, 2)
     steps = np.arange(1, t_fut + 1, dtype=np.int64)
     cols = {
-        schema.RECORDING_ID: np.repeat(index[schema.RECORDING_ID].to_numpy(), t_fut),
-        schema.TRACK_ID: np.repeat(index[schema.TRACK_ID].to_numpy(), t_fut),
-        schema.T0_FRAME: np.repeat(index[schema.T0_FRAME].to_numpy(), t_fut),
-        schema.STEP: np.tile(steps, n),
-        schema.FRAME: fut_frames_matrix(index, t_fut).reshape(-1),
-        schema.T_S: np.tile(steps * dt_s, n),
+        schema.RECORDING_ID: np.repeat(index[schema.RECORDING_ID].to_numpy(), per),
+        schema.TRACK_ID: np.repeat(index[schema.TRACK_ID].to_numpy(), per),
+        schema.T0_FRAME: np.repeat(index[schema.T0_FRAME].to_numpy(), per),
+        schema.MODE: np.tile(np.repeat(np.arange(k, dtype=np.int64), t_fut), n),
+        schema.MODE_PROB: np.repeat(prob.astype(np.float64).reshape(-1), t_fut),
+        schema.STEP: np.tile(steps, n * k),
+        schema.FRAME: np.repeat(fut_frames_matrix(index, t_fut)[:, None], k, 1).reshape(-1),
+        schema.T_S: np.tile(steps * dt_s, n * k),
         schema.X_M: src[..., 0].reshape(-1),
         schema.Y_M: src[..., 1].reshape(-1),
         schema.X_LOCAL_M: xy_local[..., 0].reshape(-1).astype(np.float64),
         schema.Y_LOCAL_M: xy_local[..., 1].reshape(-1).astype(np.float64),
-        schema.MODEL: np.full(n * t_fut, name, dtype=object),
+        schema.MODEL: np.full(n * per, name, dtype=object),
     }
     df = schema.conform(pl.DataFrame(cols), schema.PREDICTIONS)
     extra = {}
+    scale = None if modes is None else modes.scale
     for arr, names in ((controls, (schema.A_LON_MPS2, schema.YAW_RATE_RPS)),
-                       (states, (schema.SPEED_MPS, schema.HEADING_LOCAL_RAD))):
+                       (states, (schema.SPEED_MPS, schema.HEADING_LOCAL_RAD)),
+                       (scale, (schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M))):
         if arr is not None:
             extra |= {c: arr[..., i].reshape(-1).astype(np.float64) for i, c in enumerate(names)}
+    if modes is not None and modes.lateral is not None:
+        extra[schema.MODE_MANEUVER] = np.repeat(np.asarray(schema.MANEUVERS, dtype=object)[modes.lateral].reshape(-1),
+                                                t_fut)
+    if modes is not None and modes.braking is not None:
+        extra[schema.MODE_BRAKING] = np.repeat(modes.braking.astype(bool).reshape(-1), t_fut)
     if extra:
         opt = tuple(c for c in schema.PREDICTIONS_OPTIONAL if c.name in extra)
         df = pl.concat([df, schema.conform(pl.DataFrame(extra), opt)], how="horizontal")
     return df
+
+
+def _arrays(out: ModelOutput) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, ModeColumns | None]:
+    """(xy, controls, states, mode columns) to write: (N, T_f, 2) arrays and None for a single-mode model,
+    (N, K, T_f, 2) sorted most likely first and their ModeColumns for a multi-modal one. States only
+    where the positions are their rollout (with controls)."""
+    if out.modes is None:
+        controls = None if out.controls is None else out.controls.numpy()
+        states = out.extra.get("states") if controls is not None else None
+        return out.xy.numpy(), controls, None if states is None else states.double().numpy(), None
+    m = out.modes.by_probability()
+
+    def arr(t, dtype=None):
+        return None if t is None else (t.numpy() if dtype is None else t.numpy().astype(dtype))
+
+    controls = arr(m.controls)
+    states = arr(m.states, np.float64) if controls is not None else None
+    prob = arr(m.prob, np.float64)
+    prob = prob / prob.sum(1, keepdims=True)  # float32 softmax sums to 1 within ~1e-7; written exactly
+    cols = ModeColumns(prob=prob, scale=arr(m.scale, np.float64), lateral=arr(m.lateral),
+                       braking=arr(m.braking))
+    return m.xy.numpy(), controls, states, cols
 
 
 def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.DataFrame:
@@ -139,14 +193,13 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
         raise InputError(windows, f"no windows in split {cfg.split!r}")
     model.to(device)
     out_t = predict_batched(model, batch, device, cfg.batch_size)
-    xy = out_t.xy.numpy()
+    xy, controls, states, mode_cols = _arrays(out_t)
     if not np.isfinite(xy).all():
         raise InputError(cfg.source, "model produced NaN or inf predictions")
-    controls = None if out_t.controls is None else out_t.controls.numpy()
-    states = out_t.extra.get("states") if controls is not None else None
-    states = None if states is None else states.double().numpy()
+    if mode_cols is not None and not (np.isfinite(mode_cols.prob).all() and (mode_cols.prob >= 0).all()):
+        raise InputError(cfg.source, "model produced NaN, inf or negative mode probabilities")
     dt_s = float(meta.get("dt_s", batch.dt_s))
-    df = predictions_frame(index, xy, controls, dt_s, name, states)
+    df = predictions_frame(index, xy, controls, dt_s, name, states, mode_cols)
     windows_hash = io.hash_file(windows)
     pmeta = {"stage": "predict", "model": name, "windows": windows_hash, "split": cfg.split,
              "source": provenance, "t_fut": batch.t_fut, "dt_s": dt_s,

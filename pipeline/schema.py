@@ -8,7 +8,7 @@ Artifact chain (each a Parquet file, key-value metadata under the key ``xtrack``
     derived.parquet     TRACKS + DERIVED         derive      + smoothed speed, heading, a_lon, yaw rate
     scenarios.parquet   SCENARIOS                balance     one row per selected anchor t0
     windows.parquet     WINDOWS (fixed arrays)   window      one row per scenario, model-ready arrays
-    predictions.parquet PREDICTIONS              predict     one row per (scenario, future step, model)
+    predictions.parquet PREDICTIONS              predict     one row per (scenario, mode, future step, model)
     *.attention.parquet ATTENTION                predict     one row per (scenario, GAT layer, head, slot)
 
 Coordinate conventions
@@ -240,10 +240,16 @@ STEP = "step"
 X_LOCAL_M = "x_local_m"
 Y_LOCAL_M = "y_local_m"
 MODEL = "model"
+MODE = "mode"
+MODE_PROB = "mode_prob"
+#: Every window has K modes (K per model; 1 for single-mode models, which write mode 0 with probability 1),
+#: numbered by probability: mode 0 is the most likely, so a reader that keeps mode 0 reads the point forecast.
 PREDICTIONS: tuple[Column, ...] = (
     Column(RECORDING_ID, pl.String, "", "recording"),
     Column(TRACK_ID, pl.Int64, "", "target"),
     Column(T0_FRAME, pl.Int64, "", "last observed frame"),
+    Column(MODE, pl.Int64, "", "mode 0..K-1 of the window, most likely first"),
+    Column(MODE_PROB, pl.Float64, "", "probability of the mode (sums to 1 over a window's modes)"),
     Column(STEP, pl.Int64, "", "future step 1..T_f"),
     Column(FRAME, pl.Int64, "", "source frame of that future step"),
     Column(T_S, pl.Float64, "s", "seconds after t0"),
@@ -254,15 +260,26 @@ PREDICTIONS: tuple[Column, ...] = (
     Column(MODEL, pl.String, "", "model name (run name or baseline)"),
 )
 HEADING_LOCAL_RAD = "heading_local_rad"
+SCALE_X_LOCAL_M = "scale_x_local_m"
+SCALE_Y_LOCAL_M = "scale_y_local_m"
+MODE_MANEUVER = "mode_maneuver"
+MODE_BRAKING = "mode_braking"
 #: optional prediction columns: models that output controls write them (X-TRACK, physics baselines; local
 #: sign convention); models whose positions are the kinematic layer's rollout of those controls (X-TRACK)
-#: also write the rollout state at each step
+#: also write the rollout state at each step; multi-modal models write the Laplace scale of each mode's
+#: position and, for maneuver-conditioned modes, the mode's maneuver
 PREDICTIONS_OPTIONAL: tuple[Column, ...] = (
     Column(A_LON_MPS2, pl.Float64, "m/s^2", "predicted longitudinal acceleration over the step", True),
     Column(YAW_RATE_RPS, pl.Float64, "rad/s", "predicted yaw rate over the step, local frame sign", True),
     Column(SPEED_MPS, pl.Float64, "m/s", "speed of the kinematic rollout at the end of the step", True),
     Column(HEADING_LOCAL_RAD, pl.Float64, "rad", "heading of the kinematic rollout at the end of the step, "
            "local frame (from local x towards local y, unwrapped from the t0 heading)", True),
+    Column(SCALE_X_LOCAL_M, pl.Float64, "m", "Laplace scale of the predicted local x (the mode's density of the "
+           "truth is exp(-|x - x_local_m| / b) / 2b per axis)", True),
+    Column(SCALE_Y_LOCAL_M, pl.Float64, "m", "Laplace scale of the predicted local y", True),
+    Column(MODE_MANEUVER, pl.String, "", "lateral maneuver the mode is conditioned on (one of MANEUVERS)", True),
+    Column(MODE_BRAKING, pl.Boolean, "", "the mode is conditioned on braking (mean future speed < 0.8 x "
+           "speed at t0)", True),
 )
 
 # ----------------------------------------------------------------------------------------------------

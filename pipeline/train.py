@@ -116,6 +116,11 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")
     if src_model is not None:
         cfg = replace(cfg, model=src_model)
+    src_cfg = ck.get("config") or {}
+    for f in ("modes", "mode_kind"):
+        if f in given and getattr(cfg, f) is not None and getattr(cfg, f) != src_cfg.get(f, getattr(cfg, f)):
+            raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
+                             f"{cfg.init} ({src_cfg.get(f)!r})")
     return cfg, ck, {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
 
 
@@ -165,7 +170,7 @@ def train(
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
               f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
 
-    from xtrack.model.registry import build_model, config_from_dict, preset
+    from xtrack.model.registry import build_model, config_from_dict
 
     seed_everything(cfg.seed)
     last_ck = load_checkpoint(out / LAST) if resume else None
@@ -177,7 +182,7 @@ def train(
         if last_ck is not None and "train_state_dict" in last_ck:  # with a weight average: the raw weights
             model.load_state_dict(last_ck["train_state_dict"])
     else:
-        model_cfg = preset(cfg.model)
+        model_cfg = cfg.model_config()  # the preset, with --modes / --mode-kind applied
         model = build_model(model_cfg)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)

@@ -20,6 +20,8 @@ class TrainConfig:
     """model: registry preset name. seed: seeds init, shuffling, augmentation. device: auto | cpu | cuda.
     max_minutes: wall-clock budget of one invocation (None: none); the run stops cleanly at a mini-batch
     boundary and keeps best/last. init: run directory, .pt file or "pretrained" to start from (fine-tune).
+    modes / mode_kind: train a multi-modal variant of the preset (``model.modes``: K modes of kind "free" |
+    "maneuver"); None keeps the preset's (1 = single-mode for every paper preset).
     The remaining fields are the training recipe (``model.recipe.TrainRecipe``, documented there); None
     takes the preset's own value (:meth:`resolved`)."""
 
@@ -28,6 +30,8 @@ class TrainConfig:
     device: str = "auto"
     max_minutes: float | None = None
     init: str | None = None
+    modes: int | None = None
+    mode_kind: str | None = None
     epochs: int | None = None
     batch_size: int | None = None
     lr: float | None = None
@@ -53,6 +57,31 @@ class TrainConfig:
             raise InputError("--model", str(e)) from None
         return replace(base, **{f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None})
 
+    def model_config(self):
+        """The preset's model config with ``modes`` / ``mode_kind`` applied (InputError for an unknown
+        preset, or one without a multi-modal head)."""
+        from dataclasses import fields as dc_fields
+
+        from xtrack.model.registry import preset
+
+        try:
+            cfg = preset(self.model)
+        except ValueError as e:
+            raise InputError("--model", str(e)) from None
+        upd = {k: v for k, v in (("modes", self.modes), ("mode_kind", self.mode_kind)) if v is not None}
+        if not upd:
+            return cfg
+        if self.mode_kind == "maneuver" and self.modes is None:
+            from xtrack.model.modes import MANEUVER_MODES
+
+            upd["modes"] = len(MANEUVER_MODES)  # the maneuver modes are a fixed set
+        if "modes" not in {f.name for f in dc_fields(cfg)}:
+            raise InputError("--modes", f"model {self.model!r} has no multi-modal head (kinematic presets only)")
+        try:
+            return replace(cfg, **upd)
+        except ValueError as e:
+            raise InputError("--modes", f"model {self.model!r}: {e}") from None
+
     def resolved(self) -> TrainConfig:
         """This config with every recipe field filled in (what a run records and a resume keeps)."""
         r = self.recipe()
@@ -70,11 +99,14 @@ class TrainConfig:
             ("--ema-epochs", c.ema_epochs >= 0, c.ema_epochs),
             ("--min-val-windows", c.min_val_windows >= 0, c.min_val_windows),
             ("--seed", c.seed >= 0, c.seed),
+            ("--modes", c.modes is None or c.modes >= 1, c.modes),
             ("--max-minutes", c.max_minutes is None or c.max_minutes >= 0, c.max_minutes),
         )
         for opt, ok, val in checks:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
+        if (c.modes, c.mode_kind) != (None, None) and c.init is None:
+            c.model_config()  # a preset without a multi-modal head, or an invalid kind / count
         for opt, val, allowed in (("--optimizer", c.optimizer, OPTIMIZERS), ("--schedule", c.schedule, SCHEDULES),
                                   ("--sampling", c.sampling, SAMPLINGS)):
             if val not in allowed:
@@ -83,6 +115,6 @@ class TrainConfig:
 
 
 #: fields that define the training trajectory: a resumed run must keep them
-FIXED_ON_RESUME = ("model", "seed", "init", *[f for f in RECIPE_FIELDS if f != "epochs"])
+FIXED_ON_RESUME = ("model", "seed", "init", "modes", "mode_kind", *[f for f in RECIPE_FIELDS if f != "epochs"])
 
 

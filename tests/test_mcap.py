@@ -184,26 +184,33 @@ def test_scene_cubes(tmp_path: Path, tracks):
     assert lanes[0]["type"] == 0
 
 
+#: modes and their probabilities per model: "xtrack" is multi-modal (two modes), "cv" single-mode
+MODE_PROBS = {"xtrack": (0.75, 0.25), "cv": (1.0,)}
+
+
 def _predictions() -> pl.DataFrame:
     rows = []
-    for model in ("xtrack", "cv"):
+    for model, probs in MODE_PROBS.items():
         for tid, t0 in ((3, 2), (5, 4)):
-            for step in (1, 2, 3):
-                rows.append(
-                    (
-                        "rec_a",
-                        tid,
-                        t0,
-                        step,
-                        t0 + step,
-                        step * 0.1,
-                        1.0 / 3 + step,
-                        -2.5 * step,
-                        step * 1.1,
-                        0.01 * step,
-                        model,
+            for mode, p in enumerate(probs):
+                for step in (1, 2, 3):
+                    rows.append(
+                        (
+                            "rec_a",
+                            tid,
+                            t0,
+                            mode,
+                            p,
+                            step,
+                            t0 + step,
+                            step * 0.1,
+                            1.0 / 3 + step,
+                            -2.5 * step + mode,
+                            step * 1.1,
+                            0.01 * step,
+                            model,
+                        )
                     )
-                )
     return S.conform(
         pl.DataFrame(rows, schema=S.names(S.PREDICTIONS), orient="row"), S.PREDICTIONS
     ).with_columns(pl.lit(0.25).alias(S.A_LON_MPS2))
@@ -211,27 +218,32 @@ def _predictions() -> pl.DataFrame:
 
 def test_predictions_round_trip_and_lines(tmp_path: Path, tracks):
     df, metas = tracks
-    pred = _predictions()
+    pred = _predictions().sample(fraction=1.0, shuffle=True, seed=3)  # the writer sorts
     out = write_mcap(df, metas, tmp_path / "p.mcap", predictions=pred)
     back = ml.read_predictions(out)
     assert back.columns == S.names(S.PREDICTIONS) + [S.A_LON_MPS2]
-    want = pred.sort(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.STEP)
-    for c in (S.X_M, S.Y_M, S.X_LOCAL_M, S.Y_LOCAL_M, S.T_S, S.A_LON_MPS2):
+    keys = (S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.MODE, S.STEP)
+    want = pred.sort(*keys)
+    for c in (S.X_M, S.Y_M, S.X_LOCAL_M, S.Y_LOCAL_M, S.T_S, S.A_LON_MPS2, S.MODE_PROB):
         np.testing.assert_allclose(back[c].to_numpy(), want[c].to_numpy(), atol=1e-6, rtol=0)
-    assert back.select(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.STEP, S.FRAME).equals(
-        want.select(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.STEP, S.FRAME)
-    )
+    assert back.select(*keys, S.FRAME).equals(want.select(*keys, S.FRAME))
     # tracks still read back exactly with predictions present
     assert ml.read_tracks(out)[0].equals(df, null_equal=True)
 
-    lines = _scene(out, "/predictions/xtrack")
+    lines = _scene(out, "/predictions/cv")
     assert [t for t, _ in lines] == [200_000_000, 400_000_000]  # t0 frames 2 and 4 at 10 Hz
     (ent,) = lines[0][1]["entities"]
     assert ent["id"] == "rec_a/3"
     assert ent["lifetime"] == {"sec": 0, "nsec": 300_000_000}
-    (line,) = ent["lines"]
+    (line,) = ent["lines"]  # single-mode: one opaque line, as before modes existed
     assert line["type"] == 0  # LINE_STRIP
     assert [(p["x"], p["y"]) for p in line["points"]] == [(1.0 / 3 + s, -2.5 * s) for s in (1, 2, 3)]
+    assert (line["color"]["a"], line["thickness"]) == (1.0, pytest.approx(0.3))
+    # the multi-modal model: one line per mode, opacity and thickness from its probability
+    (ent,) = _scene(out, "/predictions/xtrack")[0][1]["entities"]
+    assert [(p["x"], p["y"]) for p in ent["lines"][1]["points"]] == [(1.0 / 3 + s, -2.5 * s + 1) for s in (1, 2, 3)]
+    assert [ln["color"]["a"] for ln in ent["lines"]] == [pytest.approx(0.25 + 0.75 * p) for p in MODE_PROBS["xtrack"]]
+    assert [ln["thickness"] for ln in ent["lines"]] == [pytest.approx(0.1 + 0.2 * p) for p in MODE_PROBS["xtrack"]]
     with open(out, "rb") as f:
         s = make_reader(f).get_summary()
         assert {c.topic for c in s.channels.values()} >= {

@@ -37,7 +37,8 @@ def test_shapes_every_preset(name, batch):
         # X-TRACK's positions are exactly the kinematic rollout of its own controls
         xy, _ = rollout(out.controls, batch.init_state, batch.dt_s)
         assert torch.allclose(out.xy, xy)
-        assert set(parts) == {"mse_x", "mse_y", "mse_a_lon", "mse_yaw_rate", "loss"}
+        single = {"mse_x", "mse_y", "mse_a_lon", "mse_yaw_rate", "loss"}
+        assert set(parts) == (single if PRESETS[name].modes == 1 else {"reg", "nll", "cls", "loss"})
     else:
         assert out.controls is None
         assert set(parts) == {"mse_x", "mse_y", "loss"}

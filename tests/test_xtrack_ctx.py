@@ -59,6 +59,8 @@ def test_untrained_model_is_constant_velocity_on_real_windows(name, us101_window
     cv = predict_baseline("cv", batch)
     assert (out.xy - cv.xy).abs().max() < 1e-5
     assert out.controls.abs().max() == 0.0
+    if out.modes is not None:  # multi-modal presets: every mode starts at CV
+        assert (out.modes.xy - cv.xy[:, None]).abs().max() < 1e-5
 
 
 def test_untrained_model_is_constant_velocity_on_synthetic_windows():

@@ -6,7 +6,9 @@ Entity layout (positions in the recording's **source** frame, metres)::
     world/road                                          static LineStrips2D, the recording's lane polylines
     world/vehicles/{track_id}                           oriented box outline over time (+ static label, colour)
     world/vehicles/{track_id}/trail                     last ``trail_steps`` centres
-    world/predictions/{track_id}/{model}                predicted future from t0 (t0 centre + T_f points)
+    world/predictions/{track_id}/{model}                predicted future from t0 (t0 centre + T_f points;
+                                                        a multi-modal model's most likely mode)
+    world/predictions/{track_id}/{model}/mode{k}        its other modes, k = 1..K-1 (less likely as k grows)
     world/predictions/{track_id}/ground_truth           true future from t0
     world/attention/{track_id}/{model}/mean             neighbour -> target lines, width/colour = weight
                                                         (mean over the heads of the last layer)
@@ -52,6 +54,11 @@ def vehicle(tid: int) -> str:
 
 def prediction(tid: int, name: str) -> str:
     return f"world/predictions/{tid}/{entity_name(name)}"
+
+
+def prediction_mode(tid: int, name: str, mode: int) -> str:
+    """Mode ``mode`` (>= 1) of a multi-modal model's prediction; mode 0 is :func:`prediction` itself."""
+    return f"{prediction(tid, name)}/mode{mode}"
 
 
 def head_name(layer: int, head: int) -> str:

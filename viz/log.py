@@ -130,10 +130,10 @@ def log_follow(rec: rr.RecordingStream, scene: Scene) -> int:
 
 def _send_overlay(rec: rr.RecordingStream, path: str, rows: np.ndarray, strips: list[list[np.ndarray]],
                   t0: np.ndarray, clear: np.ndarray, rate_hz: float, colors: list[np.ndarray] | None = None,
-                  radii: list[np.ndarray] | None = None) -> None:
+                  radii: list[np.ndarray] | None = None, labels: list[list[str]] | None = None) -> None:
     """Line strips of windows ``rows`` (strips[j]: the strips of rows[j]) shown from its t0 and cleared (an
-    empty row) at ``clear`` where that is >= 0. colors[j] (n_j, 3) uint8 / radii[j] (n_j,) m: optional
-    per-strip values."""
+    empty row) at ``clear`` where that is >= 0. colors[j] (n_j, 3 | 4) uint8 (RGB or RGBA) / radii[j] (n_j,)
+    m / labels[j] (n_j strings): optional per-strip values."""
     has_clear = clear[rows] >= 0
     frames = np.concatenate([t0[rows], clear[rows][has_clear]])
     lens = np.concatenate([[len(s) for s in strips], np.zeros(int(has_clear.sum()))]).astype(np.int64)
@@ -143,9 +143,13 @@ def _send_overlay(rec: rr.RecordingStream, path: str, rows: np.ndarray, strips: 
     flat = [s for ss in strips for s in ss]
     fields: dict = {"strips": [flat[k] for k in pick]}
     if colors is not None:
-        fields["colors"] = np.concatenate(colors + [np.zeros((0, 3), np.uint8)])[pick]
+        width = colors[0].shape[-1] if colors else 3
+        fields["colors"] = np.concatenate(colors + [np.zeros((0, width), np.uint8)])[pick]
     if radii is not None:
         fields["radii"] = np.concatenate(radii + [np.zeros(0)])[pick]
+    if labels is not None:
+        flat_labels = [x for ls in labels for x in ls]
+        fields["labels"] = [flat_labels[k] for k in pick]
     rec.send_columns(path, indexes=_time_columns(frames[order], rate_hz),
                      columns=rr.LineStrips2D.columns(**fields).partition(lens[order]))
 
@@ -155,13 +159,27 @@ def _clear_frames(scene: Scene) -> np.ndarray:
     return show_schedule(scene.track_ids, scene.t0_frames, scene.fut_frames[:, -1] + scene.stride_frames)
 
 
+def mode_style(color: tuple[int, int, int], prob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(RGBA (n, 4) uint8, radius (n,) m) of mode lines of probabilities prob (n,): opacity 0.25 + 0.75 p and
+    width 0.03 + 0.12 m x p, so the likely modes stand out and the unlikely ones stay visible."""
+    p = np.clip(np.nan_to_num(prob), 0.0, 1.0)
+    rgba = np.concatenate([np.broadcast_to(np.asarray(color, np.uint8), (len(p), 3)),
+                           np.round(255 * (0.25 + 0.75 * p)).astype(np.uint8)[:, None]], 1)
+    return rgba, 0.03 + 0.12 * p
+
+
 def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
-    """Predicted and true futures per target, shown from t0; returns the number of entities logged."""
+    """Predicted and true futures per target, shown from t0; returns the number of entities logged.
+
+    A multi-modal model's most likely mode is drawn at the model's entity, its other modes at
+    ``.../{model}/mode{k}``; each line's opacity and width follow its probability (``mode_style``), its
+    label gives the probability."""
     rate = scene.recording.frame_rate_hz
     tids, t0, clear = scene.track_ids, scene.t0_frames, _clear_frames(scene)
     start = scene.to_source(scene.batch.init_state[:, None, :2].double().numpy())  # (B, 1, 2)
     gt = np.concatenate([start, scene.to_source(scene.batch.fut_xy.double().numpy())], axis=1)  # (B, T_f+1, 2)
     pred = [np.concatenate([start, scene.to_source(scene.pred_xy[m])], axis=1) for m in range(len(scene.models))]
+    n_modes = _mode_counts(scene)
     n = 0
     for tid in np.unique(tids):
         rows = np.flatnonzero(tids == tid)
@@ -170,6 +188,9 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
         rec.log(path, rr.LineStrips2D.from_fields(colors=[GT_COLOR], radii=[0.1], draw_order=[4.0]), static=True)
         n += 1
         for m, name in enumerate(scene.models):
+            if n_modes[m] > 1:
+                n += _log_modes(rec, scene, m, tid, rows, start, t0, clear, n_modes[m])
+                continue
             ok = rows[np.isfinite(scene.pred_xy[m, rows]).all(axis=(1, 2))]
             if len(ok) == 0:
                 continue
@@ -178,6 +199,35 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
             rec.log(path, rr.LineStrips2D.from_fields(colors=[model_color(m)], radii=[0.1], draw_order=[5.0],
                                                       labels=[name], show_labels=False), static=True)
             n += 1
+    return n
+
+
+def _mode_counts(scene: Scene) -> list[int]:
+    """Modes per model (1 for single-mode models and scenes without mode arrays)."""
+    if scene.mode_prob is None:
+        return [1] * len(scene.models)
+    return [max(1, int(np.isfinite(scene.mode_prob[m]).any(0).sum())) for m in range(len(scene.models))]
+
+
+def _log_modes(rec: rr.RecordingStream, scene: Scene, m: int, tid: int, rows: np.ndarray, start: np.ndarray,
+               t0: np.ndarray, clear: np.ndarray, k_modes: int) -> int:
+    """Every mode of model ``m`` for target ``tid`` (windows ``rows``); returns the entities logged."""
+    name, rate, n = scene.models[m], scene.recording.frame_rate_hz, 0
+    for k in range(k_modes):
+        xy = scene.mode_xy[m, :, k]  # (B, T_f, 2)
+        ok = rows[np.isfinite(xy[rows]).all(axis=(1, 2)) & np.isfinite(scene.mode_prob[m, rows, k])]
+        if len(ok) == 0:
+            continue
+        p = scene.mode_prob[m, ok, k]
+        rgba, radius = mode_style(model_color(m), p)
+        line = np.concatenate([start[ok], scene.to_source(xy[ok])], axis=1)  # (n, T_f + 1, 2)
+        what = name if k == 0 else f"{name} mode {k}"
+        path = ent.prediction(tid, name) if k == 0 else ent.prediction_mode(tid, name, k)
+        _send_overlay(rec, path, ok, [[line[j]] for j in range(len(ok))], t0, clear, rate,
+                      colors=[rgba[j:j + 1] for j in range(len(ok))], radii=[radius[j:j + 1] for j in range(len(ok))],
+                      labels=[[f"{what}: p={p[j]:.2f}"] for j in range(len(ok))])
+        rec.log(path, rr.LineStrips2D.from_fields(draw_order=[5.0 - 0.01 * k], show_labels=True), static=True)
+        n += 1
     return n
 
 

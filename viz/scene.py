@@ -47,7 +47,10 @@ class Scene:
 
     hist_frames (B, T_h) / fut_frames (B, T_f) int64 source frames; stride_frames = source frames per step.
     pred_xy (M, B, T_f, 2) local m; pred_ctrl (M, B, T_f, 2) a_lon m/s^2, yaw rate rad/s; pred_state
-    (M, B, T_f, 2) rollout speed m/s, local heading rad; each NaN where a model did not write it.
+    (M, B, T_f, 2) rollout speed m/s, local heading rad; each NaN where a model did not write it; all of
+    the most likely mode (mode 0). mode_xy (M, B, K, T_f, 2) local m and mode_prob (M, B, K): every mode
+    of every model, K the most modes of any model (NaN beyond a model's own; a single-mode model has mode
+    0 of probability 1).
     attention: model -> (L, B, S, H) weights (NaN for windows the artifact does not cover).
     slot_ids (B, S) int64 track id per slot (-1 = none / ghost).
     vehicles: TRACK_ID, FRAME, X_M, Y_M, HEADING_RAD (source), LENGTH_M, WIDTH_M, VEHICLE_CLASS, sorted.
@@ -66,6 +69,8 @@ class Scene:
     pred_state: np.ndarray
     slot_ids: np.ndarray
     vehicles: pl.DataFrame
+    mode_xy: np.ndarray | None = None
+    mode_prob: np.ndarray | None = None
     attention: dict[str, np.ndarray] = field(default_factory=dict)
     config: VizConfig = field(default_factory=VizConfig)
 
@@ -154,21 +159,26 @@ def _check_known(index: pl.DataFrame, rows: pl.DataFrame, paths: list[Path], wha
         )
 
 
+def _joined(index: pl.DataFrame, preds: pl.DataFrame, models: list[str], t_fut: int) -> pl.DataFrame:
+    """Prediction rows of the windows in ``index`` with their window row ``_w`` and model number ``_m``."""
+    return (
+        preds.join(index.select(KEYS).with_row_index("_w"), on=KEYS, how="inner")
+        .with_columns(pl.col(schema.MODEL).replace_strict(models, list(range(len(models))),
+                                                          return_dtype=pl.Int64).alias("_m"))
+        .filter(pl.col(schema.STEP).is_between(1, t_fut) & (pl.col(schema.MODE) >= 0))
+    )
+
+
 def scatter_predictions(index: pl.DataFrame, preds: pl.DataFrame,
                         t_fut: int) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """Predictions -> (models, xy, controls, states), each (M, B, T_f, 2), aligned with ``index`` rows
-    (NaN where a model has no value)."""
+    """Predictions -> (models, xy, controls, states) of the most likely mode (mode 0), each (M, B, T_f, 2),
+    aligned with ``index`` rows (NaN where a model has no value)."""
     models = sorted(preds[schema.MODEL].unique().to_list())
     B = index.height
     arrays = [np.full((len(models), B, t_fut, 2), np.nan) for _ in range(3)]
     if not models or B == 0:
         return models, *arrays
-    j = (
-        preds.join(index.select(KEYS).with_row_index("_w"), on=KEYS, how="inner")
-        .with_columns(pl.col(schema.MODEL).replace_strict(models, list(range(len(models))),
-                                                          return_dtype=pl.Int64).alias("_m"))
-        .filter(pl.col(schema.STEP).is_between(1, t_fut))
-    )
+    j = _joined(index, preds, models, t_fut).filter(pl.col(schema.MODE) == 0)
     m, w, k = j["_m"].to_numpy(), j["_w"].to_numpy().astype(np.int64), j[schema.STEP].to_numpy() - 1
     pairs = ((schema.X_LOCAL_M, schema.Y_LOCAL_M), (schema.A_LON_MPS2, schema.YAW_RATE_RPS),
              (schema.SPEED_MPS, schema.HEADING_LOCAL_RAD))
@@ -177,6 +187,24 @@ def scatter_predictions(index: pl.DataFrame, preds: pl.DataFrame,
             if col in j.columns:
                 arr[m, w, k, c] = j[col].cast(pl.Float64).fill_null(np.nan).to_numpy()
     return models, *arrays
+
+
+def scatter_modes(index: pl.DataFrame, preds: pl.DataFrame, models: list[str],
+                  t_fut: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every mode: (xy (M, B, K, T_f, 2) local m, prob (M, B, K)) aligned with ``index`` rows and ``models``,
+    K the most modes of any model (NaN where a model has no such mode)."""
+    K = int(preds[schema.MODE].max()) + 1 if preds.height else 1
+    xy = np.full((len(models), index.height, K, t_fut, 2), np.nan)
+    prob = np.full((len(models), index.height, K), np.nan)
+    if not models or index.height == 0:
+        return xy, prob
+    j = _joined(index, preds, models, t_fut)
+    m, w = j["_m"].to_numpy(), j["_w"].to_numpy().astype(np.int64)
+    k, t = j[schema.MODE].to_numpy(), j[schema.STEP].to_numpy() - 1
+    xy[m, w, k, t, 0] = j[schema.X_LOCAL_M].to_numpy()
+    xy[m, w, k, t, 1] = j[schema.Y_LOCAL_M].to_numpy()
+    prob[m, w, k] = j[schema.MODE_PROB].to_numpy()
+    return xy, prob
 
 
 def scatter_attention(index: pl.DataFrame, df: pl.DataFrame, meta: dict) -> dict[str, np.ndarray]:
@@ -337,6 +365,7 @@ def load_scene(windows: Path, predictions: list[Path], attention: list[Path] | N
     dt_s = float(meta.get("dt_s", batch.dt_s))
 
     models, pred_xy, pred_ctrl, pred_state = scatter_predictions(sub, preds, batch.t_fut)
+    mode_xy, mode_prob = scatter_modes(sub, preds, models, batch.t_fut)
     att: dict[str, np.ndarray] = {}
     for _, df, ameta in atts:
         att |= scatter_attention(sub, df, ameta)
@@ -347,7 +376,8 @@ def load_scene(windows: Path, predictions: list[Path], attention: list[Path] | N
         vehicles = None
     scene = Scene(recording=recs[rec_id], index=sub, batch=batch, hist_frames=hist_frames, fut_frames=fut_frames,
                   stride_frames=stride, dt_s=dt_s, models=models, pred_xy=pred_xy, pred_ctrl=pred_ctrl,
-                  pred_state=pred_state, slot_ids=slot_ids, vehicles=pl.DataFrame(), attention=att, config=cfg)
+                  pred_state=pred_state, slot_ids=slot_ids, vehicles=pl.DataFrame(), mode_xy=mode_xy,
+                  mode_prob=mode_prob, attention=att, config=cfg)
     scene.vehicles = vehicles if vehicles is not None else vehicles_from_windows(
         sub, batch, slot_ids, hist_frames, fut_frames, scene.to_source, cfg)
     return scene

@@ -251,7 +251,7 @@ def _prediction_columns(pred: pl.DataFrame) -> list[S.Column]:
 def _prediction_messages(pred: pl.DataFrame, tracks: pl.DataFrame, recordings: dict[str, RecordingMeta]):
     """(raw, scene) message frames with columns model, log_time ns, data."""
     cols = _prediction_columns(pred)
-    pred = S.conform(pred, tuple(cols)).sort(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.STEP)
+    pred = S.conform(pred, tuple(cols)).sort(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.MODE, S.STEP)
     # log at the t0 frame's time in the tracks; fall back to t0_frame / frame rate where t0 is not in the table
     t0 = tracks.select(
         S.RECORDING_ID, S.TRACK_ID, pl.col(S.FRAME).alias(S.T0_FRAME), pl.col(S.T_S).alias("_t0_s")
@@ -273,30 +273,36 @@ def _prediction_messages(pred: pl.DataFrame, tracks: pl.DataFrame, recordings: d
         pl.col("_t0_s").first(),
         pl.col(S.T_S).max().alias("_horizon_s"),
         pl.struct(row_cols).alias("rows"),
-        pl.struct(pl.col(S.X_M).alias("x"), pl.col(S.Y_M).alias("y"), pl.lit(0.2).alias("z")).alias(
-            "_points"
-        ),
     )
     ns = _ns(pl.col("_t0_s"))
     raw = g.select(
         S.MODEL, ns.alias(_LOG_NS), pl.struct(*PRED_KEYS, "rows").struct.json_encode().alias(_MSG)
     )
 
+    # one LINE_STRIP per mode; its opacity and thickness follow the mode's probability (a single-mode
+    # model's probability-1 line: opaque, 0.3 m)
     one = pl.lit(1.0)
+    prob = pl.col(S.MODE_PROB)
+    per_mode = pred.group_by(*PRED_KEYS, S.MODE, maintain_order=True).agg(
+        prob.first(),
+        pl.struct(pl.col(S.X_M).alias("x"), pl.col(S.Y_M).alias("y"), pl.lit(0.2).alias("z")).alias("_points"),
+    )
     line = pl.struct(
         pl.lit(LINE_STRIP).alias("type"),
         _identity_pose(pl.lit(0.0), pl.lit(0.0), 0.0, pl.lit(0.0), one).alias("pose"),
-        pl.lit(0.3).alias("thickness"),
+        (0.1 + 0.2 * prob).alias("thickness"),
         pl.lit(False).alias("scale_invariant"),
         pl.col("_points").alias("points"),
         pl.struct(
-            pl.lit(1.0).alias("r"), pl.lit(0.1).alias("g"), pl.lit(0.6).alias("b"), one.alias("a")
+            pl.lit(1.0).alias("r"), pl.lit(0.1).alias("g"), pl.lit(0.6).alias("b"), (0.25 + 0.75 * prob).alias("a")
         ).alias("color"),
         pl.lit([], dtype=pl.List(pl.Struct({"_": pl.Int8}))).alias("colors"),
         pl.lit([], dtype=pl.List(pl.Int64)).alias("indices"),
     )
+    lines = per_mode.group_by(*PRED_KEYS, maintain_order=True).agg(line.alias("_lines"))
+    g = g.join(lines, on=list(PRED_KEYS), how="left", maintain_order="left")
     ident = pl.format("{}/{}", pl.col(S.RECORDING_ID), pl.col(S.TRACK_ID))
-    ent = _entity(ns, ident, _ns(pl.col("_horizon_s")), None, pl.concat_list(line))
+    ent = _entity(ns, ident, _ns(pl.col("_horizon_s")), None, pl.col("_lines"))
     scene = (
         g.select(S.MODEL, S.RECORDING_ID, S.T0_FRAME, ns.alias(_LOG_NS), ent.alias("_ent"))
         .group_by(S.MODEL, S.RECORDING_ID, S.T0_FRAME, maintain_order=True)

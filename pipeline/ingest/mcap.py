@@ -110,7 +110,7 @@ def read_predictions(path: str | Path) -> pl.DataFrame:
     schema = {**{c.name: c.dtype for c in S.PREDICTIONS if c.name in PRED_KEYS}, "rows": pl.List(row)}
     df = _decode(path, [b for b, _ in log.predictions], schema, PREDICTIONS_RAW_TOPIC)
     df = df.explode("rows").filter(pl.col("rows").is_not_null()).unnest("rows")
-    return S.conform(df, tuple(cols)).sort(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.STEP)
+    return S.conform(df, tuple(cols)).sort(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME, S.MODE, S.STEP)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -65,7 +65,7 @@ def _merge_windows(paths: list[Path], out: Path) -> None:
 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
     df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
-    io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.STEP), out,
+    io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MODE, schema.STEP), out,
                      {"stage": "predict", "crossval": [str(p) for p in paths]})
 
 

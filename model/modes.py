@@ -1,0 +1,195 @@
+"""Multi-modal prediction for the kinematic models: K control sequences with their probabilities, each
+rolled out through the kinematic layer, so every mode is physically feasible by construction.
+
+Shapes: B windows, K modes, T_f future steps, C context size, D decoder width, E mode-embedding size.
+
+How a model with ``modes = K > 1`` decodes (``ModeHead``):
+    context (B, C) -> [context ; mode embedding e_k] for k = 0..K-1 -> (B*K, C + E) -> the model's own
+    decoder and control head -> raw controls (B*K, T_f, 2) -> KinematicLayer (bounded, rolled out from the
+    observed state at t0) -> xy (B, K, T_f, 2)
+    a per-step Laplace scale of each mode's positions (B, K, T_f, 2) from the decoder states
+    mode probabilities (B, K) from the context
+With ``modes = 1`` no ``ModeHead`` exists and the model is exactly its single-mode preset.
+
+Two kinds of modes (``MODE_KINDS``):
+* ``"free"``: K learned modes. Objective: winner-takes-all regression plus mode classification (MTP /
+  MultiPath-style): the mode closest to the truth under the model's own per-window loss is the winner; it
+  takes weight 1 - ``WTA_EPS`` of the model's loss, the other modes share ``WTA_EPS`` (the relaxed WTA of
+  Rupprecht et al. 2017: a mode that never wins still moves with the data instead of dying); the
+  probabilities are trained by cross-entropy towards the winner, so mode k's probability estimates "mode k
+  is the closest". Chosen over a mixture likelihood because the regression term stays the single-mode
+  model's own loss (the ADE/FDE it is scored on), so the best mode is trained exactly like the single-mode
+  model; a mixture NLL would trade the mean's accuracy against the scales.
+* ``"maneuver"``: 6 modes, one per (lateral keep / left / right) x (longitudinal hold / brake), in the order
+  ``MANEUVER_MODES``. The mode of the window's true maneuver (``WindowBatch.maneuver`` from the balance
+  stage; braking = ``braking_label``) takes the model's loss (teacher forcing, as CS-LSTM); the
+  probabilities are p(lateral) x p(longitudinal) from two softmax heads trained by cross-entropy on those
+  labels, so the lateral marginal is the model's maneuver probability.
+
+Scales: a per-step, per-axis Laplace scale b (m, local frame) of every mode, trained by the Laplace
+negative log-likelihood of the truth under the winning (free) or true (maneuver) mode, with the mode's
+mean and the decoder states detached: the scales describe the means, they never move them.
+Total loss = regression + ``NLL_WEIGHT`` x Laplace NLL + ``CLS_WEIGHT`` x cross-entropy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from xtrack.model.base import ModelOutput, Modes
+from xtrack.model.batch import WindowBatch
+from xtrack.model.constants import MANEUVERS
+
+MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
+#: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
+MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
+                                                     for brake in (False, True))
+#: braking (CS-LSTM's longitudinal label): mean future speed below this share of the speed at t0
+BRAKE_RATIO = 0.8
+#: relaxed winner-takes-all: the share of the regression weight the non-winning modes get together
+WTA_EPS = 0.05
+NLL_WEIGHT = 0.1
+CLS_WEIGHT = 0.5
+MODE_EMBED_SIZE = 16
+#: floor of the Laplace scale, m (an exact fit must not send the NLL to -inf)
+MIN_SCALE_M = 0.02
+
+
+def check_modes(modes: int, kind: str) -> None:
+    """ValueError unless (modes, kind) is a valid multi-modal setting (modes = 1 is single-mode)."""
+    if modes < 1:
+        raise ValueError(f"modes {modes}: expected >= 1")
+    if kind not in MODE_KINDS:
+        raise ValueError(f"mode_kind {kind!r}: expected one of {MODE_KINDS}")
+    if kind == "maneuver" and modes != len(MANEUVER_MODES):
+        raise ValueError(f"mode_kind 'maneuver' has {len(MANEUVER_MODES)} modes (lateral keep/left/right x "
+                         f"brake/hold), not {modes}")
+
+
+def braking_label(batch: WindowBatch, ratio: float = BRAKE_RATIO) -> torch.Tensor:
+    """(B,) bool: the target brakes (mean future speed < ratio x speed at t0). A target standing still at t0
+    (speed <= 0.1 m/s) does not: the ratio is undefined there."""
+    v0 = batch.init_state[:, 2]
+    return (v0 > 0.1) & (batch.fut_state[:, :, 0].mean(1) < ratio * v0)
+
+
+class ModeHead(nn.Module):
+    """The multi-modal parts a kinematic model adds for K > 1 modes (module docstring).
+
+    forward(ctx (B, C), batch, decode, kinematic, attention) -> ModelOutput with ``modes``: decode(dec_in
+    (B*K, C + E)) -> (decoder states (B*K, T_f, D), raw controls (B*K, T_f, 2)) is the model's own decoder
+    and control head, kinematic its ``KinematicLayer``; xy / controls / extra["states"] are the most likely
+    mode's, extra holds the logits. loss(out, batch, window_loss): the objective (:func:`mode_loss`).
+
+    expand(ctx (B, C)) -> (B*K, C + E) decoder input (window-major: row b*K + k is mode k of window b);
+    logits(ctx (B, C)) -> dict of logits ("mode_logits" (B, K) for free modes; "lateral_logits" (B, 3),
+    "braking_logits" (B, 2) for maneuver modes; the model returns them in ``ModelOutput.extra``); log_prob(logits) -> (B, K); scale(dec (B*K, T_f, D)) -> (B*K, T_f, 2) m."""
+
+    def __init__(self, ctx_size: int, decoder_size: int, modes: int, kind: str):
+        super().__init__()
+        check_modes(modes, kind)
+        self.modes, self.kind = modes, kind
+        self.embed = nn.Embedding(modes, MODE_EMBED_SIZE)
+        self.scale_head = nn.Sequential(nn.Linear(decoder_size, 64), nn.GELU(), nn.Linear(64, 2))
+        nn.init.zeros_(self.scale_head[2].weight)
+        nn.init.constant_(self.scale_head[2].bias, math.log(math.e - 1.0))  # softplus -> 1 m at the start
+
+        def mlp(n_out: int) -> nn.Module:
+            return nn.Sequential(nn.Linear(ctx_size, ctx_size), nn.GELU(), nn.Linear(ctx_size, n_out))
+
+        if kind == "free":
+            self.mode_logits = mlp(modes)
+        else:
+            self.lat_logits = mlp(len(MANEUVERS))
+            self.brake_logits = mlp(2)
+            lat, brake = zip(*MANEUVER_MODES)
+            self.register_buffer("mode_lateral", torch.tensor(lat, dtype=torch.int64), persistent=False)
+            self.register_buffer("mode_braking", torch.tensor(brake, dtype=torch.bool), persistent=False)
+
+    def forward(self, ctx: torch.Tensor, batch: WindowBatch,
+                decode: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]], kinematic: nn.Module,
+                attention: list[torch.Tensor] | None) -> ModelOutput:
+        dec, u = decode(self.expand(ctx))
+        init = batch.init_state.repeat_interleave(self.modes, 0)
+        xy, states, controls = kinematic(u, init, batch.dt_s)
+        logits = self.logits(ctx)
+        modes = self.modes_of(xy, controls, states, self.scale(dec), self.log_prob(logits))
+        b = torch.arange(ctx.shape[0], device=ctx.device)
+        k = modes.prob.argmax(1)
+        return ModelOutput(xy=modes.xy[b, k], controls=modes.controls[b, k], attention=attention,
+                           extra={"states": modes.states[b, k], **logits}, modes=modes)
+
+    def loss(self, out: ModelOutput, batch: WindowBatch,
+             window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        return mode_loss(out.modes, out.extra, batch, self.kind, window_loss)
+
+    @property
+    def extra_input(self) -> int:
+        """How much wider the decoder input is (the mode embedding)."""
+        return MODE_EMBED_SIZE
+
+    def expand(self, ctx: torch.Tensor) -> torch.Tensor:
+        B, K = ctx.shape[0], self.modes
+        emb = self.embed.weight[None].expand(B, K, -1)
+        return torch.cat((ctx[:, None].expand(B, K, ctx.shape[-1]), emb), -1).reshape(B * K, -1)
+
+    def logits(self, ctx: torch.Tensor) -> dict[str, torch.Tensor]:
+        if self.kind == "free":
+            return {"mode_logits": self.mode_logits(ctx)}
+        return {"lateral_logits": self.lat_logits(ctx), "braking_logits": self.brake_logits(ctx)}
+
+    def log_prob(self, logits: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.kind == "free":
+            return F.log_softmax(logits["mode_logits"], -1)
+        lat = F.log_softmax(logits["lateral_logits"], -1)[:, self.mode_lateral]  # (B, K)
+        brake = F.log_softmax(logits["braking_logits"], -1)[:, self.mode_braking.long()]
+        return lat + brake
+
+    def scale(self, dec: torch.Tensor) -> torch.Tensor:
+        return F.softplus(self.scale_head(dec.detach())) + MIN_SCALE_M
+
+    def modes_of(self, xy: torch.Tensor, controls: torch.Tensor, states: torch.Tensor, scale: torch.Tensor,
+                 log_prob: torch.Tensor) -> Modes:
+        """Modes from the flat (B*K, T_f, 2) rollouts and scales and the (B, K) log-probabilities."""
+        B, K = log_prob.shape
+        shp = (B, K, *xy.shape[1:])
+        lateral = braking = None
+        if self.kind == "maneuver":
+            lateral = self.mode_lateral[None].expand(B, K)
+            braking = self.mode_braking[None].expand(B, K)
+        return Modes(xy=xy.view(shp), prob=log_prob.exp(), controls=controls.view(shp), states=states.view(shp),
+                     scale=scale.view(shp), lateral=lateral, braking=braking)
+
+
+def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch, kind: str,
+              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+              ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The multi-modal objective (module docstring). logits: ``ModeHead.logits``. window_loss(xy (B, K, T_f, 2), controls (B, K, T_f, 2))
+    -> (B, K): the model's own single-mode loss per window and mode."""
+    B, K = modes.prob.shape
+    b = torch.arange(B, device=modes.xy.device)
+    dist = window_loss(modes.xy, modes.controls)  # (B, K)
+    if kind == "free":
+        win = dist.detach().argmin(1)
+        w = torch.full_like(dist, WTA_EPS / max(K - 1, 1))
+        w[b, win] = 1.0 - WTA_EPS if K > 1 else 1.0
+        reg = (w * dist).sum(1).mean()
+        cls = F.cross_entropy(logits["mode_logits"], win)
+    else:
+        brake = braking_label(batch)
+        win = batch.maneuver * 2 + brake.long()  # index into MANEUVER_MODES
+        reg = dist[b, win].mean()
+        cls = (F.cross_entropy(logits["lateral_logits"], batch.maneuver)
+               + F.cross_entropy(logits["braking_logits"], brake.long()))
+    scale = modes.scale[b, win]  # (B, T_f, 2)
+    err = (batch.fut_xy - modes.xy[b, win].detach()).abs()
+    nll = (torch.log(2.0 * scale) + err / scale).mean()
+    total = reg + NLL_WEIGHT * nll + CLS_WEIGHT * cls
+    parts = {"reg": float(reg.detach()), "nll": float(nll.detach()), "cls": float(cls.detach()),
+             "loss": float(total.detach())}
+    return total, parts
