@@ -299,7 +299,8 @@ class Metric:
     table: the metrics.md table it is shown in (``TABLES``). per_window(inputs) -> (N,) values (float or
     bool), or None where the metric does not apply. agg: "mean" (shares of bool values too), "rms"
     (sqrt of the mean of squares) or "max". per_maneuver: also reported per maneuver class.
-    interval: a 95 % bootstrap interval is reported, and one for the paired difference to CV."""
+    interval: a 95 % bootstrap interval is reported, and one for the paired difference to CV. digits:
+    decimals in metrics.md."""
 
     key: tuple[str, ...]
     label: str
@@ -308,6 +309,7 @@ class Metric:
     agg: str = "mean"
     per_maneuver: bool = False
     interval: bool = False
+    digits: int = 3
 
     def __post_init__(self) -> None:
         if self.agg not in AGGREGATES:
@@ -373,7 +375,8 @@ METRICS: tuple[Metric, ...] = (
            lambda e: e.feas["max_abs_yaw_rate"], agg="max"),
     Metric(("attention", "entropy_layer1"), "layer 1", "E", lambda e: e.attention_entropy(1)),
     Metric(("attention", "entropy_layer2"), "layer 2", "E", lambda e: e.attention_entropy(2)),
-    Metric(("modes",), "K", "M", lambda e: torch.full((e.pred_xy.shape[0],), float(e.n_modes)), agg="max"),
+    Metric(("modes",), "K", "M", lambda e: torch.full((e.pred_xy.shape[0],), float(e.n_modes)), agg="max",
+           digits=0),
     Metric(("min_ade",), "minADE_K", "M", lambda e: e.mode_err.mean(2).amin(1), per_maneuver=True),
     Metric(("min_fde",), "minFDE_K", "M", lambda e: e.mode_err[:, :, -1].amin(1), per_maneuver=True, interval=True),
     Metric(("miss_rate",), f"miss rate ({MISS_THRESHOLD_M:g} m)", "M",

@@ -1,15 +1,17 @@
 """Multi-modal prediction for the kinematic models: K control sequences with their probabilities, each
 rolled out through the kinematic layer, so every mode is physically feasible by construction.
 
-Shapes: B windows, K modes, T_f future steps, C context size, D decoder width, E mode-embedding size.
+Shapes: B windows, K modes, T_f future steps, C context size, D decoder width.
 
-How a model with ``modes = K > 1`` decodes (``ModeHead``):
-    context (B, C) -> [context ; mode embedding e_k] for k = 0..K-1 -> (B*K, C + E) -> the model's own
-    decoder and control head -> raw controls (B*K, T_f, 2) -> KinematicLayer (bounded, rolled out from the
-    observed state at t0) -> xy (B, K, T_f, 2)
-    a per-step Laplace scale of each mode's positions (B, K, T_f, 2) from the decoder states
-    mode probabilities (B, K) from the context
-With ``modes = 1`` no ``ModeHead`` exists and the model is exactly its single-mode preset.
+How a model with ``modes = K > 1`` decodes (``ModeHead``; MTP-style, Cui et al. 2019: one network, K
+outputs): its own encoder, interaction and decoder run once per window; its control head is K times wider,
+    decoder states (B, T_f, D) -> control head -> raw controls (B, T_f, K, 2) -> (B*K, T_f, 2)
+    -> KinematicLayer (bounded, rolled out from the observed state at t0) -> xy (B, K, T_f, 2)
+    decoder states -> per-step Laplace scale of each mode's position (B, K, T_f, 2)
+    context (B, C) -> mode probabilities (B, K)
+so a multi-modal model costs about what its single-mode preset costs (a decoder per mode measured 3-4x
+slower per training step on 2 CPU cores). With ``modes = 1`` no ``ModeHead`` exists and the model is
+exactly its single-mode preset.
 
 Two kinds of modes (``MODE_KINDS``):
 * ``"free"``: K learned modes. Objective: winner-takes-all regression plus mode classification (MTP /
@@ -55,7 +57,10 @@ BRAKE_RATIO = 0.8
 WTA_EPS = 0.05
 NLL_WEIGHT = 0.1
 CLS_WEIGHT = 0.5
-MODE_EMBED_SIZE = 16
+#: std of the initial weights of a K-mode control head: a head of zeros would give K identical modes
+#: that receive identical gradients forever (no winner-takes-all split could ever start); this small
+#: spread breaks the tie while every mode still starts within centimetres of constant velocity
+MODE_HEAD_INIT_STD = 1e-3
 #: floor of the Laplace scale, m (an exact fit must not send the NLL to -inf)
 MIN_SCALE_M = 0.02
 
@@ -79,23 +84,23 @@ def braking_label(batch: WindowBatch, ratio: float = BRAKE_RATIO) -> torch.Tenso
 
 
 class ModeHead(nn.Module):
-    """The multi-modal parts a kinematic model adds for K > 1 modes (module docstring).
+    """The multi-modal parts a kinematic model adds for K > 1 modes (module docstring); the model's own
+    control head is K times wider (``control_outputs``).
 
-    forward(ctx (B, C), batch, decode, kinematic, attention) -> ModelOutput with ``modes``: decode(dec_in
-    (B*K, C + E)) -> (decoder states (B*K, T_f, D), raw controls (B*K, T_f, 2)) is the model's own decoder
-    and control head, kinematic its ``KinematicLayer``; xy / controls / extra["states"] are the most likely
-    mode's, extra holds the logits. loss(out, batch, window_loss): the objective (:func:`mode_loss`).
+    forward(ctx (B, C), batch, decode, kinematic, attention) -> ModelOutput with ``modes``: decode(ctx) ->
+    (decoder states (B, T_f, D), raw controls (B, T_f, 2K)) is the model's own decoder and control head,
+    kinematic its ``KinematicLayer``; xy / controls / extra["states"] are the most likely mode's, extra
+    holds the logits. loss(out, batch, window_loss): the objective (:func:`mode_loss`).
 
-    expand(ctx (B, C)) -> (B*K, C + E) decoder input (window-major: row b*K + k is mode k of window b);
     logits(ctx (B, C)) -> dict of logits ("mode_logits" (B, K) for free modes; "lateral_logits" (B, 3),
-    "braking_logits" (B, 2) for maneuver modes; the model returns them in ``ModelOutput.extra``); log_prob(logits) -> (B, K); scale(dec (B*K, T_f, D)) -> (B*K, T_f, 2) m."""
+    "braking_logits" (B, 2) for maneuver modes; the model returns them in ``ModelOutput.extra``);
+    log_prob(logits) -> (B, K); scale(dec (B, T_f, D)) -> (B, K, T_f, 2) m."""
 
     def __init__(self, ctx_size: int, decoder_size: int, modes: int, kind: str):
         super().__init__()
         check_modes(modes, kind)
         self.modes, self.kind = modes, kind
-        self.embed = nn.Embedding(modes, MODE_EMBED_SIZE)
-        self.scale_head = nn.Sequential(nn.Linear(decoder_size, 64), nn.GELU(), nn.Linear(64, 2))
+        self.scale_head = nn.Sequential(nn.Linear(decoder_size, 64), nn.GELU(), nn.Linear(64, 2 * modes))
         nn.init.zeros_(self.scale_head[2].weight)
         nn.init.constant_(self.scale_head[2].bias, math.log(math.e - 1.0))  # softplus -> 1 m at the start
 
@@ -111,15 +116,28 @@ class ModeHead(nn.Module):
             self.register_buffer("mode_lateral", torch.tensor(lat, dtype=torch.int64), persistent=False)
             self.register_buffer("mode_braking", torch.tensor(brake, dtype=torch.bool), persistent=False)
 
+    @staticmethod
+    def init_control_head(head: nn.Linear) -> None:
+        """Initialise a K-mode control head (``MODE_HEAD_INIT_STD``, zero bias)."""
+        nn.init.normal_(head.weight, std=MODE_HEAD_INIT_STD)
+        nn.init.zeros_(head.bias)
+
     def forward(self, ctx: torch.Tensor, batch: WindowBatch,
                 decode: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]], kinematic: nn.Module,
                 attention: list[torch.Tensor] | None) -> ModelOutput:
-        dec, u = decode(self.expand(ctx))
-        init = batch.init_state.repeat_interleave(self.modes, 0)
+        B, K, T = ctx.shape[0], self.modes, batch.t_fut
+        dec, u = decode(ctx)  # (B, T_f, D), (B, T_f, 2K)
+        u = u.view(B, T, K, 2).transpose(1, 2).reshape(B * K, T, 2)
+        init = batch.init_state.repeat_interleave(K, 0)
         xy, states, controls = kinematic(u, init, batch.dt_s)
         logits = self.logits(ctx)
-        modes = self.modes_of(xy, controls, states, self.scale(dec), self.log_prob(logits))
-        b = torch.arange(ctx.shape[0], device=ctx.device)
+        shp = (B, K, T, 2)
+        lateral = braking = None
+        if self.kind == "maneuver":
+            lateral, braking = self.mode_lateral[None].expand(B, K), self.mode_braking[None].expand(B, K)
+        modes = Modes(xy=xy.view(shp), prob=self.log_prob(logits).exp(), controls=controls.view(shp),
+                      states=states.view(shp), scale=self.scale(dec), lateral=lateral, braking=braking)
+        b = torch.arange(B, device=ctx.device)
         k = modes.prob.argmax(1)
         return ModelOutput(xy=modes.xy[b, k], controls=modes.controls[b, k], attention=attention,
                            extra={"states": modes.states[b, k], **logits}, modes=modes)
@@ -127,16 +145,6 @@ class ModeHead(nn.Module):
     def loss(self, out: ModelOutput, batch: WindowBatch,
              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> tuple[torch.Tensor, dict]:
         return mode_loss(out.modes, out.extra, batch, self.kind, window_loss)
-
-    @property
-    def extra_input(self) -> int:
-        """How much wider the decoder input is (the mode embedding)."""
-        return MODE_EMBED_SIZE
-
-    def expand(self, ctx: torch.Tensor) -> torch.Tensor:
-        B, K = ctx.shape[0], self.modes
-        emb = self.embed.weight[None].expand(B, K, -1)
-        return torch.cat((ctx[:, None].expand(B, K, ctx.shape[-1]), emb), -1).reshape(B * K, -1)
 
     def logits(self, ctx: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.kind == "free":
@@ -151,19 +159,10 @@ class ModeHead(nn.Module):
         return lat + brake
 
     def scale(self, dec: torch.Tensor) -> torch.Tensor:
-        return F.softplus(self.scale_head(dec.detach())) + MIN_SCALE_M
-
-    def modes_of(self, xy: torch.Tensor, controls: torch.Tensor, states: torch.Tensor, scale: torch.Tensor,
-                 log_prob: torch.Tensor) -> Modes:
-        """Modes from the flat (B*K, T_f, 2) rollouts and scales and the (B, K) log-probabilities."""
-        B, K = log_prob.shape
-        shp = (B, K, *xy.shape[1:])
-        lateral = braking = None
-        if self.kind == "maneuver":
-            lateral = self.mode_lateral[None].expand(B, K)
-            braking = self.mode_braking[None].expand(B, K)
-        return Modes(xy=xy.view(shp), prob=log_prob.exp(), controls=controls.view(shp), states=states.view(shp),
-                     scale=scale.view(shp), lateral=lateral, braking=braking)
+        """(B, T_f, D) decoder states (detached: the NLL trains the scales only) -> (B, K, T_f, 2) m."""
+        B, T = dec.shape[:2]
+        raw = self.scale_head(dec.detach()).view(B, T, self.modes, 2).transpose(1, 2)
+        return F.softplus(raw) + MIN_SCALE_M
 
 
 def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch, kind: str,

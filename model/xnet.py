@@ -181,9 +181,8 @@ class XNet(TrajectoryModel):
                                    cfg.negative_slope)
         ctx_size = cfg.encoder_size + cfg.interaction_size
         self.mode_head = ModeHead(ctx_size, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
-        extra_in = self.mode_head.extra_input if self.mode_head is not None else 0
-        self.decoder = _rnn(cfg.decoder, ctx_size + extra_in, cfg.decoder_size, cfg)
-        self.head = nn.Linear(cfg.decoder_size, 2)
+        self.decoder = _rnn(cfg.decoder, ctx_size, cfg.decoder_size, cfg)
+        self.head = nn.Linear(cfg.decoder_size, 2 * cfg.modes)  # 2 outputs per mode
         self.kinematic = KinematicLayer() if cfg.kinematic else None
         # X-TRAJ "delta": the head's output is a standardised per-step displacement (target normalisation
         # fitted on the train split), so an untrained net starts at the data's mean motion instead of
@@ -237,7 +236,7 @@ class XNet(TrajectoryModel):
         return ModelOutput(xy=out, attention=att)
 
     def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """ctx (N, 1, C') -> (decoder states (N, T_f, H_dec), head output (N, T_f, 2))."""
+        """ctx (B, 1, C) -> (decoder states (B, T_f, H_dec), head output (B, T_f, 2 * modes))."""
         dec, _ = self.decoder(ctx, steps=t_fut)
         out = self.head(dec)
         if self.cfg.output_activation:

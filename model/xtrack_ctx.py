@@ -235,11 +235,12 @@ class XTrackCtx(TrajectoryModel):
         self.drop = nn.Dropout(cfg.dropout)
         ctx = H + (H if n_layers or self.gat is not None else 0)
         self.mode_head = ModeHead(ctx, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
-        extra_in = self.mode_head.extra_input if self.mode_head is not None else 0
-        self.decoder = nn.LSTM(ctx + extra_in, cfg.decoder_size, batch_first=True)
-        self.head = nn.Linear(cfg.decoder_size, 2)
+        self.decoder = nn.LSTM(ctx, cfg.decoder_size, batch_first=True)
+        self.head = nn.Linear(cfg.decoder_size, 2 * cfg.modes)  # (a_lon, yaw rate) per mode
         nn.init.zeros_(self.head.weight)  # residual controls: untrained = zero controls = constant velocity
         nn.init.zeros_(self.head.bias)
+        if self.mode_head is not None:
+            self.mode_head.init_control_head(self.head)
         self.register_buffer("control_scale", torch.tensor(cfg.control_scales, dtype=torch.float32))
         self.kinematic = KinematicLayer(float64=True)
 
@@ -286,9 +287,9 @@ class XTrackCtx(TrajectoryModel):
         return ModelOutput(xy=xy, controls=controls, attention=att or None, extra={"states": states})
 
     def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """ctx (N, C') -> (decoder states (N, T_f, D), raw controls (N, T_f, 2) in physical units)."""
+        """ctx (B, C) -> (decoder states (B, T_f, D), raw controls (B, T_f, 2 * modes) in physical units)."""
         dec, _ = self.decoder(ctx[:, None, :].expand(-1, t_fut, -1))
-        return dec, self.head(dec) * self.control_scale
+        return dec, self.head(dec) * self.control_scale.repeat(self.cfg.modes)
 
     def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""

@@ -313,8 +313,8 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
             "models": models, **({"seed_spread": spread} if spread else {})}
 
 
-def _fmt(v) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
+def _fmt(v, digits: int = 3) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
 
 
 def _md_table(header: list[str], rows: list[list[str]]) -> str:
@@ -361,7 +361,7 @@ def render_markdown(report: dict) -> str:
                 rows.append(row)
         else:
             head = ["Model", "windows", *[m.label for m in mets]]
-            rows = [[r["model"], str(r["n_windows"]), *[_fmt(_get(r, m.key)) for m in mets]] for r in ms]
+            rows = [[r["model"], str(r["n_windows"]), *[_fmt(_get(r, m.key), m.digits) for m in mets]] for r in ms]
         parts.append(f"## Table {tkey}: {title}\n\n{_md_table(head, rows)}\n")
     ivl = [m for m in METRICS if m.interval]
     bs = report.get("bootstrap", {})

@@ -136,6 +136,8 @@ def test_predict_contract_and_source_coordinates(data, run_a):
     assert df.columns[: len(schema.PREDICTIONS)] == schema.names(schema.PREDICTIONS)
     assert {schema.A_LON_MPS2, schema.YAW_RATE_RPS} <= set(df.columns)  # X-TRACK outputs controls
     assert df.height == 5 * 25 and set(df[schema.MODEL]) == {"a"}
+    # single-mode contract: every row is mode 0 with probability 1
+    assert df[schema.MODE].unique().to_list() == [0] and df[schema.MODE_PROB].unique().to_list() == [1.0]
     assert meta["stage"] == "predict" and meta["split"] == "test" and meta["windows"] == io.hash_file(data["windows"])
     assert df[schema.STEP].min() == 1 and df[schema.STEP].max() == 25
     assert np.allclose(df[schema.T_S].to_numpy(), df[schema.STEP].to_numpy() * 0.2)
@@ -280,3 +282,113 @@ def test_different_window_sets_warn_but_evaluate(data):
     rep = json.loads((d / "rep_mixed" / "metrics.json").read_text())
     assert rep["same_window_set"] is False
     assert {m["model"]: m["n_windows"] for m in rep["models"]} == {"ca": 10, "cv": 5}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Multi-modal: train --modes, the predictions contract with modes, evaluate's multi-modal metrics.
+@pytest.fixture(scope="module")
+def run_modes(data) -> dict[str, Path]:
+    return {"free": _train(data, "mm", "--modes", 3), "maneuver": _train(data, "man", "--mode-kind", "maneuver")}
+
+
+def _by_window(df: pl.DataFrame) -> pl.DataFrame:
+    return df.group_by(schema.TRACK_ID, schema.T0_FRAME, schema.MODE).agg(
+        pl.col(schema.MODE_PROB).first(), pl.col(schema.MODE_PROB).n_unique().alias("n_prob"), pl.len().alias("n"))
+
+
+def test_train_modes_records_the_multi_modal_model(run_modes):
+    from xtrack.model.registry import preset
+
+    cfg = json.loads((run_modes["free"] / "train_config.json").read_text())
+    assert cfg["train"]["modes"] == 3 and cfg["model"]["modes"] == 3 and cfg["model"]["mode_kind"] == "free"
+    assert torch.load(run_modes["free"] / "best.pt", weights_only=True)["config"]["modes"] == 3
+    # --mode-kind maneuver implies its 6 modes; the preset itself stays the paper's single-mode model
+    cfg = json.loads((run_modes["maneuver"] / "train_config.json").read_text())
+    assert (cfg["model"]["modes"], cfg["model"]["mode_kind"]) == (6, "maneuver")
+    assert preset(MODEL).modes == 1
+
+
+def test_predict_writes_every_mode_most_likely_first(data, run_modes):
+    out = data["dir"] / "pred_mm.parquet"
+    _ok(["predict", run_modes["free"], data["windows"], "--out", out, "--split", "all"])
+    df, _ = io.read_parquet(out)
+    assert df.height == 40 * 3 * 25
+    w = _by_window(df)
+    assert (w["n"] == 25).all() and (w["n_prob"] == 1).all()  # one probability per (window, mode)
+    per = w.group_by(schema.TRACK_ID, schema.T0_FRAME).agg(
+        pl.col(schema.MODE_PROB).sum().alias("total"), pl.col(schema.MODE).sort().alias("modes"),
+        pl.col(schema.MODE_PROB).sort_by(schema.MODE).alias("p"))
+    assert np.allclose(per["total"].to_numpy(), 1.0, atol=1e-12, rtol=0)  # sums to 1 per window
+    assert all(m == [0, 1, 2] for m in per["modes"].to_list())
+    assert all(all(a >= b for a, b in zip(p, p[1:])) for p in per["p"].to_list())  # most likely first
+    assert (df[schema.SCALE_X_LOCAL_M] > 0).all() and (df[schema.SCALE_Y_LOCAL_M] > 0).all()
+    # every mode's controls within the bounds; mode 0 is the model's point forecast
+    assert (df[schema.A_LON_MPS2].abs() <= schema.A_LON_MAX_MPS2).all()
+    assert (df[schema.YAW_RATE_RPS].abs() <= schema.YAW_RATE_MAX_RPS).all()
+    from xtrack.pipeline.checkpoint import load_model
+
+    b, idx, _ = load_windows(data["windows"])
+    model = load_model(run_modes["free"])
+    with torch.no_grad():
+        xy = model(b).xy.numpy()
+    order = idx.with_row_index("i").sort(schema.TRACK_ID, schema.T0_FRAME)["i"].to_numpy()
+    m0 = df.filter(pl.col(schema.MODE) == 0).sort(schema.TRACK_ID, schema.T0_FRAME, schema.STEP)
+    assert np.allclose(m0[schema.X_LOCAL_M].to_numpy().reshape(-1, 25), xy[order, :, 0], atol=1e-4)
+
+
+def test_evaluate_scores_mode_0_and_every_mode(data, run_modes):
+    d = data["dir"]
+    paths = {}
+    for kind, run in run_modes.items():
+        paths[kind] = d / f"pred_{kind}_all.parquet"
+        _ok(["predict", run, data["windows"], "--out", paths[kind], "--name", kind, "--split", "all"])
+    cv = d / "pred_cv_modes.parquet"
+    _ok(["predict", "cv", data["windows"], "--out", cv, "--split", "all"])
+    out = d / "report_modes"
+    r = _ok(["evaluate", cv, *paths.values(), "--windows", data["windows"], "--out", out])
+    assert "Table M" in r.stdout and (out / "reliability.png").stat().st_size > 1000
+    rep = {m["model"]: m for m in json.loads((out / "metrics.json").read_text())["models"]}
+    assert (rep["cv"]["modes"], rep["free"]["modes"], rep["maneuver"]["modes"]) == (1, 3, 6)
+    assert rep["cv"]["min_ade"] == rep["cv"]["ade"] and "reliability" not in rep["cv"]
+    # the point metrics are mode 0's: evaluating mode 0 alone as a single-mode file gives the same ADE
+    df, meta = io.read_parquet(paths["free"])
+    only0 = d / "pred_free_mode0.parquet"
+    io.write_parquet(df.filter(pl.col(schema.MODE) == 0).with_columns(pl.lit(1.0).alias(schema.MODE_PROB),
+                                                                      pl.lit("free0").alias(schema.MODEL)), only0, meta)
+    _ok(["evaluate", only0, "--windows", data["windows"], "--out", d / "report_mode0"])
+    m0 = json.loads((d / "report_mode0" / "metrics.json").read_text())["models"][0]
+    for k in ("ade", "fde"):
+        assert rep["free"][k] == m0[k]
+    assert rep["free"]["min_ade"] <= rep["free"]["ade"] and rep["free"]["min_fde"] <= rep["free"]["fde"]
+    assert rep["free"]["nll"] is not None and rep["free"].get("maneuver_brier") is None
+    assert "modes" in rep["free"]["reliability"] and "maneuver" not in rep["free"]["reliability"]
+    # maneuver-conditioned modes give a maneuver probability: its Brier score and the class-frequency one
+    man = rep["maneuver"]
+    assert 0.0 <= man["maneuver_brier"] <= 2.0 and man["maneuver_brier_climatology"] is not None
+    assert sum(man["reliability"]["maneuver"]["n"]) == 40 * 3  # every window and class
+    df, _ = io.read_parquet(paths["maneuver"])
+    kinds = df.group_by(schema.TRACK_ID, schema.T0_FRAME).agg(
+        pl.struct(schema.MODE_MANEUVER, schema.MODE_BRAKING).unique().len().alias("n"))
+    assert (kinds["n"] == 6).all()  # each window: the 6 (lateral, braking) modes
+
+
+def test_bad_mode_options_and_probabilities_exit_2(data, run_modes):
+    d, w = data["dir"], data["windows"]
+    _fails(["train", w, "--model", "x-traj", "--modes", 3, "--out", d / "runs" / "bad_traj"],
+           "kinematic layer", d / "runs" / "bad_traj")
+    _fails(["train", w, "--model", MODEL, "--mode-kind", "maneuver", "--modes", 4, "--out", d / "runs" / "bad_k"],
+           "6 modes", d / "runs" / "bad_k")
+    _fails(["train", w, "--model", MODEL, "--modes", 0, "--out", d / "runs" / "bad_0"], "out of range",
+           d / "runs" / "bad_0")
+    src = d / "pred_free_all.parquet"
+    if not src.exists():
+        _ok(["predict", run_modes["free"], w, "--out", src, "--name", "free", "--split", "all"])
+    df, meta = io.read_parquet(src)
+    for name, bad_df, needle in (
+        ("sum", df.with_columns(pl.col(schema.MODE_PROB) * 0.9), "do not sum to 1"),
+        ("order", df.with_columns((2 - pl.col(schema.MODE)).alias(schema.MODE)), "most likely first"),
+        ("gap", df.filter(pl.col(schema.MODE) != 1), "incomplete predictions"),
+    ):
+        bad = d / f"pred_bad_{name}.parquet"
+        io.write_parquet(bad_df, bad, meta)
+        _fails(["evaluate", bad, "--windows", w, "--out", d / f"rep_bad_{name}"], needle, d / f"rep_bad_{name}")

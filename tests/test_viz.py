@@ -427,3 +427,70 @@ def test_blueprint_builds_for_many_targets_with_and_without_attention():
     bounds = {t: view_box(0.2, True) for t in range(30)}
     assert build_blueprint(list(range(30)), "xt", bounds) is not None
     assert build_blueprint([3], None, None) is not None
+
+
+# ----------------------------------------------------------------------------------------------------
+# Multi-modal predictions: each mode a line, opacity / width from its probability, the probability in
+# its label.
+@pytest.fixture(scope="module")
+def modes_rec(data) -> dict:
+    run = data["dir"] / "runs" / "mm"
+    train(data["windows"], run, TrainConfig(model="x-track-lstm-lstm", modes=3, epochs=1, batch_size=32,
+                                            device="cpu"))
+    pred = data["dir"] / "mm.parquet"
+    predict(data["windows"], pred, PredictConfig(source=str(run), split="all"))
+    args = ["viz", "--windows", data["windows"], "--out", data["dir"] / "modes.rrd", "--scenarios", 4,
+            "--predictions", data["preds"][0], "--predictions", pred, "--no-sidecars"]
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    chunks = _chunks(data["dir"] / "modes.rrd")
+    return {"chunks": chunks, "entities": {c.entity_path for c in chunks}, "pred": pl.read_parquet(pred)}
+
+
+def _strip_rows(chunks, path: str) -> list[dict]:
+    """Every non-empty row of the LineStrips2D logged at ``path``: frame, labels, colors, radii."""
+    rows = []
+    for c in chunks:
+        if c.entity_path != path:
+            continue
+        rb = c.to_record_batch()
+        if "LineStrips2D:strips" not in rb.schema.names:
+            continue
+        cols = {k: rb.column(f"LineStrips2D:{k}").to_pylist() if f"LineStrips2D:{k}" in rb.schema.names else None
+                for k in ("strips", "labels", "colors", "radii")}
+        for i, f in enumerate(rb.column("frame").to_pylist()):
+            if cols["strips"][i]:
+                rows.append({"frame": f, **{k: None if v is None else v[i] for k, v in cols.items()}})
+    return rows
+
+
+def test_recording_with_modes_has_one_entity_per_mode(data, modes_rec):
+    ents = modes_rec["entities"]
+    for t in set(_selected(data)[schema.TRACK_ID].to_list()):
+        assert _children(ents, f"/world/predictions/{t}/") == {"cv", "mm", "ground_truth"}
+        # the most likely mode at the model's entity, the others below it; cv (single-mode) has none
+        assert _children(ents, f"/world/predictions/{t}/mm/") == {"mode1", "mode2"}
+        assert not _children(ents, f"/world/predictions/{t}/cv/")
+        notes = [x for c in modes_rec["chunks"] if c.entity_path == f"/notes/{t}"
+                 for row in c.to_record_batch().column("TextDocument:text").to_pylist() for x in row or []]
+        assert notes and all("**Modes of mm**" in x and "**Modes of cv**" not in x for x in notes)
+
+
+def test_mode_lines_carry_their_probability(data, modes_rec):
+    sel = _selected(data)
+    row = sel.row(0, named=True)
+    tid, t0 = row[schema.TRACK_ID], row[schema.T0_FRAME]
+    pred = modes_rec["pred"].filter((pl.col(schema.TRACK_ID) == tid) & (pl.col(schema.T0_FRAME) == t0)
+                                    & (pl.col(schema.STEP) == 1))
+    probs = dict(zip(pred[schema.MODE].to_list(), pred[schema.MODE_PROB].to_list()))
+    alphas, radii = [], []
+    for k, path in enumerate([f"/world/predictions/{tid}/mm"] + [f"/world/predictions/{tid}/mm/mode{j}"
+                                                                  for j in (1, 2)]):
+        (r,) = [r for r in _strip_rows(modes_rec["chunks"], path) if r["frame"] == t0]
+        assert r["labels"] == [("mm" if k == 0 else f"mm mode {k}") + f": p={probs[k]:.2f}"]
+        alphas.append(r["colors"][0] & 0xFF)  # RGBA packed as 0xRRGGBBAA
+        radii.append(r["radii"][0])
+        assert alphas[-1] == round(255 * (0.25 + 0.75 * probs[k]))
+        assert radii[-1] == pytest.approx(0.03 + 0.12 * probs[k], rel=1e-6)
+    # most likely first: opacity and width never grow with the mode number
+    assert alphas == sorted(alphas, reverse=True) and radii == sorted(radii, reverse=True)

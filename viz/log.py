@@ -335,10 +335,25 @@ def _attention_table(scene: Scene, i: int) -> list[str]:
     return lines
 
 
+def _modes_lines(scene: Scene, i: int, n_modes: list[int]) -> list[str]:
+    """Markdown lines: per multi-modal model, window i's mode probabilities and its best-of-K errors."""
+    lines = []
+    for m, name in enumerate(scene.models):
+        p = scene.mode_prob[m, i, : n_modes[m]] if n_modes[m] > 1 else None
+        if p is None or not np.isfinite(p).all():
+            continue
+        d = np.hypot(*(scene.mode_xy[m, i, : n_modes[m]] - scene.batch.fut_xy[i].double().numpy()).transpose(2, 0, 1))
+        lines += ["", f"**Modes of {name}** (p, most likely first): " + ", ".join(f"{v:.2f}" for v in p)
+                  + f"; minADE {d.mean(-1).min():.2f} m, minFDE {d[:, -1].min():.2f} m"]
+    return lines
+
+
 def log_notes(rec: rr.RecordingStream, scene: Scene) -> int:
-    """Markdown per target at each of its t0: scenario, maneuver, per-model ADE/FDE and the attention."""
+    """Markdown per target at each of its t0: scenario, maneuver, per-model ADE/FDE, the mode probabilities
+    of multi-modal models and the attention."""
     rate = scene.recording.frame_rate_hz
     ade, fde = errors_m(scene)
+    n_modes = _mode_counts(scene)
     idx = scene.index
     for i in range(idx.height):  # one document per window (N <= --scenarios)
         r = idx.row(i, named=True)
@@ -349,6 +364,7 @@ def log_notes(rec: rr.RecordingStream, scene: Scene) -> int:
         ]
         lines += [f"| {m} | {ade[k, i]:.2f} | {fde[k, i]:.2f} |" for k, m in enumerate(scene.models)
                   if math.isfinite(ade[k, i])]
+        lines += _modes_lines(scene, i, n_modes)
         lines += _attention_table(scene, i)
         rec.set_time("frame", sequence=int(r[schema.T0_FRAME]))
         rec.set_time("time", duration=int(r[schema.T0_FRAME]) / rate)
