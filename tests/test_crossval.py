@@ -96,3 +96,25 @@ def test_several_seeds_are_reported_each_and_as_a_spread(tmp_path):
     assert "Table F: spread over training seeds" in (wd / "report" / "metrics.md").read_text()
     bad = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(tmp_path / "cv2"), "--seeds", "0,0"])
     assert bad.exit_code == 2 and "--seeds" in bad.stderr
+
+
+def test_merge_predictions_keeps_every_mode_in_window_mode_step_order(tmp_path):
+    from xtrack.orchestrate.crossval import _merge_predictions
+    from xtrack.pipeline import io
+
+    def fold(track: int, seed: int) -> pl.DataFrame:
+        rows = [("r", track, 10, mode, (0.7, 0.3)[mode], step, 10 + step, 0.2 * step, float(step), 0.0,
+                 float(step), float(mode), "mm") for mode in (0, 1) for step in (1, 2, 3)]
+        df = pl.DataFrame(rows, schema=schema.names(schema.PREDICTIONS), orient="row")
+        return schema.conform(df, schema.PREDICTIONS).sample(fraction=1.0, shuffle=True, seed=seed)
+
+    paths = []
+    for k, track in enumerate((2, 1)):
+        paths.append(tmp_path / f"fold{k}.parquet")
+        io.write_parquet(fold(track, k), paths[-1], {"stage": "predict"})
+    _merge_predictions(paths, tmp_path / "merged.parquet")
+    m = pl.read_parquet(tmp_path / "merged.parquet")
+    assert m.height == 12
+    assert m.select(schema.TRACK_ID, schema.MODE, schema.STEP).rows() == [
+        (t, mode, s) for t in (1, 2) for mode in (0, 1) for s in (1, 2, 3)]
+    assert m.filter(pl.col(schema.MODE) == 1)[schema.MODE_PROB].unique().to_list() == [0.3]
