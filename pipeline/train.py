@@ -129,6 +129,11 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")
     if src_model is not None:
         cfg = replace(cfg, model=src_model)
+    src_cfg = ck.get("config") or {}
+    for f in ("modes", "mode_kind"):
+        if f in given and getattr(cfg, f) is not None and getattr(cfg, f) != src_cfg.get(f, getattr(cfg, f)):
+            raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
+                             f"{cfg.init} ({src_cfg.get(f)!r})")
     return cfg, ck, {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
 
 
@@ -226,7 +231,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     """The training loop of :func:`train` (inputs validated; inside the job's process group, if any)."""
     rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
     writer = rank == 0
-    from xtrack.model.registry import config_from_dict, preset
+    from xtrack.model.registry import config_from_dict
 
     seed_everything(cfg.seed)
     set_cuda_math(runtime.precision)
@@ -239,7 +244,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         if last_ck is not None and "train_state_dict" in last_ck:  # with a weight average: the raw weights
             model.load_state_dict(last_ck["train_state_dict"])
     else:
-        model_cfg = preset(cfg.model)
+        model_cfg = cfg.model_config()  # the preset, with --modes / --mode-kind applied
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
