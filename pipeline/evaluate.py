@@ -463,7 +463,7 @@ def plot_reliability(report: dict, path: Path) -> bool:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, metadata={"Software": None})
+    fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
     plt.close(fig)
     return True
 

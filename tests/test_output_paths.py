@@ -201,7 +201,7 @@ def test_own_outputs_are_replaced_and_nothing_else_is_touched(art, tmp_path):
             (rep / "my_notes.md").write_text("keep me\n")
     assert (rep / "my_notes.md").read_text() == "keep me\n"
     assert io.read_manifest(rep) == {"stage": "evaluate", "files": sorted(["metrics.json", "metrics.md",
-                                                                           "rmse_vs_horizon.png"])}
+                                                                           "reliability.png", "rmse_vs_horizon.png"])}
     assert sorted(p.name for p in rep.iterdir()) == sorted(
         [".xtrack-manifest.json", "metrics.json", "metrics.md", "my_notes.md", "rmse_vs_horizon.png"])
     # a report file the manifest does not list (the user's, in a folder xtrack wrote) is not replaced

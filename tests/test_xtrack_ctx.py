@@ -57,10 +57,12 @@ def test_untrained_model_is_constant_velocity_on_real_windows(name, us101_window
     with torch.no_grad():
         out = _untrained(name)(batch)
     cv = predict_baseline("cv", batch)
-    assert (out.xy - cv.xy).abs().max() < 1e-5
-    assert out.controls.abs().max() == 0.0
-    if out.modes is not None:  # multi-modal presets: every mode starts at CV
-        assert (out.modes.xy - cv.xy[:, None]).abs().max() < 1e-5
+    if out.modes is None:
+        assert (out.xy - cv.xy).abs().max() < 1e-5
+        assert out.controls.abs().max() == 0.0
+    else:  # multi-modal: a small random control head (MODE_HEAD_INIT_STD) splits the modes; each within cm of CV
+        assert (out.modes.xy - cv.xy[:, None]).abs().max() < 0.1
+        assert (out.modes.xy[:, 0] - out.modes.xy[:, 1]).abs().max() > 1e-4
 
 
 def test_untrained_model_is_constant_velocity_on_synthetic_windows():
