@@ -115,12 +115,15 @@ def models_cmd() -> None:
         mark = " (default)" if name == TrainConfig.model else ""
         typer.echo(f"{name}{mark}: arch {preset(name).arch}; recipe {r}")
     typer.echo(f"physics baselines (no training): {', '.join(BASELINES)}")
+    typer.echo("pretrained (no training): the shipped x-track-ctx trained on 5 h of simulated highway "
+               "(`xtrack predict pretrained WINDOWS`, `xtrack train WINDOWS --init pretrained`)")
 
 
 @app.command("predict")
 @guarded
 def predict_cmd(
-    source: Annotated[str, typer.Argument(help="run directory (uses best.pt) or baseline cv | ca | ctra")],
+    source: Annotated[str, typer.Argument(help="run directory (uses best.pt), .pt checkpoint, 'pretrained' (the shipped model) or "
+                                         "baseline cv | ca | ctra")],
     windows: Annotated[Path, typer.Argument(help="windows.parquet")],
     out: Annotated[Path, typer.Option("--out", "-o", help="predictions.parquet to write")],
     split: Annotated[str, typer.Option(help="train | val | test | all")] = "test",

@@ -9,12 +9,13 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, guarded
-from xtrack.orchestrate.run import DEFAULT_MODELS, DemoConfig
+from xtrack.orchestrate.run import DEFAULT_MODELS, DEMO_MODELS, DemoConfig
 from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
 
-_MODELS_HELP = "comma-separated presets and baselines (`xtrack models` lists them)"
+_MODELS_HELP = ("comma-separated presets and baselines (`xtrack models` lists them); 'pretrained' = the shipped "
+                "model, predicted without training")
 _B, _T, _D = BalanceConfig(), TrainConfig(), DemoConfig()
 
 
@@ -75,7 +76,7 @@ def demo_cmd(
     epochs: Annotated[int, typer.Option(help="training epochs per learned model")] = _D.epochs,
     max_minutes: Annotated[float, typer.Option(help="training wall-clock budget per model (a safety net; "
                                                     "the epoch limit normally ends training first)")] = _D.max_minutes,
-    models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEFAULT_MODELS),
+    models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEMO_MODELS),
     seed: Annotated[int, typer.Option(help="seed of the simulation, splits and training")] = _T.seed,
 ) -> None:
     """The built-in default: simulate a SUMO highway (highD format) and run every stage on it.

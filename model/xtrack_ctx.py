@@ -250,7 +250,7 @@ class XTrackCtx(TrajectoryModel):
         feats = context_features(batch)
         present = batch.hist_mask.any(-1)  # (B, S)
         rows = present.reshape(B * S).nonzero().squeeze(1)
-        x = self.inp(feats.reshape(B * S, T_h, -1).index_select(0, rows))
+        x = self.inp(feats.reshape(B * S, T_h, feats.shape[-1]).index_select(0, rows))
         x = F.gelu(x + self.role.weight.repeat(B, 1).index_select(0, rows)[:, None, :])  # (N, T_h, E)
         if isinstance(self.encoder, nn.LSTM):
             _, (h, _) = self.encoder(x)

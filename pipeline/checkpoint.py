@@ -81,6 +81,23 @@ def model_from_checkpoint(ckpt: dict, path: str | Path = "checkpoint") -> Trajec
     return model
 
 
+#: what a shipped (inference / fine-tuning) checkpoint keeps of a run's best.pt: no optimiser, scheduler or
+#: RNG state (those only resume a run, and are two thirds of the file)
+SHIPPED_KEYS = ("state_dict", "config", "train_config", "epoch", "metrics", "best_val_ade", "best_epoch",
+                "stop_reason")
+
+
+def export_weights(src: str | Path, dst: str | Path) -> dict:
+    """Write the weights-only part of the checkpoint a run reference names to ``dst`` (``SHIPPED_KEYS``);
+    it predicts and fine-tunes (``--init``) like the source, but cannot be resumed. Returns what it wrote."""
+    path = resolve_run(src)
+    ck = load_checkpoint(path)
+    model_from_checkpoint(ck, path)  # refuse a checkpoint that does not rebuild before writing anything
+    slim = {k: ck[k] for k in SHIPPED_KEYS if k in ck}
+    save_checkpoint(slim, Path(dst))
+    return slim
+
+
 def one_line(e: BaseException, limit: int = 200) -> str:
     """An exception's text on one line (torch's are multi-line), shortened at a word boundary."""
     text = " ".join(str(e).split()) or type(e).__name__

@@ -32,6 +32,11 @@ from xtrack.pipeline.window import WindowConfig
 #: what `run`, `demo` and `crossval` train and score when no --models are given: the recommended model,
 #: the paper's two and the physics baselines
 DEFAULT_MODELS: tuple[str, ...] = (DEFAULT_MODEL, "x-track", "x-traj", *PHYSICS_MODELS)
+#: the model shipped with the package (``pipeline/pretrained/``, x-track-ctx trained on 5 h of simulated
+#: traffic): a --models entry that predicts without training, reported as "pretrained"
+PRETRAINED = "pretrained"
+#: `xtrack demo` also shows the shipped model beside the freshly trained one
+DEMO_MODELS: tuple[str, ...] = (DEFAULT_MODEL, PRETRAINED, "x-track", "x-traj", *PHYSICS_MODELS)
 
 
 @dataclass(frozen=True)
@@ -66,7 +71,7 @@ def artifact_paths(workdir: Path) -> dict[str, Path]:
 def check_models(models: tuple[str, ...]) -> None:
     from xtrack.model.registry import preset_names
 
-    known = set(preset_names()) | set(PHYSICS_MODELS)
+    known = set(preset_names()) | set(PHYSICS_MODELS) | {PRETRAINED}
     bad = [m for m in models if m not in known]
     if bad:
         raise InputError("--models", f"unknown model(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
@@ -105,10 +110,11 @@ SEED_SEP = "@seed"
 
 def model_names(models: tuple[str, ...], seeds: tuple[int, ...]) -> list[tuple[str, str, int | None]]:
     """(reported name, preset or baseline, training seed or None) for every model x seed: one entry per
-    learned model and seed (named NAME@seedS when there are several seeds), one per physics baseline."""
+    learned model and seed (named NAME@seedS when there are several seeds), one per physics baseline and
+    for the shipped ``pretrained`` model (neither is trained)."""
     out = []
     for m in models:
-        if m in PHYSICS_MODELS:
+        if m in PHYSICS_MODELS or m == PRETRAINED:
             out.append((m, m, None))
         else:
             out += [(m if len(seeds) == 1 else f"{m}{SEED_SEP}{s}", m, s) for s in seeds]
@@ -119,6 +125,7 @@ def model_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path
                  suffix: str = "", seeds: tuple[int, ...] | None = None) -> tuple[list[Stage], list[Path]]:
     """train + predict (test split) stages of every model (and seed: ``seeds`` default the train config's
     own), predictions at ``preds/<name>.parquet``."""
+    from xtrack.pipeline.checkpoint import resolve_run
     from xtrack.pipeline.predict import PredictConfig, predict
     from xtrack.pipeline.train import train
 
@@ -127,9 +134,10 @@ def model_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path
     for name, m, seed in model_names(models, seeds or (train_cfg.seed,)):
         pred = preds / f"{name}.parquet"
         pred_paths.append(pred)
-        if seed is None:
+        if seed is None:  # physics baseline or the shipped model: predict only
             pc = PredictConfig(source=m, split="test", name=m)
-            stages.append(Stage(f"predict:{m}{suffix}", pred, {"windows": windows}, asdict(pc),
+            inputs = {"windows": windows} | ({"run": resolve_run(m)} if m == PRETRAINED else {})
+            stages.append(Stage(f"predict:{m}{suffix}", pred, inputs, asdict(pc),
                                 lambda pc=pc, pred=pred: predict(windows, pred, pc),
                                 check=lambda pred=pred: _check_predict(pred)))
             continue
@@ -258,7 +266,7 @@ def simulate_into(sim_cfg, out_dir: str | Path, fmt: str = "highd") -> list[Path
     return simulate(sim_cfg, out_dir, fmt=fmt)
 
 
-def demo(workdir: Path, dcfg: DemoConfig = DemoConfig(), models: tuple[str, ...] = DEFAULT_MODELS,
+def demo(workdir: Path, dcfg: DemoConfig = DemoConfig(), models: tuple[str, ...] = DEMO_MODELS,
          seed: int = 0) -> dict[str, str]:
     """Simulate a highway into ``WORKDIR/sim`` (skipped when its config is unchanged), then run every stage.
     Every stage (the simulation included) is checked before anything runs."""
