@@ -1,7 +1,8 @@
 """The training recipe a model preset is meant to be trained with (optimiser, schedule, clipping, ...).
 
 A recipe belongs to the preset, like its layer sizes: the paper's presets keep the paper's recipe (Adam,
-lr 1e-3, batch 32, no clipping, constant learning rate), the baselines their original code's, and the
+lr 1e-3, batch 32, no clipping, constant learning rate; epochs and early stopping, which the paper does not
+give, are this project's), the baselines their original code's, and the
 presets of this project their own. ``xtrack train`` starts from the preset's recipe; every field can be
 overridden on the command line. Model modules expose ``RECIPES: dict[preset name, TrainRecipe]``; a
 preset without an entry trains with ``TrainRecipe()``.
@@ -49,7 +50,11 @@ class TrainRecipe:
     schedule: str = "constant"
     warmup_frac: float = 0.0
     min_lr_ratio: float = 0.0
-    patience: int = 5
+    # The paper gives no early stopping. 30 (= epochs: train every epoch, keep the best on validation) was
+    # chosen on the simulated highway's validation split (seeds 11/12, not the test seed): the paper's
+    # X-TRACK's validation ADE moves by up to 0.3 m from epoch to epoch, so a patience of 5 stopped it at
+    # epoch 9 (best 0.968 m, epoch 4) while it kept improving to 0.843 m at epoch 27.
+    patience: int = 30
     mirror_p: float = 0.0
     sampling: str = "uniform"
     ema_epochs: float = 0.0
