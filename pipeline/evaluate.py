@@ -139,7 +139,7 @@ def _mode_inputs(part: pl.DataFrame, k: int, t_fut: int, path: Path, model: str)
     model's rows ``part`` (sorted by window, mode, step), each only where the model gives them. InputError
     when a window's probabilities are not constant over its steps, do not sum to 1 or are not sorted most
     likely first (the predictions contract)."""
-    prob = part[schema.MODE_PROB].to_numpy().reshape(-1, k, t_fut)
+    prob = np.require(part[schema.MODE_PROB].to_numpy().reshape(-1, k, t_fut), requirements="W")  # torch: writable
     if not np.isfinite(prob).all() or (prob < 0).any() or (prob != prob[..., :1]).any():
         raise InputError(path, f"model {model!r}: mode_prob must be finite, >= 0 and the same at every step of a mode")
     prob = prob[..., 0]  # (N, K)
@@ -150,7 +150,7 @@ def _mode_inputs(part: pl.DataFrame, k: int, t_fut: int, path: Path, model: str)
     out: dict = {"mode_prob": torch.from_numpy(prob).double() if k > 1 else None}
     sc = part.select(schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M)
     if sc.null_count().sum_horizontal()[0] == 0:
-        scale = sc.to_numpy().reshape(-1, k, t_fut, 2)
+        scale = np.require(sc.to_numpy().reshape(-1, k, t_fut, 2), requirements="W")
         if not (np.isfinite(scale).all() and (scale > 0).all()):
             raise InputError(path, f"model {model!r}: Laplace scales must be finite and > 0")
         out["modes_scale"] = torch.from_numpy(scale).double()
