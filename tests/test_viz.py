@@ -494,3 +494,27 @@ def test_mode_lines_carry_their_probability(data, modes_rec):
         assert radii[-1] == pytest.approx(0.03 + 0.12 * probs[k], rel=1e-6)
     # most likely first: opacity and width never grow with the mode number
     assert alphas == sorted(alphas, reverse=True) and radii == sorted(radii, reverse=True)
+
+
+def test_mode_lines_end_at_each_modes_predicted_position(data, modes_rec):
+    """Every selected window (several per target, several targets): a mode's line ends at that mode's last
+    predicted source-frame position (the local -> source transform is the window's own)."""
+    out = data["dir"] / "modes12.rrd"
+    args = ["viz", "--windows", data["windows"], "--out", out, "--scenarios", 12,
+            "--predictions", data["dir"] / "mm.parquet", "--no-sidecars"]
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    chunks = _chunks(out)
+    pred = modes_rec["pred"]
+    t_fut = int(pred[schema.STEP].max())
+    sel = _selected(data, 12)
+    assert sel[schema.TRACK_ID].n_unique() < sel.height  # some target has several windows
+    for row in sel.iter_rows(named=True):
+        tid, t0 = row[schema.TRACK_ID], row[schema.T0_FRAME]
+        last = pred.filter((pl.col(schema.TRACK_ID) == tid) & (pl.col(schema.T0_FRAME) == t0)
+                           & (pl.col(schema.STEP) == t_fut)).sort(schema.MODE)
+        for k, path in enumerate([f"/world/predictions/{tid}/mm"] + [f"/world/predictions/{tid}/mm/mode{j}"
+                                                                      for j in (1, 2)]):
+            (r,) = [r for r in _strip_rows(chunks, path) if r["frame"] == t0]
+            end = r["strips"][0][-1]
+            assert end == pytest.approx([last[schema.X_M][k], last[schema.Y_M][k]], abs=1e-3)

@@ -220,7 +220,7 @@ def _log_modes(rec: rr.RecordingStream, scene: Scene, m: int, tid: int, rows: np
             continue
         p = scene.mode_prob[m, ok, k]
         rgba, radius = mode_style(model_color(m), p)
-        line = np.concatenate([start[ok], scene.to_source(xy[ok])], axis=1)  # (n, T_f + 1, 2)
+        line = np.concatenate([start[ok], scene.to_source(xy)[ok]], axis=1)  # (n, T_f + 1, 2); to_source: all B
         what = name if k == 0 else f"{name} mode {k}"
         path = ent.prediction(tid, name) if k == 0 else ent.prediction_mode(tid, name, k)
         _send_overlay(rec, path, ok, [[line[j]] for j in range(len(ok))], t0, clear, rate,
