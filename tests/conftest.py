@@ -22,6 +22,24 @@ def us101_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def us101_windows(us101_dir, tmp_path_factory) -> Path:
+    """Real windows, read-only for the tests: the US-101 scenes of maps 22 and 1 through ingest, derive,
+    balance (every candidate, split by map / time segment) and window."""
+    from xtrack.pipeline.balance import BalanceConfig, balance
+    from xtrack.pipeline.derive import derive
+    from xtrack.pipeline.ingest import ingest
+    from xtrack.pipeline.window import window
+
+    d = tmp_path_factory.mktemp("us101_windows")
+    files = sorted(us101_dir.glob("USA_US101-22_1*.xml")) + sorted(us101_dir.glob("USA_US101-1_1*.xml"))
+    ingest(files, "commonroad", d / "tracks.parquet")
+    derive(d / "tracks.parquet", d / "derived.parquet")
+    balance(d / "derived.parquet", d / "scen.parquet", BalanceConfig(balance=False, split=(1.0, 1.0, 1.0)))
+    window(d / "derived.parquet", d / "scen.parquet", d / "windows.parquet")
+    return d / "windows.parquet"
+
+
+@pytest.fixture(scope="session")
 def stage_artifacts(tmp_path_factory) -> dict[str, Path]:
     """One artifact of every stage, read-only for the tests: ``tracks``, ``derived``, ``scenarios``,
     ``windows`` (the synthetic recording of test_train_predict_evaluate: 25 / 10 / 5 windows), ``run`` (one

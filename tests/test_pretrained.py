@@ -5,38 +5,20 @@ committed under tests/data is shorter than one 8 s window; the scenes come from 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import polars as pl
-import pytest
 import torch
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
 from xtrack.pipeline import schema
-from xtrack.pipeline.balance import BalanceConfig, balance
 from xtrack.pipeline.checkpoint import PRETRAINED_DIR, SHIPPED_KEYS, export_weights, load_model
-from xtrack.pipeline.derive import derive
-from xtrack.pipeline.ingest import ingest
-from xtrack.pipeline.window import window
 from xtrack.pipeline.windows import load_windows
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})
 #: the issue's budget for the shipped file
 MAX_BYTES = 5 * 1024 * 1024
-
-
-@pytest.fixture(scope="module")
-def fixture_windows(us101_dir, tmp_path_factory) -> Path:
-    """Windows of real US-101 scenes (maps 22 and 1): every candidate anchor, split by map / time segment."""
-    d = tmp_path_factory.mktemp("pretrained")
-    files = sorted(us101_dir.glob("USA_US101-22_1*.xml")) + sorted(us101_dir.glob("USA_US101-1_1*.xml"))
-    ingest(files, "commonroad", d / "tracks.parquet")
-    derive(d / "tracks.parquet", d / "derived.parquet")
-    balance(d / "derived.parquet", d / "scen.parquet", BalanceConfig(balance=False, split=(1.0, 1.0, 1.0)))
-    window(d / "derived.parquet", d / "scen.parquet", d / "windows.parquet")
-    return d / "windows.parquet"
 
 
 def test_shipped_checkpoint_is_small_weights_only_and_documented():
@@ -51,11 +33,11 @@ def test_shipped_checkpoint_is_small_weights_only_and_documented():
     assert "bench/build_pretrained.sh" in card and "seeds 0-19" in card
 
 
-def test_predict_pretrained_right_after_install(fixture_windows, tmp_path):
+def test_predict_pretrained_right_after_install(us101_windows, tmp_path):
     out = tmp_path / "pred.parquet"
-    res = RUNNER.invoke(app, ["predict", "pretrained", str(fixture_windows), "--out", str(out), "--split", "all"])
+    res = RUNNER.invoke(app, ["predict", "pretrained", str(us101_windows), "--out", str(out), "--split", "all"])
     assert res.exit_code == 0, res.output
-    batch, _, _ = load_windows(fixture_windows)
+    batch, _, _ = load_windows(us101_windows)
     assert batch.batch_size > 20
     pred = pl.read_parquet(out)
     assert pred.height == batch.batch_size * batch.t_fut and pred[schema.MODEL].unique().to_list() == ["pretrained"]
@@ -71,13 +53,13 @@ def test_predict_pretrained_right_after_install(fixture_windows, tmp_path):
     assert pred[schema.A_LON_MPS2].abs().max() > 0.01
 
 
-def test_fine_tune_from_pretrained_and_export_weights(fixture_windows, tmp_path):
+def test_fine_tune_from_pretrained_and_export_weights(us101_windows, tmp_path):
     run = tmp_path / "run"
-    res = RUNNER.invoke(app, ["train", str(fixture_windows), "--init", "pretrained", "--epochs", "1", "--out", str(run)])
+    res = RUNNER.invoke(app, ["train", str(us101_windows), "--init", "pretrained", "--epochs", "1", "--out", str(run)])
     assert res.exit_code == 0, res.output
     assert json.loads((run / "train_config.json").read_text())["train"]["init"] == "pretrained"
     slim = export_weights(run, tmp_path / "slim.pt")
     assert set(slim) <= set(SHIPPED_KEYS)
-    batch, _, _ = load_windows(fixture_windows)
+    batch, _, _ = load_windows(us101_windows)
     with torch.no_grad():
         assert torch.equal(load_model(tmp_path / "slim.pt")(batch).xy, load_model(run)(batch).xy)

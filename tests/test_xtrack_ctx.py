@@ -22,11 +22,7 @@ from xtrack.model.training import epoch_order, lr_lambda, train_epoch
 from xtrack.model.xnet import synthetic_batch
 from xtrack.model.xtrack_ctx import FEATURE_SCALES, PRESETS, context_features
 from xtrack.pipeline import schema
-from xtrack.pipeline.balance import BalanceConfig, balance
 from xtrack.pipeline.checkpoint import load_checkpoint, model_from_checkpoint
-from xtrack.pipeline.derive import derive
-from xtrack.pipeline.ingest import ingest
-from xtrack.pipeline.window import window
 from xtrack.pipeline.windows import load_windows
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})
@@ -36,18 +32,6 @@ def _untrained(name: str = "x-track-ctx"):
     torch.manual_seed(0)
     m = registry.build_model(registry.preset(name))
     return m.eval()
-
-
-@pytest.fixture(scope="module")
-def us101_windows(us101_dir, tmp_path_factory) -> Path:
-    """Real windows: two US-101 scenes through ingest, derive, balance and window."""
-    d = tmp_path_factory.mktemp("ctx_us101")
-    files = sorted(us101_dir.glob("USA_US101-22_1*.xml")) + sorted(us101_dir.glob("USA_US101-1_1*.xml"))
-    ingest(files, "commonroad", d / "tracks.parquet")
-    derive(d / "tracks.parquet", d / "derived.parquet")
-    balance(d / "derived.parquet", d / "scen.parquet", BalanceConfig(balance=False, split=(1.0, 1.0, 1.0)))
-    window(d / "derived.parquet", d / "scen.parquet", d / "windows.parquet")
-    return d / "windows.parquet"
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
