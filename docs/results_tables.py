@@ -2,6 +2,7 @@
 
     python docs/results_tables.py --sim sim/run/report/metrics.json --real us101/cv-all/report/metrics.json
 
+Table 0: ADE / FDE as a ratio to CV's on the same windows (below 1 = better than constant velocity).
 Table I: ADE / FDE (m) at the 5 s horizon, both data sets side by side (the paper's Table I).
 Table II: RMSE (m) at 1..5 s, one block per data set (the paper's Table II).
 Table III: feasibility (share of infeasible predictions, within the trajectory / at the junction with t0).
@@ -18,6 +19,7 @@ import json
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
     "x-track-ctx", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
+    "x-track-ctx-mm", "x-track-ctx-man", "pretrained",
     "cs-lstm", "cs-lstm-cv", "two-channel", "two-channel-cv", "mha-lstm", "mha-lstm-cv",
     "cv", "ca", "ctra",
 )
@@ -45,7 +47,19 @@ def main() -> None:
     names = [n for n in ORDER if any(n in s for s in sets.values())]
     names += sorted({n for s in sets.values() for n in s} - set(names))
 
-    print("### Table I: ADE / FDE (m), 5 s horizon\n")
+    print("### Table 0: ADE / FDE as a ratio to constant velocity's (same windows)\n")
+    print("| Model | sim ADE / CV | sim FDE / CV | US-101 ADE / CV | US-101 FDE / CV |")
+    print("|---|---|---|---|---|")
+    for n in names:
+        row = []
+        for s in sets.values():
+            cv = s.get("cv", {})
+            for m in ("ade", "fde"):
+                v, ref = s.get(n, {}).get(m), cv.get(m)
+                row.append("-" if v is None or not ref else f"{v / ref:.3f}")
+        print(f"| {n} | " + " | ".join(row) + " |")
+
+    print("\n### Table I: ADE / FDE (m), 5 s horizon\n")
     print("| Model | sim ADE | sim FDE | US-101 ADE | US-101 FDE |")
     print("|---|---|---|---|---|")
     for n in names:

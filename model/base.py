@@ -110,3 +110,15 @@ class TrajectoryModel(nn.Module):
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss and its named parts (floats, for logging)."""
         raise NotImplementedError
+
+
+def run_rnn(rnn: nn.RNNBase, x: torch.Tensor):
+    """``rnn(x)`` for a batch-first ``nn.LSTM`` / ``nn.GRU``; returns what the module returns.
+
+    Under CPU autocast the recurrence runs in float32: oneDNN has no bfloat16 LSTM / GRU primitive on CPUs
+    without AVX512-BF16 (it raises "could not create a primitive descriptor"), and a float32 recurrence is
+    what the sLSTM and the kinematic rollout keep under autocast too. On CUDA, autocast decides as usual."""
+    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return rnn(x.float())
+    return rnn(x)

@@ -39,7 +39,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from xtrack.model.base import TrajectoryModel
+from xtrack.model.base import TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_CELLS, GRID_COLS, GRID_ROWS
 
@@ -74,7 +74,7 @@ def repeat_decode(lstm: nn.LSTM, head: nn.Module, context: torch.Tensor, t_fut: 
 
     context: (N, D) -> (N, t_fut, head.out_features).
     """
-    h, _ = lstm(context[:, None, :].expand(-1, t_fut, -1))  # (N, T_f, H); batch_first LSTM
+    h, _ = run_rnn(lstm, context[:, None, :].expand(-1, t_fut, -1))  # (N, T_f, H); batch_first LSTM
     return head(h)
 
 

@@ -65,7 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput
+from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import BaselineModel, encode_grid, grid_image, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_ROWS
@@ -148,7 +148,7 @@ class LSTMEncoder(nn.Module):
         self.hidden = hidden
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        _, (h, _) = self.lstm(F.leaky_relu(self.ip_emb(x), 0.1))
+        _, (h, _) = run_rnn(self.lstm, F.leaky_relu(self.ip_emb(x), 0.1))
         return h[-1]
 
 

@@ -43,7 +43,7 @@ import torch
 from torch import nn
 from torch_geometric.nn import GATConv
 
-from xtrack.model.base import ModelOutput
+from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.recipe import TrainRecipe
@@ -122,7 +122,7 @@ class TwoChannel(BaselineModel):
     def forward(self, batch: WindowBatch) -> ModelOutput:
         B, S, T_h, _ = batch.hist_traj.shape
         x = self.act(self.ip_emb(self.features(batch.hist_traj, batch.hist_mask, batch)))  # (B, S, T_h, 16)
-        _, h = self.enc(x.reshape(B * S, T_h, -1))
+        _, h = run_rnn(self.enc, x.reshape(B * S, T_h, -1))
         enc = self.act(self.dyn_emb(self.act(h[-1])))  # (B*S, 32)
         ei = star_edges(batch.slot_valid & ~batch.slot_ghost)
         g1, (ei1, a1) = self.gat1(enc, ei, return_attention_weights=True)

@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, TrajectoryModel
+from xtrack.model.base import ModelOutput, TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
@@ -138,7 +138,7 @@ class _LSTM(nn.Module):
             return self._repeated_loop(x[:, 0], steps)
         if steps is not None:
             x = x.expand(-1, steps, -1)
-        h_seq, (h_n, _) = self.rnn(x)
+        h_seq, (h_n, _) = run_rnn(self.rnn, x)
         return h_seq, h_n[0]
 
     def _repeated_loop(self, ctx: torch.Tensor, steps: int):

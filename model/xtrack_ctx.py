@@ -56,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, TrajectoryModel
+from xtrack.model.base import ModelOutput, TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
@@ -253,7 +253,7 @@ class XTrackCtx(TrajectoryModel):
         x = self.inp(feats.reshape(B * S, T_h, feats.shape[-1]).index_select(0, rows))
         x = F.gelu(x + self.role.weight.repeat(B, 1).index_select(0, rows)[:, None, :])  # (N, T_h, E)
         if isinstance(self.encoder, nn.LSTM):
-            _, (h, _) = self.encoder(x)
+            _, (h, _) = run_rnn(self.encoder, x)
             h = h[0]
         else:
             _, h = self.encoder(x, sequence=False)
@@ -288,7 +288,7 @@ class XTrackCtx(TrajectoryModel):
 
     def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
         """ctx (B, C) -> (decoder states (B, T_f, D), raw controls (B, T_f, 2 * modes) in physical units)."""
-        dec, _ = self.decoder(ctx[:, None, :].expand(-1, t_fut, -1))
+        dec, _ = run_rnn(self.decoder, ctx[:, None, :].expand(-1, t_fut, -1))
         return dec, self.head(dec) * self.control_scale.repeat(self.cfg.modes)
 
     def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
