@@ -7,6 +7,8 @@ Table I: ADE / FDE (m) at the 5 s horizon, both data sets side by side (the pape
 Table II: RMSE (m) at 1..5 s, one block per data set (the paper's Table II).
 Table III: feasibility (share of infeasible predictions, within the trajectory / at the junction with t0).
 Table IV: 95 % bootstrap intervals of ADE / FDE and the paired differences to CV (metrics.md table D).
+Table V: attention's normalised entropy over the neighbour slots (1 = uniform), models with attention.
+Table VI: multi-modal metrics (K, minADE_K, minFDE_K, miss rate at 2 m, NLL, maneuver Brier score).
 Rows follow ``ORDER`` (the paper's presets, ablations, X-TRACK-ctx, the baselines, physics); models missing
 from a report print as "-".
 """
@@ -99,6 +101,27 @@ def main() -> None:
                 d = vs.get(metric)
                 cells.append("-" if d is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
             print(f"| {n} | " + " | ".join(cells) + " |")
+
+    print("\n### Table V: attention, normalised entropy over the valid neighbour slots (1 = uniform)\n")
+    print("| Model | sim layer 1 | sim layer 2 | US-101 layer 1 | US-101 layer 2 |")
+    print("|---|---|---|---|---|")
+    for n in names:
+        att = [s.get(n, {}).get("attention") or {} for s in sets.values()]
+        if any(att):
+            row = [_f(a.get(f"entropy_layer{i}"), 2) for a in att for i in (1, 2)]
+            print(f"| {n} | " + " | ".join(row) + " |")
+
+    mm = ("modes", "min_ade", "min_fde", "miss_rate", "nll", "maneuver_brier", "maneuver_brier_climatology")
+    for k, s in sets.items():
+        rows = [n for n in names if (s.get(n, {}).get("modes") or 1) > 1]
+        if not rows:
+            continue
+        print(f"\n### Table VI: multi-modal - {k} (mode 0 = the most likely one is scored in the tables above)\n")
+        print("| Model | K | minADE_K | minFDE_K | miss rate (2 m) | NLL (nats/pos.) | Brier | Brier (class freq.) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for n in rows:
+            m = s[n]
+            print(f"| {n} | {m['modes']:.0f} | " + " | ".join(_f(m.get(c)) for c in mm[1:]) + " |")
 
 
 if __name__ == "__main__":
