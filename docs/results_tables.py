@@ -20,7 +20,7 @@ import json
 
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
-    "x-track-ctx", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
+    "x-track-ctx", "sim2real-x-track-ctx", "x-track-ctx+mirror", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
     "x-track-ctx-mm", "x-track-ctx-man", "pretrained",
     "cs-lstm", "cs-lstm-cv", "two-channel", "two-channel-cv", "mha-lstm", "mha-lstm-cv",
     "cv", "ca", "ctra",
@@ -28,8 +28,16 @@ ORDER = (
 
 
 def _models(path: str) -> dict[str, dict]:
+    """Models of a report by name; of runs trained with several seeds (``NAME@seedS``) seed 0 is shown
+    under ``NAME`` (the spread over seeds is metrics.md's Table F and docs/compare_runs.py's)."""
     with open(path) as f:
-        return {m["model"]: m for m in json.load(f)["models"]}
+        rows = json.load(f)["models"]
+    out = {}
+    for m in rows:
+        name, _, seed = m["model"].partition("@seed")
+        if seed in ("", "0"):
+            out[name] = m
+    return out
 
 
 def _f(x, nd: int = 3) -> str:
