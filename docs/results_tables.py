@@ -48,6 +48,15 @@ def _ci(ci) -> str:
     return "-" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
+def _table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    """Print one markdown table: its heading, a "Model" column, then ``columns``; a row per model."""
+    print(f"\n### {title}\n")
+    print("| " + " | ".join(["Model", *columns]) + " |")
+    print("|" + "---|" * (len(columns) + 1))
+    for r in rows:
+        print("| " + " | ".join(r) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sim", required=True)
@@ -57,80 +66,55 @@ def main() -> None:
     names = [n for n in ORDER if any(n in s for s in sets.values())]
     names += sorted({n for s in sets.values() for n in s} - set(names))
 
-    print("### Table 0: ADE / FDE as a ratio to constant velocity's (same windows)\n")
-    print("| Model | sim ADE / CV | sim FDE / CV | US-101 ADE / CV | US-101 FDE / CV |")
-    print("|---|---|---|---|---|")
-    for n in names:
-        row = []
+    def ratios(n: str) -> list[str]:
+        out = []
         for s in sets.values():
-            cv = s.get("cv", {})
             for m in ("ade", "fde"):
-                v, ref = s.get(n, {}).get(m), cv.get(m)
-                row.append("-" if v is None or not ref else f"{v / ref:.3f}")
-        print(f"| {n} | " + " | ".join(row) + " |")
+                v, ref = s.get(n, {}).get(m), s.get("cv", {}).get(m)
+                out.append("-" if v is None or not ref else f"{v / ref:.3f}")
+        return out
 
-    print("\n### Table I: ADE / FDE (m), 5 s horizon\n")
-    print("| Model | sim ADE | sim FDE | US-101 ADE | US-101 FDE |")
-    print("|---|---|---|---|---|")
-    for n in names:
-        row = [_f(sets[k].get(n, {}).get(m)) for k in sets for m in ("ade", "fde")]
-        print(f"| {n} | " + " | ".join(row) + " |")
+    _table("Table 0: ADE / FDE as a ratio to constant velocity's (same windows)",
+           ["sim ADE / CV", "sim FDE / CV", "US-101 ADE / CV", "US-101 FDE / CV"],
+           [[n, *ratios(n)] for n in names])
+    _table("Table I: ADE / FDE (m), 5 s horizon", ["sim ADE", "sim FDE", "US-101 ADE", "US-101 FDE"],
+           [[n, *(_f(s.get(n, {}).get(m)) for s in sets.values() for m in ("ade", "fde"))] for n in names])
+    for k, s in sets.items():
+        _table(f"Table II: RMSE (m) by prediction horizon - {k}", [f"{h} s" for h in range(1, 6)],
+               [[n, *(_f(s.get(n, {}).get("rmse", {}).get(f"{h}s")) for h in range(1, 6))] for n in names])
+    feas = ("infeasible_share", "within_infeasible_share", "junction_infeasible_share")
+    _table("Table III: infeasible predictions (share; within the trajectory / at the junction with t0)",
+           ["sim infeasible", "sim within", "sim junction", "US-101 infeasible", "US-101 within",
+            "US-101 junction"],
+           [[n, *(_f(s.get(n, {}).get("feasibility", {}).get(c), 2) for s in sets.values() for c in feas)]
+            for n in names])
+
+    def intervals(m: dict) -> list[str]:
+        iv, vs = m.get("intervals", {}), m.get("vs_cv", {})
+        cells = [f"{_f(m['ade'])} {_ci(iv.get('ade'))}", f"{_f(m['fde'])} {_ci(iv.get('fde'))}"]
+        for metric in ("ade", "fde"):
+            d = vs.get(metric)
+            cells.append("-" if d is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
+        return cells
 
     for k, s in sets.items():
-        print(f"\n### Table II: RMSE (m) by prediction horizon - {k}\n")
-        print("| Model | 1 s | 2 s | 3 s | 4 s | 5 s |")
-        print("|---|---|---|---|---|---|")
-        for n in names:
-            r = s.get(n, {}).get("rmse", {})
-            print(f"| {n} | " + " | ".join(_f(r.get(f"{h}s")) for h in range(1, 6)) + " |")
+        _table(f"Table IV: 95 % bootstrap intervals and paired differences to CV - {k}",
+               ["ADE [95 % CI]", "FDE [95 % CI]", "ADE - CV [95 % CI]", "FDE - CV [95 % CI]"],
+               [[n, *intervals(s[n])] for n in names if n in s])
 
-    print("\n### Table III: infeasible predictions (share; within the trajectory / at the junction with t0)\n")
-    print("| Model | sim infeasible | sim within | sim junction | US-101 infeasible | US-101 within | US-101 junction |")
-    print("|---|---|---|---|---|---|---|")
-    for n in names:
-        row = []
-        for s in sets.values():
-            fe = s.get(n, {}).get("feasibility", {})
-            row += [_f(fe.get(c), 2) for c in ("infeasible_share", "within_infeasible_share",
-                                                 "junction_infeasible_share")]
-        print(f"| {n} | " + " | ".join(row) + " |")
+    att = {n: [s.get(n, {}).get("attention") or {} for s in sets.values()] for n in names}
+    _table("Table V: attention, normalised entropy over the valid neighbour slots (1 = uniform)",
+           ["sim layer 1", "sim layer 2", "US-101 layer 1", "US-101 layer 2"],
+           [[n, *(_f(a.get(f"entropy_layer{i}"), 2) for a in att[n] for i in (1, 2))] for n in names if any(att[n])])
 
+    mm = ("min_ade", "min_fde", "miss_rate", "nll", "maneuver_brier", "maneuver_brier_climatology")
     for k, s in sets.items():
-        print(f"\n### Table IV: 95 % bootstrap intervals and paired differences to CV - {k}\n")
-        print("| Model | ADE [95 % CI] | FDE [95 % CI] | ADE - CV [95 % CI] | FDE - CV [95 % CI] |")
-        print("|---|---|---|---|---|")
-        for n in names:
-            m = s.get(n)
-            if m is None:
-                continue
-            iv, vs = m.get("intervals", {}), m.get("vs_cv", {})
-            cells = [f"{_f(m['ade'])} {_ci(iv.get('ade'))}", f"{_f(m['fde'])} {_ci(iv.get('fde'))}"]
-            for metric in ("ade", "fde"):
-                d = vs.get(metric)
-                cells.append("-" if d is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
-            print(f"| {n} | " + " | ".join(cells) + " |")
-
-    print("\n### Table V: attention, normalised entropy over the valid neighbour slots (1 = uniform)\n")
-    print("| Model | sim layer 1 | sim layer 2 | US-101 layer 1 | US-101 layer 2 |")
-    print("|---|---|---|---|---|")
-    for n in names:
-        att = [s.get(n, {}).get("attention") or {} for s in sets.values()]
-        if any(att):
-            row = [_f(a.get(f"entropy_layer{i}"), 2) for a in att for i in (1, 2)]
-            print(f"| {n} | " + " | ".join(row) + " |")
-
-    mm = ("modes", "min_ade", "min_fde", "miss_rate", "nll", "maneuver_brier", "maneuver_brier_climatology")
-    for k, s in sets.items():
-        rows = [n for n in names if (s.get(n, {}).get("modes") or 1) > 1]
-        if not rows:
-            continue
-        print(f"\n### Table VI: multi-modal - {k} (mode 0 = the most likely one is scored in the tables above)\n")
-        print("| Model | K | minADE_K | minFDE_K | miss rate (2 m) | NLL (nats/pos.) | Brier | Brier (class freq.) |")
-        print("|---|---|---|---|---|---|---|---|")
-        for n in rows:
-            m = s[n]
-            print(f"| {n} | {m['modes']:.0f} | " + " | ".join(_f(m.get(c)) for c in mm[1:]) + " |")
-
+        rows = [[n, f"{s[n]['modes']:.0f}", *(_f(s[n].get(c)) for c in mm)]
+                for n in names if (s.get(n, {}).get("modes") or 1) > 1]
+        if rows:
+            _table(f"Table VI: multi-modal - {k} (mode 0 = the most likely one is scored in the tables above)",
+                   ["K", "minADE_K", "minFDE_K", "miss rate (2 m)", "NLL (nats/pos.)", "Brier",
+                    "Brier (class freq.)"], rows)
 
 if __name__ == "__main__":
     main()
