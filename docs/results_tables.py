@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from xtrack.pipeline.evaluate import md_table
+
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
     "x-track-ctx", "sim2real-x-track-ctx", "x-track-ctx+mirror", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
@@ -51,10 +53,7 @@ def _ci(ci) -> str:
 def _table(title: str, columns: list[str], rows: list[list[str]]) -> None:
     """Print one markdown table: its heading, a "Model" column, then ``columns``; a row per model."""
     print(f"\n### {title}\n")
-    print("| " + " | ".join(["Model", *columns]) + " |")
-    print("|" + "---|" * (len(columns) + 1))
-    for r in rows:
-        print("| " + " | ".join(r) + " |")
+    print(md_table(["Model", *columns], rows))
 
 
 def main() -> None:

@@ -323,7 +323,8 @@ def _fmt(v, digits: int = 3) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table: the header row, its separator, one line per row (cells already formatted)."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
@@ -368,7 +369,7 @@ def render_markdown(report: dict) -> str:
         else:
             head = ["Model", "windows", *[m.label for m in mets]]
             rows = [[r["model"], str(r["n_windows"]), *[_fmt(_get(r, m.key), m.digits) for m in mets]] for r in ms]
-        parts.append(f"## Table {tkey}: {title}\n\n{_md_table(head, rows)}\n")
+        parts.append(f"## Table {tkey}: {title}\n\n{md_table(head, rows)}\n")
     ivl = [m for m in METRICS if m.interval]
     bs = report.get("bootstrap", {})
     if ivl and any(r.get("intervals") for r in ms):
@@ -384,7 +385,7 @@ def render_markdown(report: dict) -> str:
             rows.append(row)
         parts.append(f"## Table D: 95 % bootstrap intervals ({bs.get('samples')} resamples of the windows, seed "
                      f"{bs.get('seed')}) and paired differences to {ref} on the same windows\n\n"
-                     f"{_md_table(head, rows)}\n")
+                     f"{md_table(head, rows)}\n")
     spread = report.get("seed_spread") or {}
     if spread:
         head = ["Model", "seeds"] + [f"{m.name} mean ± std (min - max)" for m in ivl]
@@ -396,7 +397,7 @@ def render_markdown(report: dict) -> str:
                 cells.append("-" if not d else f"{d['mean']:.3f} ± {d['std']:.3f} ({d['min']:.3f} - {d['max']:.3f})")
             rows.append(cells)
         parts.append(f"## Table F: spread over training seeds (each seed scored on the same windows)\n\n"
-                     f"{_md_table(head, rows)}\n")
+                     f"{md_table(head, rows)}\n")
     note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
     return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
 
