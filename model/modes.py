@@ -19,9 +19,13 @@ Two kinds of modes (``MODE_KINDS``):
   takes weight 1 - ``WTA_EPS`` of the model's loss, the other modes share ``WTA_EPS`` (the relaxed WTA of
   Rupprecht et al. 2017: a mode that never wins still moves with the data instead of dying); the
   probabilities are trained by cross-entropy towards the winner, so mode k's probability estimates "mode k
-  is the closest". Chosen over a mixture likelihood because the regression term stays the single-mode
-  model's own loss (the ADE/FDE it is scored on), so the best mode is trained exactly like the single-mode
-  model; a mixture NLL would trade the mean's accuracy against the scales.
+  is the closest". The most likely mode (argmax of the detached probabilities) also takes a share
+  ``TOP_MODE_WEIGHT`` of the regression weight (the winner-takes-all weights are scaled by 1 - that share):
+  with winner-takes-all alone every mode specialises and the most likely one, the prediction a single-mode
+  reader uses, was 10-14 % worse in FDE than the single-mode model on the simulated validation and test
+  windows; this pulls the mode the model would report first towards the truth on every window. Chosen
+  over a mixture likelihood because the regression term stays the single-mode model's own loss (the
+  ADE/FDE it is scored on), so the best mode is trained exactly like the single-mode model; a mixture NLL would trade the mean's accuracy against the scales.
 * ``"maneuver"``: 6 modes, one per (lateral keep / left / right) x (longitudinal hold / brake), in the order
   ``MANEUVER_MODES``. The mode of the window's true maneuver (``WindowBatch.maneuver`` from the balance
   stage; braking = ``braking_label``) takes the model's loss (teacher forcing, as CS-LSTM); the
@@ -55,6 +59,10 @@ MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in ran
 BRAKE_RATIO = 0.8
 #: relaxed winner-takes-all: the share of the regression weight the non-winning modes get together
 WTA_EPS = 0.05
+#: share of the regression weight the most likely free mode takes on every window (module docstring). Chosen
+#: on the simulated validation split (seeds 11+12, 654 windows) from {0, 0.25, 0.5}: 0.25 and 0.5 both brought
+#: the most likely mode's FDE to the single-mode model's; 0.25 kept minFDE_6 lower (0.94 vs 1.18 m)
+TOP_MODE_WEIGHT = 0.25
 NLL_WEIGHT = 0.1
 CLS_WEIGHT = 0.5
 #: std of the initial weights of a K-mode control head: a head of zeros would give K identical modes
@@ -177,6 +185,9 @@ def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch,
         win = dist.detach().argmin(1)
         w = torch.full_like(dist, WTA_EPS / max(K - 1, 1))
         w[b, win] = 1.0 - WTA_EPS if K > 1 else 1.0
+        top = logits["mode_logits"].detach().argmax(1)
+        w = (1.0 - TOP_MODE_WEIGHT) * w
+        w[b, top] += TOP_MODE_WEIGHT
         reg = (w * dist).sum(1).mean()
         cls = F.cross_entropy(logits["mode_logits"], win)
     else:

@@ -12,7 +12,7 @@ from xtrack.model.base import Modes
 from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, YAW_RATE_MAX_RPS
 from xtrack.model.kinematic import rollout
 from xtrack.model.metrics import EvalInputs, feasibility_flags, per_window_values, reliability
-from xtrack.model.modes import MANEUVER_MODES, braking_label
+from xtrack.model.modes import MANEUVER_MODES, TOP_MODE_WEIGHT, WTA_EPS, braking_label, mode_loss
 from xtrack.model.registry import build_model, preset
 from xtrack.model.xnet import synthetic_batch
 
@@ -129,6 +129,27 @@ def test_winner_takes_all_trains_the_closest_mode():
     d1 = (out2.modes.xy - batch.fut_xy[:, None]).norm(dim=-1).mean(-1)[0]
     assert d1[win] < d0[win]
     assert int(out2.extra["mode_logits"].argmax()) == win or out2.modes.prob[0, win] > out.modes.prob[0, win]
+
+
+def test_free_mode_regression_weights_by_hand():
+    """The free-mode regression weight of each mode, read back as d reg / d (per-mode loss): the winner
+    (smallest loss) gets (1 - TOP) (1 - eps), every other mode (1 - TOP) eps / (K - 1), and the most likely
+    mode TOP on top of that; winner and most likely mode the same window takes both shares."""
+    K = 3
+    batch = synthetic_batch(2, seed=1)
+    dist = torch.tensor([[1.0, 2.0, 3.0], [4.0, 0.5, 6.0]], requires_grad=True)  # winners: mode 0, mode 1
+    logits = {"mode_logits": torch.tensor([[0.0, 0.0, 5.0], [0.0, 5.0, 0.0]])}  # most likely: 2, then 1
+    xy = batch.fut_xy[:, None].expand(-1, K, -1, -1)
+    modes = Modes(xy=xy, prob=logits["mode_logits"].softmax(-1), controls=torch.zeros_like(xy),
+                  scale=torch.ones_like(xy))
+    total, _ = mode_loss(modes, logits, batch, "free", lambda xy, u: dist)
+    # dist enters the loss only through the regression term, reg = mean over windows of sum_k w_k dist_k
+    w = torch.autograd.grad(total, dist)[0] * dist.shape[0]
+    top, eps, other = TOP_MODE_WEIGHT, WTA_EPS, WTA_EPS / (K - 1)
+    expect = torch.tensor([[(1 - top) * (1 - eps), (1 - top) * other, (1 - top) * other + top],
+                           [(1 - top) * other, (1 - top) * (1 - eps) + top, (1 - top) * other]])
+    assert torch.allclose(w, expect)
+    assert torch.allclose(w.sum(1), torch.ones(2))
 
 
 # ----------------------------------------------------------------------------------------------------
