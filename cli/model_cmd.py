@@ -43,6 +43,9 @@ def train_cmd(
     patience: Annotated[int | None, typer.Option(help=f"early-stopping patience in epochs ({RECIPE})")] = None,
     min_val_windows: Annotated[int | None, typer.Option(
         help=f"with fewer validation windows, train all epochs and keep the last ({RECIPE})")] = None,
+    min_epoch_steps: Annotated[int | None, typer.Option(
+        help=f"optimiser steps an epoch has at least: a small train split is passed over several times per "
+             f"epoch; 0 = one pass ({RECIPE})")] = None,
     ema_epochs: Annotated[float | None, typer.Option(
         help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
@@ -66,7 +69,8 @@ def train_cmd(
                   "optimizer": optimizer, "weight_decay": weight_decay, "grad_clip": grad_clip,
                   "schedule": schedule, "warmup_frac": warmup_frac, "mirror_p": mirror_p, "sampling": sampling,
                   "seed": seed, "device": device, "patience": patience, "max_minutes": max_minutes,
-                  "ema_epochs": ema_epochs, "min_val_windows": min_val_windows}
+                  "ema_epochs": ema_epochs, "min_val_windows": min_val_windows,
+                  "min_epoch_steps": min_epoch_steps}
     given = {k for k, v in given_vals.items() if v is not None}
     # Unset options keep TrainConfig's own defaults (one place); ``given`` tells --resume what the user set.
     cfg = replace(TrainConfig(), **{k: given_vals[k] for k in given})

@@ -39,6 +39,10 @@ class TrainRecipe:
     epoch (on 9 windows its epoch-to-epoch spread exceeds the differences it should detect): the run then
     trains all ``epochs`` without early stopping and best.pt is the last epoch (a warning says so).
     0 = always select on validation.
+    min_epoch_steps: an epoch is at least this many optimiser steps: a train split smaller than
+    ``min_epoch_steps`` x ``batch_size`` windows is passed over several times per epoch (each pass in a fresh
+    order, :func:`epoch_passes`), so a small data set gets the optimiser steps the recipe was designed for
+    while epochs, patience, the schedule and the weight average keep their meaning. 0 = one pass per epoch.
     """
 
     epochs: int = 30
@@ -59,9 +63,18 @@ class TrainRecipe:
     sampling: str = "uniform"
     ema_epochs: float = 0.0
     min_val_windows: int = 0
+    min_epoch_steps: int = 0
 
     def __post_init__(self) -> None:
         for name, val, ok in (("optimizer", self.optimizer, OPTIMIZERS), ("schedule", self.schedule, SCHEDULES),
                               ("sampling", self.sampling, SAMPLINGS)):
             if val not in ok:
                 raise ValueError(f"{name} {val!r}: expected one of {', '.join(ok)}")
+
+
+def epoch_passes(n_windows: int, batch_size: int, min_epoch_steps: int) -> int:
+    """Passes over a train split of ``n_windows`` per epoch: the fewest that give at least
+    ``min_epoch_steps`` mini-batches of ``batch_size`` (1 for an empty split or min_epoch_steps = 0)."""
+    if n_windows <= 0 or min_epoch_steps <= 0:
+        return 1
+    return max(1, -(-min_epoch_steps * batch_size // n_windows))

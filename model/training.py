@@ -48,13 +48,23 @@ def epoch_permutation(n: int, seed: int, epoch: int) -> torch.Tensor:
     return torch.randperm(n, generator=g)
 
 
-def epoch_order(maneuver: torch.Tensor, sampling: str, seed: int, epoch: int) -> torch.Tensor:
-    """(N,) int64 window indices of one epoch, a function of (seed, epoch) only.
+#: generator-seed offset between the passes of one epoch (``epoch_order``): far above any epoch count, so a
+#: later pass never repeats another epoch's order
+_PASS_SEED_STRIDE = 1_000_000_007
 
-    "uniform": a permutation (every window once). "balanced": N draws with replacement, each window with
-    probability proportional to 1 / (count of its maneuver class), so the classes are equally likely (the
-    balanced protocol the models are scored on, learned from a train split where keep-lane dominates).
+
+def epoch_order(maneuver: torch.Tensor, sampling: str, seed: int, epoch: int, passes: int = 1) -> torch.Tensor:
+    """(passes * N,) int64 window indices of one epoch, a function of (seed, epoch, passes) only.
+
+    "uniform": a permutation (every window once) per pass. "balanced": N draws with replacement per pass,
+    each window with probability proportional to 1 / (count of its maneuver class), so the classes are
+    equally likely (the balanced protocol the models are scored on, learned from a train split where
+    keep-lane dominates). With ``passes`` > 1 (``model.recipe.epoch_passes``) the passes are concatenated,
+    each drawn afresh; the first pass is the one-pass epoch's order.
     """
+    if passes > 1:
+        return torch.cat([epoch_order(maneuver, sampling, seed, epoch + j * _PASS_SEED_STRIDE)
+                          for j in range(passes)])
     n = int(maneuver.numel())
     if sampling == "uniform":
         return epoch_permutation(n, seed, epoch)

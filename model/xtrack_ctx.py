@@ -121,8 +121,14 @@ PRESETS: dict[str, CtxConfig] = {
     "x-track-ctx-mm": replace(_CTX, modes=6),
     "x-track-ctx-man": replace(_CTX, modes=6, mode_kind="maneuver"),
 }
+# min_epoch_steps = 50 (40 epochs >= 2,000 steps; the simulated train split, 4,341 windows, is 68 steps per
+# pass and unaffected): chosen on the simulated validation split with a 313-window train subsample (the
+# size of US-101's map-22 fold) from 200 / 800 / 2,000 total steps (one pass per epoch with 40 / 160 / 400
+# epochs), validation ADE 1.19 / 1.08 / 1.02 m, FDE 3.14 / 2.97 / 2.83 m: a small split underfits on 200 steps.
+# This recipe on that subsample (11 passes per epoch, 2,160 steps): 1.09 / 3.03 m (one seed each)
 _RECIPE = TrainRecipe(epochs=40, batch_size=64, lr=2e-3, optimizer="adamw", weight_decay=1e-4, grad_clip=1.0,
-                      schedule="cosine", warmup_frac=0.05, min_lr_ratio=0.02, patience=12, min_val_windows=100)
+                      schedule="cosine", warmup_frac=0.05, min_lr_ratio=0.02, patience=12, min_val_windows=100,
+                      min_epoch_steps=50)
 RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
 
 

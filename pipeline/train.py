@@ -33,6 +33,7 @@ from rich.progress import Progress
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.collective import any_rank
+from xtrack.model.recipe import epoch_passes
 from xtrack.model.training import (
     epoch_order,
     evaluate_ade_fde,
@@ -81,7 +82,9 @@ def _resolve_resume(out: Path, cfg: TrainConfig, given: set[str]) -> TrainConfig
     if not (out / LAST).is_file() or not cfg_path.is_file():
         raise InputError(out, f"nothing to resume: {LAST} or {CONFIG_FILE} missing")
     try:
-        saved = TrainConfig(**json.loads(cfg_path.read_text())["train"])
+        saved_train = json.loads(cfg_path.read_text())["train"]
+        # runs saved before min_epoch_steps existed made one pass per epoch
+        saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train})
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(cfg_path, f"not a valid train config ({e})") from None
     for f in FIXED_ON_RESUME:
@@ -192,6 +195,10 @@ def train(
         if rank == 0:
             print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
         val_b, val_name = train_b, "train"
+    passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
+    if passes > 1 and rank == 0:
+        print(f"{windows}: {train_b.batch_size} train windows are {math.ceil(train_b.batch_size / cfg.batch_size)} "
+              f"steps per pass (< min_epoch_steps {cfg.min_epoch_steps}): {passes} passes per epoch", file=sys.stderr)
     select_last = val_b.batch_size < cfg.min_val_windows
     if select_last and rank == 0:
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
@@ -249,7 +256,8 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
-    n_batches = math.ceil(train_b.batch_size / cfg.batch_size)
+    passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
+    n_batches = math.ceil(passes * train_b.batch_size / cfg.batch_size)
     total_steps = n_batches * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio))
@@ -308,7 +316,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             model.set_epoch(epoch - 1)
         if world > 1:
             distributed.seed_rank(cfg.seed, epoch, rank)
-        order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch)
+        order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, passes)
         loss, _, timed_out = train_epoch(
             model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
             grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch),

@@ -46,6 +46,7 @@ class TrainConfig:
     sampling: str | None = None
     ema_epochs: float | None = None
     min_val_windows: int | None = None
+    min_epoch_steps: int | None = None
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""
@@ -98,6 +99,7 @@ class TrainConfig:
             ("--mirror-p", 0 <= c.mirror_p <= 1, c.mirror_p),
             ("--ema-epochs", c.ema_epochs >= 0, c.ema_epochs),
             ("--min-val-windows", c.min_val_windows >= 0, c.min_val_windows),
+            ("--min-epoch-steps", c.min_epoch_steps >= 0, c.min_epoch_steps),
             ("--seed", c.seed >= 0, c.seed),
             ("--modes", c.modes is None or c.modes >= 1, c.modes),
             ("--max-minutes", c.max_minutes is None or c.max_minutes >= 0, c.max_minutes),

@@ -17,7 +17,7 @@ from xtrack.model import registry
 from xtrack.model.augment import MIRROR_SLOTS, mirror
 from xtrack.model.batch import WindowBatch
 from xtrack.model.physics import predict_baseline
-from xtrack.model.recipe import TrainRecipe
+from xtrack.model.recipe import TrainRecipe, epoch_passes
 from xtrack.model.training import epoch_order, lr_lambda, train_epoch
 from xtrack.model.xnet import synthetic_batch
 from xtrack.model.xtrack_ctx import FEATURE_SCALES, PRESETS, context_features
@@ -257,10 +257,11 @@ def _synthetic_windows(path: Path, n: int = 48) -> None:
 def test_weight_average_resumes_exactly_and_is_what_best_pt_holds(tmp_path):
     w = tmp_path / "windows.parquet"
     _synthetic_windows(w)
-    # a constant learning rate: a cosine schedule spans the run's --epochs, so a run started for 1 epoch and
-    # resumed to 2 follows another schedule than one started for 2 (a resume after a kill keeps --epochs)
+    # a constant learning rate without warm-up: a cosine schedule and the warm-up span the run's --epochs, so
+    # a run started for 1 epoch and resumed to 2 follows another schedule than one started for 2 (a resume
+    # after a kill keeps --epochs)
     args = ["--epochs", "2", "--ema-epochs", "1", "--device", "cpu", "--patience", "5", "--schedule", "constant",
-            "--batch-size", "4"]
+            "--warmup-frac", "0", "--batch-size", "4"]
     full, part = tmp_path / "full", tmp_path / "part"
     assert RUNNER.invoke(app, ["train", str(w), "--out", str(full), *args]).exit_code == 0
     r = RUNNER.invoke(app, ["train", str(w), "--out", str(part), *args[:1], "1", *args[2:]])
@@ -288,3 +289,44 @@ def test_too_few_validation_windows_train_all_epochs_and_keep_the_last(tmp_path)
     assert best["epoch"] == 3 and best["stop_reason"] == "epochs"  # patience 1 never stopped it
     cfg = json.loads((out / "train_config.json").read_text())["train"]
     assert cfg["min_val_windows"] == 17 and cfg["epochs"] == 3
+
+
+def test_epoch_passes_and_the_order_of_a_multi_pass_epoch():
+    # 313 windows (US-101's map-22 fold), batch 64: 10 passes = 49 steps < 50, 11 passes = 54 steps
+    assert epoch_passes(313, 64, 50) == 11
+    assert epoch_passes(4341, 64, 50) == 1 and epoch_passes(3200, 64, 50) == 1 and epoch_passes(3199, 64, 50) == 2
+    assert epoch_passes(16, 64, 0) == 1 and epoch_passes(0, 64, 50) == 1
+    man = torch.zeros(10, dtype=torch.long)
+    o = epoch_order(man, "uniform", 0, 3, passes=3)
+    assert o.shape == (30,)
+    assert torch.equal(o[:10], epoch_order(man, "uniform", 0, 3))  # the first pass is the one-pass order
+    for j in range(3):
+        assert sorted(o[10 * j:10 * (j + 1)].tolist()) == list(range(10))  # every window once per pass
+    assert not torch.equal(o[:10], o[10:20]) and torch.equal(o, epoch_order(man, "uniform", 0, 3, passes=3))
+
+
+def test_min_epoch_steps_passes_a_small_split_several_times_per_epoch(tmp_path):
+    w = tmp_path / "windows.parquet"
+    _synthetic_windows(w)  # 16 train windows: 2 steps of 8 per pass
+    args = ["--epochs", "1", "--batch-size", "8", "--device", "cpu"]
+    out = tmp_path / "run"
+    r = RUNNER.invoke(app, ["train", str(w), "--out", str(out), *args, "--min-epoch-steps", "5"])
+    assert r.exit_code == 0, r.output
+    assert "3 passes per epoch" in r.stderr  # 3 x 16 = 48 windows = 6 steps >= 5
+    ck = torch.load(out / "last.pt", weights_only=True)
+    assert ck["scheduler"]["last_epoch"] == 6  # optimiser steps taken
+    assert json.loads((out / "train_config.json").read_text())["train"]["min_epoch_steps"] == 5
+    one = tmp_path / "one"
+    assert RUNNER.invoke(app, ["train", str(w), "--out", str(one), *args, "--min-epoch-steps", "0"]).exit_code == 0
+    assert torch.load(one / "last.pt", weights_only=True)["scheduler"]["last_epoch"] == 2
+    # a run saved before the field existed resumes with one pass per epoch
+    cfg_path = one / "train_config.json"
+    rec = json.loads(cfg_path.read_text())
+    del rec["train"]["min_epoch_steps"]
+    cfg_path.write_text(json.dumps(rec))
+    r = RUNNER.invoke(app, ["train", str(w), "--out", str(one), "--epochs", "2", "--resume"])
+    assert r.exit_code == 0, r.output
+    assert torch.load(one / "last.pt", weights_only=True)["scheduler"]["last_epoch"] == 4
+    r = RUNNER.invoke(app, ["train", str(w), "--out", str(tmp_path / "bad"), *args, "--min-epoch-steps", "-1"])
+    assert r.exit_code == 2 and "--min-epoch-steps" in r.stderr
+
