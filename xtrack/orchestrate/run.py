@@ -242,12 +242,16 @@ class DemoConfig:
     """`xtrack demo`: a simulated highway of ``minutes`` (seed = the run's training seed), split into
     ``segment_s`` time segments, every model trained for at most ``epochs`` epochs and ``max_minutes``
     each (a safety net: the epoch limit normally ends training first; the whole demo stays within 10
-    minutes on 2 cores)."""
+    minutes on 2 cores). ``min_epoch_steps`` 0: one pass over the train split per epoch, whatever the
+    recipe says (the x-track-ctx recipe's small-data rule would make 5 passes of the demo's ~800 train
+    windows, 5x the training time, and bring the time cap close enough to decide the result on a slow
+    machine)."""
 
     minutes: float = 10.0
     segment_s: float = 30.0
     epochs: int = 30
     max_minutes: float = 3.0
+    min_epoch_steps: int = 0
 
 
 def check_sim_dir(out_dir: str | Path) -> Path:
@@ -277,7 +281,8 @@ def demo(workdir: Path, dcfg: DemoConfig = DemoConfig(), models: tuple[str, ...]
     sim_dir = workdir / "sim"
     cfg = RunConfig(source=(str(sim_dir),), fmt="highd", workdir=str(workdir), models=models,
                     balance=BalanceConfig(seed=seed, segment_s=dcfg.segment_s),
-                    train=TrainConfig(seed=seed, epochs=dcfg.epochs, max_minutes=dcfg.max_minutes))
+                    train=TrainConfig(seed=seed, epochs=dcfg.epochs, max_minutes=dcfg.max_minutes,
+                                      min_epoch_steps=dcfg.min_epoch_steps))
     sim_cfg = SimConfig(minutes=dcfg.minutes, seed=seed)
     sim = Stage("simulate", sim_dir, {}, asdict(sim_cfg), lambda: simulate_into(sim_cfg, sim_dir, fmt="highd"),
                 is_dir=True, check=lambda: (sim_cfg.validate(), check_sim_dir(sim_dir)))
