@@ -33,9 +33,8 @@ KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
 
 
 def onehot(labels: pl.Series) -> torch.Tensor:
-    """(N, 3) float64 one-hot of maneuver names in MANEUVERS order."""
-    idx = torch.tensor([MANEUVERS.index(m) for m in labels.to_list()], dtype=torch.int64)
-    return torch.nn.functional.one_hot(idx, len(MANEUVERS)).double()
+    """(N, 3) float64 one-hot of the windows' ``maneuver_idx`` (index into MANEUVERS)."""
+    return torch.nn.functional.one_hot(torch.tensor(labels.to_numpy(), dtype=torch.int64), len(MANEUVERS)).double()
 
 
 def model_probs(pred: Path, test: pl.DataFrame) -> torch.Tensor:
@@ -61,12 +60,12 @@ def main() -> None:
     rows, pooled = [], {"model": [], "train": [], "y": []}
     for fold in folds:
         pred = fold / "predictions" / f"{a.model}.parquet"
-        w = pl.read_parquet(fold / "windows.parquet", columns=[*KEYS, schema.SPLIT, schema.MANEUVER])
+        w = pl.read_parquet(fold / "windows.parquet", columns=[*KEYS, schema.SPLIT, schema.MANEUVER_IDX])
         train, test = w.filter(pl.col(schema.SPLIT) == "train"), w.filter(pl.col(schema.SPLIT) == "test")
         if not pred.exists() or test.is_empty():
             continue
-        q = onehot(train[schema.MANEUVER]).mean(0, keepdim=True)
-        y = onehot(test[schema.MANEUVER])
+        q = onehot(train[schema.MANEUVER_IDX]).mean(0, keepdim=True)
+        y = onehot(test[schema.MANEUVER_IDX])
         bm = (model_probs(pred, test) - y).square().sum(1)
         bq = (q - y).square().sum(1)
         bf = (y.mean(0, keepdim=True) - y).square().sum(1)

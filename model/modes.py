@@ -25,7 +25,8 @@ Two kinds of modes (``MODE_KINDS``):
   reader uses, was 10-14 % worse in FDE than the single-mode model on the simulated validation and test
   windows; this pulls the mode the model would report first towards the truth on every window. Chosen
   over a mixture likelihood because the regression term stays the single-mode model's own loss (the
-  ADE/FDE it is scored on), so the best mode is trained exactly like the single-mode model; a mixture NLL would trade the mean's accuracy against the scales.
+  ADE/FDE it is scored on), so the best mode is trained exactly like the single-mode model; a mixture NLL
+  would trade the mean's accuracy against the scales.
 * ``"maneuver"``: 6 modes, one per (lateral keep / left / right) x (longitudinal hold / brake), in the order
   ``MANEUVER_MODES``. The mode of the window's true maneuver (``WindowBatch.maneuver`` from the balance
   stage; braking = ``braking_label``) takes the model's loss (teacher forcing, as CS-LSTM); the

@@ -195,10 +195,6 @@ def train(
         if rank == 0:
             print(f"warning: {windows}: val split is empty, early stopping uses the train split", file=sys.stderr)
         val_b, val_name = train_b, "train"
-    passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
-    if passes > 1 and rank == 0:
-        print(f"{windows}: {train_b.batch_size} train windows are {math.ceil(train_b.batch_size / cfg.batch_size)} "
-              f"steps per pass (< min_epoch_steps {cfg.min_epoch_steps}): {passes} passes per epoch", file=sys.stderr)
     select_last = val_b.batch_size < cfg.min_val_windows
     if select_last and rank == 0:
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
@@ -258,6 +254,9 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
     passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
     n_batches = math.ceil(passes * train_b.batch_size / cfg.batch_size)
+    if passes > 1 and writer:
+        print(f"{windows}: {train_b.batch_size} train windows are {math.ceil(train_b.batch_size / cfg.batch_size)} "
+              f"steps per pass (< min_epoch_steps {cfg.min_epoch_steps}): {passes} passes per epoch", file=sys.stderr)
     total_steps = n_batches * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio))
