@@ -22,7 +22,7 @@ for s in "${stages[@]}"; do
     derive) xtrack derive "$W/tracks.parquet" --out "$W/derived.parquet" ;;
     balance) xtrack balance "$W/derived.parquet" --stride-s 1.0 --out "$W/scenarios.parquet" ;;
     window) xtrack window "$W/derived.parquet" "$W/scenarios.parquet" --out "$W/windows.parquet" ;;
-    train) xtrack train "$W/windows.parquet" --model x-track-ctx --epochs 10 --seed 0 --out "$W/run" ;;
+    train) xtrack train "$W/windows.parquet" --model x-track-ctx --init none --epochs 10 --seed 0 --out "$W/run" ;;
   esac
 done
 # ship: the weights-only checkpoint (no optimiser state) and the run's train config

@@ -21,7 +21,8 @@ def train_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="run directory, e.g. runs/NAME")],
     model: Annotated[str | None, typer.Option("--model", help=f"model preset (default {TrainConfig.model})")] = None,
     init: Annotated[str | None, typer.Option(
-        "--init", help="start from this run directory, .pt checkpoint or 'pretrained' (fine-tune)")] = None,
+        "--init", help="start from this run directory, .pt checkpoint or 'pretrained' (the shipped model; "
+                       f"fine-tune), or 'none' (random start) ({RECIPE})")] = None,
     modes: Annotated[int | None, typer.Option(
         help="train a multi-modal variant with K modes, each through the kinematic layer, e.g. --modes 6 "
              "(kinematic presets; default: the preset's, 1 for the paper's)")] = None,

@@ -52,7 +52,8 @@ def run_cmd(
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
     segment_s: Annotated[float, typer.Option(help="time-segment length of the leak-free split groups")] = _B.segment_s,
     init: Annotated[str | None, typer.Option(
-        help="fine-tune every learned model from this run / checkpoint / 'pretrained' (must be of that model)")] = None,
+        help="start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
+             "'none' (random start) (default: each preset's recipe, see `xtrack models`)")] = None,
 ) -> None:
     """Run ingest -> derive -> balance -> window -> train -> predict -> evaluate -> viz into WORKDIR.
 
@@ -116,7 +117,8 @@ def crossval_cmd(
         help="training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as "
              "NAME@seedS) and the report adds the spread over seeds (default: --seed)")] = None,
     init: Annotated[str | None, typer.Option(
-        help="fine-tune every learned model from this run / checkpoint / 'pretrained' (must be of that model)")] = None,
+        help="start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
+             "'none' (random start) (default: each preset's recipe, see `xtrack models`)")] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
 ) -> None:
     """Grouped N-fold cross-validation: every split group (map index / time segment) is tested exactly once

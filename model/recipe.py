@@ -18,6 +18,8 @@ SAMPLINGS = ("uniform", "balanced")
 #: how a run computes, not part of a recipe: "fp32" everywhere, or "bf16": the networks' forward pass under
 #: bfloat16 autocast (matmuls in bf16; kinematic rollouts, sLSTM states and losses in float32 or wider)
 PRECISIONS = ("fp32", "bf16")
+#: ``TrainRecipe.init`` for a random initialisation (the model's own)
+NO_INIT = "none"
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,9 @@ class TrainRecipe:
     ``min_epoch_steps`` x ``batch_size`` windows is passed over several times per epoch (each pass in a fresh
     order, :func:`epoch_passes`), so a small data set gets the optimiser steps the recipe was designed for
     while epochs, patience, the schedule and the weight average keep their meaning. 0 = one pass per epoch.
+    init: the weights training starts from: ``"none"`` (random initialisation) or ``"pretrained"`` (the
+    shipped simulation-trained model, ``pipeline/pretrained/``; only for the preset it was trained as).
+    ``xtrack train --init`` overrides it with a run directory, a checkpoint or ``none``.
     """
 
     epochs: int = 30
@@ -64,12 +69,15 @@ class TrainRecipe:
     ema_epochs: float = 0.0
     min_val_windows: int = 0
     min_epoch_steps: int = 0
+    init: str = NO_INIT
 
     def __post_init__(self) -> None:
         for name, val, ok in (("optimizer", self.optimizer, OPTIMIZERS), ("schedule", self.schedule, SCHEDULES),
                               ("sampling", self.sampling, SAMPLINGS)):
             if val not in ok:
                 raise ValueError(f"{name} {val!r}: expected one of {', '.join(ok)}")
+        if not self.init:
+            raise ValueError(f"init {self.init!r}: expected {NO_INIT!r}, 'pretrained' or a run")
 
 
 def epoch_passes(n_windows: int, batch_size: int, min_epoch_steps: int) -> int:

@@ -130,6 +130,14 @@ _RECIPE = TrainRecipe(epochs=40, batch_size=64, lr=2e-3, optimizer="adamw", weig
                       schedule="cosine", warmup_frac=0.05, min_lr_ratio=0.02, patience=12, min_val_windows=100,
                       min_epoch_steps=50)
 RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
+# The recommended preset starts from the shipped simulation-trained weights (its own architecture; the
+# other presets have none). Chosen on US-101 *validation* folds (each fold's model scored on its validation
+# fold, 273 windows, every run trained all 40 epochs so that no training decision saw the scored windows;
+# seeds 0, 1): from these weights ADE 1.804 / FDE 4.816 m vs 2.154 / 5.546 m from a random start (paired
+# difference -0.350 [-0.482, -0.215] / -0.729 [-1.106, -0.332] m); from a random start the validation error
+# rose after epoch ~5 on small real splits, from these weights it did not. On the simulated highway's
+# validation split (654 windows, seed 0) 0.534 / 1.368 m vs 0.616 / 1.613 m. ``--init none``: a random start.
+RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
 
 
 def context_features(batch: WindowBatch) -> torch.Tensor:

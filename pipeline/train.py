@@ -33,7 +33,7 @@ from rich.progress import Progress
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.collective import any_rank
-from xtrack.model.recipe import epoch_passes
+from xtrack.model.recipe import NO_INIT, epoch_passes
 from xtrack.model.training import (
     epoch_order,
     evaluate_ade_fde,
@@ -84,7 +84,9 @@ def _resolve_resume(out: Path, cfg: TrainConfig, given: set[str]) -> TrainConfig
     try:
         saved_train = json.loads(cfg_path.read_text())["train"]
         # runs saved before min_epoch_steps existed made one pass per epoch
+        # (and with init null: from a random start; the recipe's init did not exist)
         saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train})
+        saved = replace(saved, init=NO_INIT if saved.init is None else saved.init)
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(cfg_path, f"not a valid train config ({e})") from None
     for f in FIXED_ON_RESUME:
@@ -122,8 +124,11 @@ def _write_metrics(rows: list[dict], out: Path, meta: dict) -> None:
 
 
 def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None, dict]:
-    """With ``cfg.init``: (config with the init run's model, its checkpoint, provenance); else (cfg, None, {})."""
+    """(config with the init run's model and ``init`` filled in, its checkpoint, provenance), the starting
+    weights being ``cfg.init`` or, when None, the preset's recipe's; (config, None, {}) for "none"."""
     if cfg.init is None:
+        cfg = replace(cfg, init=cfg.recipe().init)
+    if cfg.init == NO_INIT:
         return cfg, None, {}
     path = resolve_run(cfg.init)
     ck = load_checkpoint(path)
@@ -166,12 +171,13 @@ def train(
     rank = 0 if worker is None else worker.rank
     given = {f.name for f in fields(TrainConfig)} if given is None else given
     io.check_output(out, "train", "run directory", kind="dir", files=RUN_FILES,
-                    inputs=[windows, *([Path(cfg.init)] if cfg.init else [])])
+                    inputs=[windows, *([Path(cfg.init)] if cfg.init not in (None, NO_INIT) else [])])
     io.check_file(windows)
     if resume:
         cfg = _resolve_resume(out, cfg, given)
     elif (out / LAST).exists():
         raise InputError(out, "already holds a run; pass --resume to continue it or choose another --out")
+    from_recipe = cfg.init is None
     cfg, init_ck, init_info = _init_source(cfg, given) if not resume else (cfg, None, {})
     cfg = cfg.validate().resolved()
     try:
@@ -199,6 +205,9 @@ def train(
     if select_last and rank == 0:
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
               f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
+    if from_recipe and init_ck is not None and rank == 0:
+        print(f"{cfg.model}: starting from the weights of --init {cfg.init} (the preset's recipe; --init none "
+              f"trains from a random start)", file=sys.stderr)
 
     bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
     with _kept_on_success(bar), distributed.process_group(worker, device):

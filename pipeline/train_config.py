@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-from xtrack.model.recipe import OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
+from xtrack.model.recipe import NO_INIT, OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
 from xtrack.pipeline.errors import InputError
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
@@ -19,7 +19,9 @@ RECIPE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrainRecipe))
 class TrainConfig:
     """model: registry preset name. seed: seeds init, shuffling, augmentation. device: auto | cpu | cuda.
     max_minutes: wall-clock budget of one invocation (None: none); the run stops cleanly at a mini-batch
-    boundary and keeps best/last. init: run directory, .pt file or "pretrained" to start from (fine-tune).
+    boundary and keeps best/last. init: run directory, .pt file or "pretrained" to start from (fine-tune), or
+    "none" (random initialisation); None takes the preset's recipe (``TrainRecipe.init``; "none" whenever
+    ``modes`` / ``mode_kind`` change the preset's head, which no shipped weights fit).
     modes / mode_kind: train a multi-modal variant of the preset (``model.modes``: K modes of kind "free" |
     "maneuver"); None keeps the preset's (1 = single-mode for every paper preset).
     The remaining fields are the training recipe (``model.recipe.TrainRecipe``, documented there); None
@@ -56,7 +58,10 @@ class TrainConfig:
             base = recipe(self.model)
         except ValueError as e:
             raise InputError("--model", str(e)) from None
-        return replace(base, **{f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None})
+        over = {f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None}
+        if self.init is None and (self.modes, self.mode_kind) != (None, None):
+            over["init"] = NO_INIT  # the preset's starting weights are for its own (single-mode) head
+        return replace(base, **over)
 
     def model_config(self):
         """The preset's model config with ``modes`` / ``mode_kind`` applied (InputError for an unknown
@@ -107,7 +112,7 @@ class TrainConfig:
         for opt, ok, val in checks:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
-        if (c.modes, c.mode_kind) != (None, None) and c.init is None:
+        if (c.modes, c.mode_kind) != (None, None) and c.init == NO_INIT:
             c.model_config()  # a preset without a multi-modal head, or an invalid kind / count
         for opt, val, allowed in (("--optimizer", c.optimizer, OPTIMIZERS), ("--schedule", c.schedule, SCHEDULES),
                                   ("--sampling", c.sampling, SAMPLINGS)):
@@ -134,6 +139,6 @@ class TrainRuntime:
 
 
 #: fields that define the training trajectory: a resumed run must keep them
-FIXED_ON_RESUME = ("model", "seed", "init", "modes", "mode_kind", *[f for f in RECIPE_FIELDS if f != "epochs"])
+FIXED_ON_RESUME = ("model", "seed", "modes", "mode_kind", *[f for f in RECIPE_FIELDS if f != "epochs"])
 
 

@@ -12,8 +12,8 @@ import torch
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
-from xtrack.pipeline import schema
-from xtrack.pipeline.checkpoint import PRETRAINED_DIR, SHIPPED_KEYS, export_weights, load_model
+from xtrack.pipeline import io, schema
+from xtrack.pipeline.checkpoint import PRETRAINED_DIR, SHIPPED_KEYS, export_weights, load_model, model_from_checkpoint
 from xtrack.pipeline.windows import load_windows
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})
@@ -63,3 +63,31 @@ def test_fine_tune_from_pretrained_and_export_weights(us101_windows, tmp_path):
     batch, _, _ = load_windows(us101_windows)
     with torch.no_grad():
         assert torch.equal(load_model(tmp_path / "slim.pt")(batch).xy, load_model(run)(batch).xy)
+
+
+def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_path):
+    """x-track-ctx's recipe starts from the shipped model: `xtrack train` with neither --model nor --init
+    fine-tunes it; `--init none`, every other preset and the recommended preset with another head (--modes)
+    start from random weights."""
+    from xtrack.pipeline.train import TrainConfig, _init_source
+
+    shipped_hash = io.hash_file(PRETRAINED_DIR / "best.pt")
+    cfg, ck, info = _init_source(TrainConfig(), set())
+    assert cfg.init == "pretrained" and info == {"init": "pretrained", "init_checkpoint": shipped_hash}
+    ref, got = load_model("pretrained").state_dict(), model_from_checkpoint(ck).state_dict()
+    assert ref.keys() == got.keys() and all(torch.equal(v, got[k]) for k, v in ref.items())
+    for c in (TrainConfig(init="none"), TrainConfig(model="x-track"), TrainConfig(model="x-track-ctx-gat"),
+              TrainConfig(modes=6), TrainConfig(mode_kind="maneuver", modes=6)):
+        c2, ck2, info2 = _init_source(c, set())
+        assert (c2.init, ck2, info2) == ("none", None, {}), c
+    run, scratch = tmp_path / "run", tmp_path / "scratch"
+    res = RUNNER.invoke(app, ["train", str(us101_windows), "--epochs", "1", "--out", str(run)])
+    assert res.exit_code == 0, res.output
+    assert "x-track-ctx: starting from the weights of --init pretrained" in res.stderr
+    rec = json.loads((run / "train_config.json").read_text())
+    assert rec["train"]["init"] == "pretrained" and rec["init_checkpoint"] == shipped_hash
+    res = RUNNER.invoke(app, ["train", str(us101_windows), "--init", "none", "--epochs", "1", "--out", str(scratch)])
+    assert res.exit_code == 0, res.output
+    assert "starting from the weights" not in res.stderr
+    rec = json.loads((scratch / "train_config.json").read_text())
+    assert rec["train"]["init"] == "none" and "init_checkpoint" not in rec

@@ -319,14 +319,20 @@ def test_min_epoch_steps_passes_a_small_split_several_times_per_epoch(tmp_path):
     one = tmp_path / "one"
     assert RUNNER.invoke(app, ["train", str(w), "--out", str(one), *args, "--min-epoch-steps", "0"]).exit_code == 0
     assert torch.load(one / "last.pt", weights_only=True)["scheduler"]["last_epoch"] == 2
-    # a run saved before the field existed resumes with one pass per epoch
+    # a run saved before the field existed resumes with one pass per epoch (and one saved before the recipe
+    # had an init, with init null, as started from random weights: it keeps training, nothing is reloaded)
     cfg_path = one / "train_config.json"
     rec = json.loads(cfg_path.read_text())
     del rec["train"]["min_epoch_steps"]
+    rec["train"]["init"] = None
+    rec.pop("init"), rec.pop("init_checkpoint")
     cfg_path.write_text(json.dumps(rec))
+    r = RUNNER.invoke(app, ["train", str(w), "--out", str(one), "--epochs", "2", "--resume", "--init", "pretrained"])
+    assert r.exit_code == 2 and "differs from the run being resumed ('none')" in r.stderr
     r = RUNNER.invoke(app, ["train", str(w), "--out", str(one), "--epochs", "2", "--resume"])
     assert r.exit_code == 0, r.output
     assert torch.load(one / "last.pt", weights_only=True)["scheduler"]["last_epoch"] == 4
+    assert json.loads(cfg_path.read_text())["train"]["init"] == "none"
     r = RUNNER.invoke(app, ["train", str(w), "--out", str(tmp_path / "bad"), *args, "--min-epoch-steps", "-1"])
     assert r.exit_code == 2 and "--min-epoch-steps" in r.stderr
 
