@@ -22,7 +22,7 @@ from xtrack.pipeline.evaluate import md_table
 
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
-    "x-track-ctx", "sim2real-x-track-ctx", "x-track-ctx+mirror", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
+    "x-track-ctx", "scratch-x-track-ctx", "x-track-ctx+mirror", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
     "x-track-ctx-mm", "x-track-ctx-man", "pretrained",
     "cs-lstm", "cs-lstm-cv", "two-channel", "two-channel-cv", "mha-lstm", "mha-lstm-cv",
     "cv", "ca", "ctra",

@@ -13,7 +13,13 @@ from typer.testing import CliRunner
 
 from xtrack.cli.main import app
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.checkpoint import PRETRAINED_DIR, SHIPPED_KEYS, export_weights, load_model, model_from_checkpoint
+from xtrack.pipeline.checkpoint import (
+    PRETRAINED_DIR,
+    SHIPPED_KEYS,
+    export_weights,
+    load_model,
+    model_from_checkpoint,
+)
 from xtrack.pipeline.windows import load_windows
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})
