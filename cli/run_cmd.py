@@ -120,6 +120,14 @@ def crossval_cmd(
         help="start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
              "'none' (random start) (default: each preset's recipe, see `xtrack models`)")] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
+    min_val_windows: Annotated[int | None, typer.Option(
+        help="with fewer validation windows a run trains all epochs and keeps the last (default: each "
+             "preset's recipe); above every fold's validation size, no run picks its epoch on them")] = None,
+    min_epoch_steps: Annotated[int | None, typer.Option(
+        help="optimiser steps an epoch has at least, 0 = one pass (default: each preset's recipe)")] = None,
+    val_report: Annotated[bool, typer.Option(
+        "--val-report", help="also predict every fold's validation split and score it in report_val/ (the "
+                             "report to choose settings on)")] = False,
 ) -> None:
     """Grouped N-fold cross-validation: every split group (map index / time segment) is tested exactly once
     by models that never saw it; the test folds together are the balanced set, evaluated in one report."""
@@ -129,8 +137,8 @@ def crossval_cmd(
     b = replace(base.balance, seed=seed, balance_train=balance_train,
                 **({} if stride_s is None else {"stride_s": stride_s}))
     cfg = replace(base, models=_models(models), balance=b, **({} if folds is None else {"folds": folds}),
-                  seeds=None if seeds is None else _seeds(seeds),
+                  seeds=None if seeds is None else _seeds(seeds), val_report=val_report,
                   train=_train_cfg(base.train, seed=seed, device=device, epochs=epochs, max_minutes=max_minutes,
-                                   init=init))
+                                   init=init, min_val_windows=min_val_windows, min_epoch_steps=min_epoch_steps))
     crossval(cfg)
     _summary(workdir)

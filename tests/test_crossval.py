@@ -118,3 +118,38 @@ def test_merge_predictions_keeps_every_mode_in_window_mode_step_order(tmp_path):
     assert m.select(schema.TRACK_ID, schema.MODE, schema.STEP).rows() == [
         (t, mode, s) for t in (1, 2) for mode in (0, 1) for s in (1, 2, 3)]
     assert m.filter(pl.col(schema.MODE) == 1)[schema.MODE_PROB].unique().to_list() == [0.3]
+
+
+def test_val_report_scores_every_folds_validation_split_with_that_folds_models(tmp_path):
+    """Each fold is validation once: the merged validation windows are the balanced set again, CV scores the
+    same on it as on the test folds, and a fold's validation predictions are its own run's."""
+    import torch
+
+    from xtrack.pipeline.checkpoint import load_model
+    from xtrack.pipeline.windows import load_windows
+
+    derived = _scene(tmp_path)
+    wd = tmp_path / "cv"
+    res = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(wd), "--folds", "3", "--models",
+                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--device", "cpu",
+                              "--min-val-windows", "1", "--val-report"])
+    assert res.exit_code == 0, res.output
+    keys = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+    val = pl.read_parquet(wd / "val_windows.parquet")
+    test = pl.read_parquet(wd / "test_windows.parquet")
+    assert val[schema.SPLIT].unique().to_list() == ["val"]
+    assert val.select(keys).sort(pl.all()).equals(test.select(keys).sort(pl.all()))
+    by = {r: {m["model"]: m for m in json.loads((wd / r / "metrics.json").read_text())["models"]}
+          for r in ("report", "report_val")}
+    assert by["report_val"]["cv"]["ade"] == pytest.approx(by["report"]["cv"]["ade"], abs=1e-9)
+    assert by["report_val"]["cv"]["fde"] == pytest.approx(by["report"]["cv"]["fde"], abs=1e-9)
+    # fold 0's rows of the merged validation predictions are fold 0's run on fold 0's validation split
+    batch, index, _ = load_windows(wd / "fold0" / "windows.parquet", "val")
+    with torch.no_grad():
+        ref = load_model(wd / "fold0" / "runs" / "x-track-ctx").eval()(batch).xy.double()
+    got = (index.select(keys).with_row_index("_i")
+           .join(pl.read_parquet(wd / "predictions_val" / "x-track-ctx.parquet"), on=keys)
+           .sort("_i", schema.STEP).select(schema.X_LOCAL_M, schema.Y_LOCAL_M).to_numpy())
+    assert torch.allclose(torch.from_numpy(got).view(ref.shape), ref, atol=1e-4)
+    # every run picked its epoch on >= 1 validation window: the report says it flatters them
+    assert "note: fold 0: x-track-ctx" in res.stderr and "flatters it" in res.stderr

@@ -13,11 +13,19 @@ the map-index groups tests every group exactly once with a model that never saw 
 
 Layout of ``WORKDIR``: ``fold<k>/`` (scenarios, windows, runs, predictions of fold k), ``test_windows.parquet``,
 ``predictions/``, ``report/``. Every artifact is stamped like `xtrack run`'s, so a re-run skips what is done.
+
+With ``val_report`` (``--val-report``) every fold's models also predict the fold's *validation* split,
+and ``val_windows.parquet``, ``predictions_val/`` and ``report_val/`` score them the same way: each fold is
+validation once, so this is the report to choose settings on (the test report is for the final figure). A
+run that picked its epoch on its validation windows (at least ``min_val_windows`` of them) is flattered by
+that report; the evaluate stage names such runs, and ``--min-val-windows`` above every validation fold's
+size makes every run train all its epochs so that no training decision saw the windows it is scored on.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -31,6 +39,7 @@ from xtrack.orchestrate.run import (
     check_workdir,
     model_names,
     model_stages,
+    predict_stages,
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.balance import BalanceConfig
@@ -55,20 +64,36 @@ class CrossvalConfig:
     balance: BalanceConfig = field(default_factory=lambda: BalanceConfig(stride_s=0.1))
     window: WindowConfig = field(default_factory=WindowConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    #: also predict and score every fold's validation split (``report_val/``, module docstring)
+    val_report: bool = False
 
 
-def _merge_windows(paths: list[Path], out: Path) -> None:
-    """Concatenate the test rows of every fold's windows file (same shapes and recordings)."""
+def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
+    """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings)."""
     frames, meta = [], None
     for p in paths:
         df, m = io.read_parquet(p, what="windows artifact")
         meta = meta or m
         if m.get("array_shapes") != meta.get("array_shapes"):
             raise InputError(p, "fold windows differ in array shapes")
-        frames.append(df.filter(pl.col(schema.SPLIT) == "test"))
+        frames.append(df.filter(pl.col(schema.SPLIT) == split))
     merged = pl.concat(frames).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
     merged = merged.with_columns(pl.int_range(merged.height, dtype=pl.Int64).alias(schema.SCENARIO_ID))
-    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths)}))
+    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths)} | ({} if split == "test" else {"split": split})))
+
+
+def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
+    """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
+    validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
+    import json
+
+    out = []
+    for k, run in runs:
+        n_val = pl.read_parquet(fold_windows[k], columns=[schema.SPLIT]).filter(pl.col(schema.SPLIT) == "val").height
+        min_val = json.loads((run / "train_config.json").read_text())["train"]["min_val_windows"]
+        if n_val and n_val >= min_val:
+            out.append(f"fold {k}: {run.name} ({n_val} validation windows >= min_val_windows {min_val})")
+    return out
 
 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
@@ -79,7 +104,6 @@ def _merge_predictions(paths: list[Path], out: Path) -> None:
 
 def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     from xtrack.pipeline.balance import balance
-    from xtrack.pipeline.evaluate import evaluate
     from xtrack.pipeline.window import window
 
     check_models(cfg.models)
@@ -94,8 +118,11 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
         return lambda: io.check_output(path, stage, what, inputs=[derived])
     stages: list[Stage] = []
     fold_windows: list[Path] = []
-    names = [n for n, _, _ in model_names(cfg.models, cfg.seeds or (cfg.train.seed,))]
+    seeds = cfg.seeds or (cfg.train.seed,)
+    named = model_names(cfg.models, seeds)
+    names = [n for n, _, _ in named]
     fold_preds: dict[str, list[Path]] = {n: [] for n in names}
+    val_preds: dict[str, list[Path]] = {n: [] for n in names}
     for k in range(cfg.folds):
         fd = wd / f"fold{k}"
         b_cfg = replace(b0, fold=k)
@@ -114,23 +141,45 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
         stages += m_stages
         for n, pth in zip(names, paths):
             fold_preds[n].append(pth)
-    test_windows = wd / "test_windows.parquet"
-    stages.append(Stage("merge:windows", test_windows, {f"fold{k}": p for k, p in enumerate(fold_windows)}, {},
-                        lambda: _merge_windows(fold_windows, test_windows),
-                        check=out(test_windows, "window", "windows file")))
+        if cfg.val_report:
+            v_stages, paths = predict_stages(cfg.models, win, fd / "runs", fd / "predictions_val", seeds, "val",
+                                             f":fold{k}")
+            stages += v_stages
+            for n, pth in zip(names, paths):
+                val_preds[n].append(pth)
+    trained = [(k, wd / f"fold{k}" / "runs" / n) for k in range(cfg.folds) for n, _, s in named if s is not None]
+    for split, preds, tag in (("test", fold_preds, ""), ("val", val_preds, "_val"))[:1 + cfg.val_report]:
+        stages += _scored(wd, split, tag, fold_windows, preds, cfg.models, out,
+                          (lambda: _selected_on_val(fold_windows, trained)) if split == "val" else None)
+    return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
+
+
+def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds: dict[str, list[Path]],
+            models: tuple[str, ...], out, flattered=None) -> list[Stage]:
+    """Stages that merge the folds' ``split`` windows and predictions and evaluate them: ``<split>_windows.parquet``,
+    ``predictions<tag>/``, ``report<tag>/``. ``flattered()``: runs to name as having picked their epoch on
+    the scored windows."""
+    from xtrack.pipeline.evaluate import evaluate
+
+    windows = wd / f"{split}_windows.parquet"
+    stages = [Stage(f"merge:windows{tag}", windows, {f"fold{k}": p for k, p in enumerate(fold_windows)}, {},
+                    lambda: _merge_windows(fold_windows, windows, split), check=out(windows, "window", "windows file"))]
     merged: list[Path] = []
     for m, paths in fold_preds.items():
-        pred = wd / "predictions" / f"{m}.parquet"
+        pred = wd / f"predictions{tag}" / f"{m}.parquet"
         merged.append(pred)
-        stages.append(Stage(f"merge:{m}", pred, {f"fold{k}": p for k, p in enumerate(paths)}, {},
+        stages.append(Stage(f"merge:{m}{tag}", pred, {f"fold{k}": p for k, p in enumerate(paths)}, {},
                             lambda paths=paths, pred=pred: _merge_predictions(paths, pred),
                             check=out(pred, "predict", "predictions file")))
-    report = wd / "report"
+    report = wd / f"report{tag}"
 
     def _eval() -> None:
-        _, md = evaluate(merged, test_windows, report)
+        _, md = evaluate(merged, windows, report)
         print(md)
+        for line in flattered() if flattered else []:
+            print(f"note: {line}: it picked its epoch on these validation windows, so this report flatters it "
+                  "(--min-val-windows above every validation fold's size trains all epochs)", file=sys.stderr)
 
-    stages.append(Stage("evaluate", report, {"windows": test_windows} | {p.stem: p for p in merged},
-                        {"models": list(cfg.models)}, _eval, is_dir=True, check=lambda: check_evaluate(report)))
-    return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
+    stages.append(Stage(f"evaluate{tag}", report, {"windows": windows} | {p.stem: p for p in merged},
+                        {"models": list(models)}, _eval, is_dir=True, check=lambda: check_evaluate(report)))
+    return stages

@@ -125,8 +125,6 @@ def model_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path
                  suffix: str = "", seeds: tuple[int, ...] | None = None) -> tuple[list[Stage], list[Path]]:
     """train + predict (test split) stages of every model (and seed: ``seeds`` default the train config's
     own), predictions at ``preds/<name>.parquet``."""
-    from xtrack.pipeline.checkpoint import resolve_run
-    from xtrack.pipeline.predict import PredictConfig, predict
     from xtrack.pipeline.train import train
 
     stages: list[Stage] = []
@@ -134,24 +132,44 @@ def model_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path
     for name, m, seed in model_names(models, seeds or (train_cfg.seed,)):
         pred = preds / f"{name}.parquet"
         pred_paths.append(pred)
-        if seed is None:  # physics baseline or the shipped model: predict only
-            pc = PredictConfig(source=m, split="test", name=m)
-            inputs = {"windows": windows} | ({"run": resolve_run(m)} if m == PRETRAINED else {})
-            stages.append(Stage(f"predict:{m}{suffix}", pred, inputs, asdict(pc),
-                                lambda pc=pc, pred=pred: predict(windows, pred, pc),
-                                check=lambda pred=pred: _check_predict(pred)))
-            continue
-        run_dir = runs / name
-        tc = replace(train_cfg, model=m, seed=seed)
-        stages.append(Stage(f"train:{name}{suffix}", run_dir, {"windows": windows}, asdict(tc),
-                            lambda tc=tc, run_dir=run_dir: train(windows, run_dir, tc, progress=sys.stderr.isatty()),
-                            is_dir=True, check=lambda tc=tc, run_dir=run_dir: _check_train(tc, run_dir)))
-        pc = PredictConfig(source=str(run_dir), split="test", name=name)
-        stages.append(Stage(f"predict:{name}{suffix}", pred, {"windows": windows, "run": run_dir / "best.pt"},
-                            {k: v for k, v in asdict(pc).items() if k != "source"},
-                            lambda pc=pc, pred=pred: predict(windows, pred, pc),
-                            check=lambda pred=pred: _check_predict(pred)))
+        if seed is not None:
+            run_dir = runs / name
+            tc = replace(train_cfg, model=m, seed=seed)
+            stages.append(Stage(f"train:{name}{suffix}", run_dir, {"windows": windows}, asdict(tc),
+                                lambda tc=tc, run_dir=run_dir: train(windows, run_dir, tc,
+                                                                     progress=sys.stderr.isatty()),
+                                is_dir=True, check=lambda tc=tc, run_dir=run_dir: _check_train(tc, run_dir)))
+        stages.append(_predict_stage(name, m, seed, windows, runs, pred, "test", suffix))
     return stages, pred_paths
+
+
+def predict_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path, seeds: tuple[int, ...],
+                   split: str, suffix: str) -> tuple[list[Stage], list[Path]]:
+    """predict stages of every model x seed on ``split`` of ``windows``, the learned ones from the runs that
+    :func:`model_stages` trains into ``runs`` (so they come after them), predictions at ``preds/<name>.parquet``."""
+    named = model_names(models, seeds)
+    paths = [preds / f"{name}.parquet" for name, _, _ in named]
+    return [_predict_stage(name, m, seed, windows, runs, p, split, suffix)
+            for (name, m, seed), p in zip(named, paths)], paths
+
+
+def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Path, pred: Path, split: str,
+                   suffix: str) -> Stage:
+    """Predict ``split`` of ``windows`` with run ``runs/name`` (learned) or ``m`` itself (baseline, shipped)."""
+    from xtrack.pipeline.checkpoint import resolve_run
+    from xtrack.pipeline.predict import PredictConfig, predict
+
+    tag = "" if split == "test" else f":{split}"  # (test keeps the stage names of earlier work dirs)
+    if seed is None:  # physics baseline or the shipped model: predict only
+        pc = PredictConfig(source=m, split=split, name=m)
+        inputs = {"windows": windows} | ({"run": resolve_run(m)} if m == PRETRAINED else {})
+        return Stage(f"predict:{m}{suffix}{tag}", pred, inputs, asdict(pc),
+                     lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
+    run_dir = runs / name
+    pc = PredictConfig(source=str(run_dir), split=split, name=name)
+    return Stage(f"predict:{name}{suffix}{tag}", pred, {"windows": windows, "run": run_dir / "best.pt"},
+                 {k: v for k, v in asdict(pc).items() if k != "source"},
+                 lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
 
 
 def plan(cfg: RunConfig) -> list[Stage]:
