@@ -133,10 +133,11 @@ RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
 # The recommended preset starts from the shipped simulation-trained weights (its own architecture; the
 # other presets have none). Chosen on US-101 *validation* folds (each fold's model scored on its validation
 # fold, 273 windows, every run trained all 40 epochs so that no training decision saw the scored windows;
-# seeds 0, 1): from these weights ADE 1.804 / FDE 4.816 m vs 2.154 / 5.546 m from a random start (paired
-# difference -0.350 [-0.482, -0.215] / -0.729 [-1.106, -0.332] m); from a random start the validation error
-# rose after epoch ~5 on small real splits, from these weights it did not. On the simulated highway's
-# validation split (654 windows, seed 0) 0.534 / 1.368 m vs 0.616 / 1.613 m. ``--init none``: a random start.
+# seeds 0, 1; `xtrack crossval --val-report --min-val-windows 100000`): from these weights ADE 1.816 / FDE
+# 4.833 m vs 2.167 / 5.587 m from a random start (paired difference -0.351 [-0.495, -0.219] / -0.754
+# [-1.161, -0.365] m). From a random start the validation error rose after epoch ~5 on small real splits
+# (fold 4: FDE 4.67 m at epoch 4, 6.24 m at epoch 40); from these weights it stayed within 4.67-5.44 m.
+# On the simulated highway's validation split (654 windows, seed 0): 0.534 / 1.368 m vs 0.616 / 1.613 m.
 RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
 
 
