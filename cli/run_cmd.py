@@ -16,6 +16,8 @@ from xtrack.pipeline.train_config import TrainConfig
 
 _MODELS_HELP = ("comma-separated presets and baselines (`xtrack models` lists them); 'pretrained' = the shipped "
                 "model, predicted without training")
+_INIT_HELP = ("start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
+              "'none' (random start) (default: each preset's recipe, see `xtrack models`)")
 _B, _T, _D = BalanceConfig(), TrainConfig(), DemoConfig()
 
 
@@ -51,9 +53,7 @@ def run_cmd(
     workers: Annotated[int, typer.Option(min=1, help="processes for per-recording stages")] = 1,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
     segment_s: Annotated[float, typer.Option(help="time-segment length of the leak-free split groups")] = _B.segment_s,
-    init: Annotated[str | None, typer.Option(
-        help="start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
-             "'none' (random start) (default: each preset's recipe, see `xtrack models`)")] = None,
+    init: Annotated[str | None, typer.Option(help=_INIT_HELP)] = None,
 ) -> None:
     """Run ingest -> derive -> balance -> window -> train -> predict -> evaluate -> viz into WORKDIR.
 
@@ -116,9 +116,7 @@ def crossval_cmd(
     seeds: Annotated[str | None, typer.Option(
         help="training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as "
              "NAME@seedS) and the report adds the spread over seeds (default: --seed)")] = None,
-    init: Annotated[str | None, typer.Option(
-        help="start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
-             "'none' (random start) (default: each preset's recipe, see `xtrack models`)")] = None,
+    init: Annotated[str | None, typer.Option(help=_INIT_HELP)] = None,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
     min_val_windows: Annotated[int | None, typer.Option(
         help="with fewer validation windows a run trains all epochs and keeps the last (default: each "

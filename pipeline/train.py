@@ -83,10 +83,9 @@ def _resolve_resume(out: Path, cfg: TrainConfig, given: set[str]) -> TrainConfig
         raise InputError(out, f"nothing to resume: {LAST} or {CONFIG_FILE} missing")
     try:
         saved_train = json.loads(cfg_path.read_text())["train"]
-        # runs saved before min_epoch_steps existed made one pass per epoch
-        # (and with init null: from a random start; the recipe's init did not exist)
-        saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train})
-        saved = replace(saved, init=NO_INIT if saved.init is None else saved.init)
+        # runs saved before these recipe fields existed made one pass per epoch and, with init null,
+        # started from random weights
+        saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train, "init": saved_train.get("init") or NO_INIT})
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(cfg_path, f"not a valid train config ({e})") from None
     for f in FIXED_ON_RESUME:

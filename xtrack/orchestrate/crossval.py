@@ -24,6 +24,7 @@ size makes every run train all its epochs so that no training decision saw the w
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from dataclasses import asdict, dataclass, field, replace
@@ -79,17 +80,17 @@ def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
         frames.append(df.filter(pl.col(schema.SPLIT) == split))
     merged = pl.concat(frames).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
     merged = merged.with_columns(pl.int_range(merged.height, dtype=pl.Int64).alias(schema.SCENARIO_ID))
-    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths)} | ({} if split == "test" else {"split": split})))
+    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths), "split": split}))
 
 
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
     """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
     validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
-    import json
-
+    val_counts = [pl.read_parquet(p, columns=[schema.SPLIT]).filter(pl.col(schema.SPLIT) == "val").height
+                  for p in fold_windows]
     out = []
     for k, run in runs:
-        n_val = pl.read_parquet(fold_windows[k], columns=[schema.SPLIT]).filter(pl.col(schema.SPLIT) == "val").height
+        n_val = val_counts[k]
         min_val = json.loads((run / "train_config.json").read_text())["train"]["min_val_windows"]
         if n_val and n_val >= min_val:
             out.append(f"fold {k}: {run.name} ({n_val} validation windows >= min_val_windows {min_val})")
