@@ -100,8 +100,9 @@ class BaselineModel(TrajectoryModel):
         super().fit_normalization(batch)
         if batch.batch_size > 1:
             r = (batch.fut_xy - anchor(batch, self.output)) / step_times(batch)[None, :, None]  # (B, T_f, 2)
-            self.out_mean.copy_(r.reshape(-1, 2).mean(0))
-            self.out_std.copy_(r.reshape(-1, 2).std(0).clamp_min(1e-3))
+            r = r.reshape(-1, 2) if batch.fut_mask is None else r[batch.fut_mask]  # existing steps only
+            self.out_mean.copy_(r.mean(0))
+            self.out_std.copy_(r.std(0).clamp_min(1e-3))
 
     def features(self, hist: torch.Tensor, mask: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """hist (B, K, T_h, 4) hist_traj-layout features, mask (B, K, T_h) -> (B, K, T_h, F) inputs."""

@@ -23,8 +23,12 @@ inclusive; T_f future steps after t0, spaced ``dt_s``):
                                         ``model.constants``): history of the vehicle in each cell at t0, the
                                         hist_traj features; filled from every vehicle in the grid's extent
     grid_mask   (B, G, T_h)    bool     grid_hist sample holds data; a cell is occupied iff grid_mask[..., -1]
+    fut_mask    (B, T_f)       bool     the future step exists (None: every step does). Windows of the
+                                        literature's sample set (``balance --protocol cslstm``) keep short
+                                        futures: their missing steps are zeros in fut_xy / fut_kin / fut_state
+                                        and False here; losses and metrics reduce through ``model.masking``
 
-The last six are optional when constructing a batch by hand (zeros / False).
+The last seven are optional when constructing a batch by hand (zeros / False; fut_mask None).
 
 Local frame: x along the road's direction of travel, y to the right of travel; heading measured from x
 towards y, so a positive yaw rate turns right.
@@ -56,6 +60,7 @@ TENSOR_FIELDS = (
     "slot_size",
     "grid_hist",
     "grid_mask",
+    "fut_mask",
 )
 
 
@@ -78,6 +83,7 @@ class WindowBatch:
     slot_size: torch.Tensor | None = None
     grid_hist: torch.Tensor | None = None
     grid_mask: torch.Tensor | None = None
+    fut_mask: torch.Tensor | None = None
     dt_s: float = 0.2
 
     def __post_init__(self) -> None:
@@ -113,17 +119,21 @@ class WindowBatch:
     def t_fut(self) -> int:
         return self.fut_xy.shape[1]
 
-    def to(self, device, non_blocking: bool = False) -> WindowBatch:
-        return WindowBatch(**{f: getattr(self, f).to(device, non_blocking=non_blocking) for f in TENSOR_FIELDS},
+    def _map(self, fn) -> WindowBatch:
+        """A batch of ``fn(tensor)`` for every tensor field (an absent fut_mask stays None)."""
+        return WindowBatch(**{f: None if getattr(self, f) is None else fn(getattr(self, f)) for f in TENSOR_FIELDS},
                            dt_s=self.dt_s)
+
+    def to(self, device, non_blocking: bool = False) -> WindowBatch:
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
 
     def pin_memory(self) -> WindowBatch:
         """A copy in page-locked host memory (for asynchronous host -> GPU copies: ``to(dev, non_blocking=True)``)."""
-        return WindowBatch(**{f: getattr(self, f).pin_memory() for f in TENSOR_FIELDS}, dt_s=self.dt_s)
+        return self._map(lambda t: t.pin_memory())
 
     def index(self, idx) -> WindowBatch:
         """Rows ``idx`` (a slice, index tensor or boolean mask) of every tensor."""
-        return WindowBatch(**{f: getattr(self, f)[idx] for f in TENSOR_FIELDS}, dt_s=self.dt_s)
+        return self._map(lambda t: t[idx])
 
     def validate(self) -> WindowBatch:
         """Check shapes, dtypes and invariants; raise ValueError naming the first problem."""
@@ -147,9 +157,12 @@ class WindowBatch:
             "slot_size": ((B, S, 2), torch.float32),
             "grid_hist": ((B, GRID_CELLS, T_h, 4), torch.float32),
             "grid_mask": ((B, GRID_CELLS, T_h), torch.bool),
+            "fut_mask": ((B, T_f), torch.bool),
         }
         for name, (shape, dtype) in expect.items():
             t = getattr(self, name)
+            if t is None:  # fut_mask: every step exists
+                continue
             if tuple(t.shape) != shape:
                 raise ValueError(f"{name}: shape {tuple(t.shape)}, expected {shape}")
             if t.dtype != dtype:
@@ -162,6 +175,8 @@ class WindowBatch:
                 raise ValueError(f"{name}: contains NaN or inf")
         if B and (self.grid_cell.min() < -1 or self.grid_cell.max() >= GRID_CELLS):
             raise ValueError(f"grid_cell: values outside -1..{GRID_CELLS - 1}")
+        if B and self.fut_mask is not None and not bool(self.fut_mask.any(1).all()):
+            raise ValueError("fut_mask: a window has no existing future step")
         return self
 
     @classmethod

@@ -69,6 +69,7 @@ from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import BaselineModel, encode_grid, grid_image, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_ROWS
+from xtrack.model.masking import masked_mean
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "cs-lstm"
@@ -119,7 +120,7 @@ def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
     A target standing still at t0 (speed <= 0.1 m/s) is "normal": the ratio is undefined there.
     """
     v0 = batch.init_state[:, 2]
-    v_fut = batch.fut_state[:, :, 0].mean(1)
+    v_fut = masked_mean(batch.fut_state[:, :, 0], batch.fut_mask, 1)
     return ((v0 > 0.1) & (v_fut < brake_ratio * v0)).long()
 
 
@@ -245,7 +246,7 @@ class CSLSTM(BaselineModel):
         # all 6 modes (evaluation) or only the true one (training)
         true_mode = lon * N_LAT + lat if modes.shape[1] > 1 else torch.zeros_like(lat)
         pred = modes[torch.arange(B, device=lat.device), true_mode]  # (B, T_f, 5)
-        mse = ((pred[..., :2] - batch.fut_xy) ** 2).sum(-1).mean()
+        mse = masked_mean(((pred[..., :2] - batch.fut_xy) ** 2).sum(-1), batch.fut_mask)
         nll_phase = self.use_nll
         if self.training and torch.is_grad_enabled():
             self.train_steps += 1
@@ -253,7 +254,7 @@ class CSLSTM(BaselineModel):
         if not nll_phase:
             parts["phase_nll"] = 0.0
             return mse, parts
-        nll = bivariate_nll(pred, batch.fut_xy).mean()
+        nll = masked_mean(bivariate_nll(pred, batch.fut_xy), batch.fut_mask)
         ce_lat = F.cross_entropy(out.extra["lat_logit"], lat)
         ce_lon = F.cross_entropy(out.extra["lon_logit"], lon)
         parts.update(nll=float(nll.detach()), ce_lat=float(ce_lat.detach()), ce_lon=float(ce_lon.detach()),

@@ -9,12 +9,20 @@ Shapes: N scenarios, T future steps spaced ``dt_s`` seconds (step k at t0 + k dt
   heading, longitudinal acceleration, yaw rate and jerk; a prediction is infeasible if any step has
   |a_lon| > A_LON_MAX_MPS2 or |yaw rate| > YAW_RATE_MAX_RPS.
 
+Missing future steps (``fut_mask`` False: the literature's sample set keeps windows whose track ends before
+the horizon) never count: ADE is the mean over a window's existing steps, FDE and RMSE(h) count only the
+windows whose step exists (the per-window value is NaN otherwise and aggregates skip it), as the reference
+evaluation's masked sums do. Without a mask every step counts and each metric is computed exactly as above.
+
 Multi-modal (K modes per window with probabilities; a single-mode model is K = 1 with probability 1):
 * minADE_K = mean over windows of the smallest ADE of any of its K modes; minFDE_K likewise with the FDE
   (each minimum taken on its own, the nuScenes convention); miss rate = share of windows whose minFDE_K
   exceeds ``MISS_THRESHOLD_M`` (2 m, final displacement).
 * NLL = -log of the mixture density of the whole true trajectory, sum_k p_k prod_{t, axis} Laplace(truth |
   mode k's position, its scale), divided by T: nats per future position (models that give scales only).
+* NLL(h) = -log of the mixture density of the true position at horizon h alone, sum_k p_k prod_axis
+  Laplace (positions in metres): the per-step mixture the literature's tables report (CS-LSTM's
+  ``maskedNLLTest`` marginalises over the maneuver modes at each step).
 * Brier score of the maneuver probability: sum over the lateral classes of (p_c - [c is the truth])^2, in
   [0, 2] (models whose modes carry a maneuver: p_c = the summed probability of the modes of class c). Its
   reference is the constant forecast of the evaluated windows' own class frequencies f (climatology):
@@ -32,6 +40,7 @@ from dataclasses import dataclass
 import torch
 
 from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, YAW_RATE_MAX_RPS
+from xtrack.model.masking import masked_mean
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3, 4, 5)
 #: a window is a miss when the final displacement of its best mode exceeds this (Argoverse's 2 m)
@@ -49,14 +58,22 @@ def displacement_errors(pred_xy: torch.Tensor, true_xy: torch.Tensor) -> torch.T
     return torch.linalg.vector_norm(pred_xy - true_xy, dim=-1)
 
 
-def ade(err: torch.Tensor) -> float:
-    """Mean of err (N, T) over scenarios and steps (NaN for N = 0)."""
-    return float(err.mean()) if err.numel() else math.nan
+def ade(err: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Mean of err (N, T) over scenarios and steps (NaN for N = 0); with ``mask`` (N, T) the mean over each
+    window's existing steps, averaged over windows."""
+    if not err.numel():
+        return math.nan
+    return float(err.mean()) if mask is None else float(masked_mean(err, mask, 1).mean())
 
 
-def fde(err: torch.Tensor) -> float:
-    """Mean error at the last step of err (N, T)."""
-    return float(err[:, -1].mean()) if err.numel() else math.nan
+def fde(err: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Mean error at the last step of err (N, T); with ``mask`` over the windows whose last step exists."""
+    if not err.numel():
+        return math.nan
+    if mask is None:
+        return float(err[:, -1].mean())
+    last = err[mask[:, -1], -1]
+    return float(last.mean()) if last.numel() else math.nan
 
 
 def horizon_step(horizon_s: float, dt_s: float) -> int:
@@ -207,6 +224,24 @@ class EvalInputs:
     modes_scale: torch.Tensor | None = None
     #: (N, C) probability of each lateral maneuver class, if the model gives one
     maneuver_prob: torch.Tensor | None = None
+    #: (N, T) bool: the true future step exists (None: every step does)
+    fut_mask: torch.Tensor | None = None
+
+    @property
+    def masked(self) -> bool:
+        """Some steps may be missing: per-window values can be NaN (undefined) and aggregates skip them."""
+        return self.fut_mask is not None
+
+    def step_mean(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, ..., T) -> (N, ...) mean over the existing steps (the last dim)."""
+        return masked_mean(x, self.fut_mask, -1, step_dim=-1)
+
+    def final(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, ..., T) -> (N, ...) value at the last step; NaN for windows whose last step is missing."""
+        if self.fut_mask is None:
+            return x[..., -1]
+        ok = self.fut_mask[:, -1].reshape(-1, *[1] * (x.dim() - 2))
+        return torch.where(ok, x[..., -1], torch.nan)
 
     @functools.cached_property
     def err(self) -> torch.Tensor:
@@ -218,9 +253,14 @@ class EvalInputs:
         return feasibility_flags(self.pred_xy, self.init_state, self.dt_s)
 
     def at(self, horizon_s: float) -> torch.Tensor | None:
-        """(N,) error at horizon ``horizon_s`` (None when the horizon lies beyond T)."""
+        """(N,) error at horizon ``horizon_s`` (None when the horizon lies beyond T; NaN for windows whose step
+        at that horizon is missing)."""
         k = horizon_step(horizon_s, self.dt_s)
-        return self.err[:, k] if 0 <= k < self.err.shape[1] else None
+        if not 0 <= k < self.err.shape[1]:
+            return None
+        if self.fut_mask is None:
+            return self.err[:, k]
+        return torch.where(self.fut_mask[:, k], self.err[:, k], torch.nan)
 
     def subset(self, rows: torch.Tensor) -> EvalInputs:
         def sel(t):
@@ -228,7 +268,7 @@ class EvalInputs:
 
         return EvalInputs(self.pred_xy[rows], self.true_xy[rows], self.init_state[rows], self.maneuver[rows],
                           self.dt_s, sel(self.attention), sel(self.modes_xy), sel(self.mode_prob),
-                          sel(self.modes_scale), sel(self.maneuver_prob))
+                          sel(self.modes_scale), sel(self.maneuver_prob), sel(self.fut_mask))
 
     @property
     def n_modes(self) -> int:
@@ -255,9 +295,27 @@ class EvalInputs:
             return None
         b = self.modes_scale.double()
         e = (self.true_xy[:, None] - self.modes_xy).abs().double()
-        log_k = -(torch.log(2.0 * b) + e / b).sum((2, 3))  # (N, K) log density of the trajectory per mode
+        if self.fut_mask is None:
+            log_k = -(torch.log(2.0 * b) + e / b).sum((2, 3))  # (N, K) log density of the trajectory per mode
+            n_pos = self.true_xy.shape[1]
+        else:  # the density of the existing positions only
+            w = self.fut_mask[:, None, :, None].double()
+            log_k = -((torch.log(2.0 * b) + e / b) * w).sum((2, 3))
+            n_pos = self.fut_mask.sum(1).double()
         log_p = torch.logsumexp(torch.log(self.probs.double().clamp_min(1e-300)) + log_k, 1)
-        return -log_p / self.true_xy.shape[1]
+        return -log_p / n_pos
+
+    def nll_at(self, horizon_s: float) -> torch.Tensor | None:
+        """(N,) mixture NLL of the true position at horizon ``horizon_s`` alone (nats, positions in m); None
+        without scales or beyond T, NaN where that step is missing."""
+        k = horizon_step(horizon_s, self.dt_s)
+        if self.modes_scale is None or self.modes_xy is None or not 0 <= k < self.true_xy.shape[1]:
+            return None
+        b = self.modes_scale[:, :, k].double()  # (N, K, 2)
+        e = (self.true_xy[:, None, k] - self.modes_xy[:, :, k]).abs().double()
+        log_k = -(torch.log(2.0 * b) + e / b).sum(2)  # (N, K)
+        v = -torch.logsumexp(torch.log(self.probs.double().clamp_min(1e-300)) + log_k, 1)
+        return v if self.fut_mask is None else torch.where(self.fut_mask[:, k], v, torch.nan)
 
     def maneuver_onehot(self) -> torch.Tensor:
         n_cls = len(MANEUVERS)
@@ -323,8 +381,11 @@ class Metric:
         return "_".join(self.key)
 
 
-def aggregate(values: torch.Tensor, agg: str) -> float:
-    """One number from per-window values (N,) (NaN for N = 0). Booleans aggregate to a share."""
+def aggregate(values: torch.Tensor, agg: str, skip_nan: bool = False) -> float:
+    """One number from per-window values (N,) (NaN for N = 0). Booleans aggregate to a share. ``skip_nan``:
+    windows where the metric is undefined (NaN: a missing future step) are left out."""
+    if skip_nan:
+        values = defined(values)
     if values.numel() == 0:
         return math.nan
     v = values.double()
@@ -333,6 +394,13 @@ def aggregate(values: torch.Tensor, agg: str) -> float:
     if agg == "rms":
         return float(v.square().mean().sqrt())
     return float(v.max())
+
+
+def defined(values: torch.Tensor) -> torch.Tensor:
+    """The values (N,) without the NaN ones (windows where the metric is undefined); unchanged when none is."""
+    if values.dtype == torch.bool or not bool(torch.isnan(values).any()):
+        return values
+    return values[~torch.isnan(values)]
 
 
 #: metrics.md tables: key -> (title, layout). "horizons": one row per metric, one column per model;
@@ -347,7 +415,16 @@ TABLES: dict[str, tuple[str, str]] = {
     "M": ("multi-modal: K modes, best-of-K displacement (min over a window's modes), miss rate (minFDE_K > "
           f"{MISS_THRESHOLD_M:g} m), mixture NLL of the truth (nats per position; models with scales), Brier "
           "score of the lateral maneuver probability and of the constant class-frequency forecast", "models"),
+    "L": ("the literature's protocol: mixture NLL of the true position at each horizon (nats, positions in m; "
+          "models with scales)", "horizons"),
 }
+
+
+def _miss(e: EvalInputs) -> torch.Tensor:
+    """(N,) the window is a miss (bool; with missing steps float 0 / 1, NaN where the last step is missing)."""
+    fde_k = e.final(e.mode_err).amin(1)
+    miss = fde_k > MISS_THRESHOLD_M
+    return miss if not e.masked else torch.where(torch.isnan(fde_k), torch.nan, miss.double())
 
 
 def _horizon_metric(h: int) -> Metric:
@@ -356,8 +433,8 @@ def _horizon_metric(h: int) -> Metric:
 
 
 METRICS: tuple[Metric, ...] = (
-    Metric(("ade",), "ADE", "B", lambda e: e.err.mean(1), per_maneuver=True, interval=True),
-    Metric(("fde",), "FDE", "B", lambda e: e.err[:, -1], per_maneuver=True, interval=True),
+    Metric(("ade",), "ADE", "B", lambda e: e.step_mean(e.err), per_maneuver=True, interval=True),
+    Metric(("fde",), "FDE", "B", lambda e: e.final(e.err), per_maneuver=True, interval=True),
     *(_horizon_metric(h) for h in HORIZONS_S),
     Metric(("feasibility", "infeasible_share"), "infeasible share", "C", lambda e: e.feas["infeasible"]),
     Metric(("feasibility", "within_infeasible_share"), "infeasible within", "C",
@@ -377,13 +454,13 @@ METRICS: tuple[Metric, ...] = (
     Metric(("attention", "entropy_layer2"), "layer 2", "E", lambda e: e.attention_entropy(2)),
     Metric(("modes",), "K", "M", lambda e: torch.full((e.pred_xy.shape[0],), float(e.n_modes)), agg="max",
            digits=0),
-    Metric(("min_ade",), "minADE_K", "M", lambda e: e.mode_err.mean(2).amin(1), per_maneuver=True),
-    Metric(("min_fde",), "minFDE_K", "M", lambda e: e.mode_err[:, :, -1].amin(1), per_maneuver=True, interval=True),
-    Metric(("miss_rate",), f"miss rate ({MISS_THRESHOLD_M:g} m)", "M",
-           lambda e: e.mode_err[:, :, -1].amin(1) > MISS_THRESHOLD_M, per_maneuver=True),
+    Metric(("min_ade",), "minADE_K", "M", lambda e: e.step_mean(e.mode_err).amin(1), per_maneuver=True),
+    Metric(("min_fde",), "minFDE_K", "M", lambda e: e.final(e.mode_err).amin(1), per_maneuver=True, interval=True),
+    Metric(("miss_rate",), f"miss rate ({MISS_THRESHOLD_M:g} m)", "M", lambda e: _miss(e), per_maneuver=True),
     Metric(("nll",), "NLL (nats/position)", "M", lambda e: e.nll()),
     Metric(("maneuver_brier",), "Brier (maneuver)", "M", lambda e: e.brier()),
     Metric(("maneuver_brier_climatology",), "Brier (class frequencies)", "M", lambda e: e.brier_climatology()),
+    *(Metric(("nll_at", f"{h}s"), f"NLL {h}", "L", lambda e, h=h: e.nll_at(h)) for h in HORIZONS_S),
 )
 
 
@@ -412,7 +489,7 @@ def reliabilities(inputs: EvalInputs) -> dict:
     if inputs.maneuver_prob is not None:
         out["maneuver"] = reliability(inputs.maneuver_prob, inputs.maneuver_onehot() > 0.5)
     if inputs.n_modes > 1:
-        ade_k = inputs.mode_err.mean(2)  # (N, K)
+        ade_k = inputs.step_mean(inputs.mode_err)  # (N, K)
         best = torch.nn.functional.one_hot(ade_k.argmin(1), inputs.n_modes) > 0
         out["modes"] = reliability(inputs.probs, best)
     return out

@@ -51,6 +51,7 @@ from xtrack.model.base import ModelOutput
 from xtrack.model.baseline_parts import BaselineModel, encode_grid, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.cs_lstm import LSTMEncoder
+from xtrack.model.masking import masked_mean
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "mha-lstm"
@@ -135,7 +136,8 @@ class MHALSTM(BaselineModel):
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """Winner takes all: squared Euclidean error (m^2, mean over steps) of the closest mode, plus the
         cross-entropy of the mode probabilities against that mode (no CE with a single mode)."""
-        err = ((out.extra["traj_modes"] - batch.fut_xy[:, None]) ** 2).sum(-1).mean(-1)  # (B, M)
+        err = masked_mean(((out.extra["traj_modes"] - batch.fut_xy[:, None]) ** 2).sum(-1), batch.fut_mask,
+                          -1, step_dim=-1)  # (B, M)
         best = err.detach().argmin(1)
         mse = err.gather(1, best[:, None]).mean()
         parts = {"mse": float(mse.detach())}

@@ -51,6 +51,7 @@ from torch import nn
 from xtrack.model.base import ModelOutput, Modes
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import MANEUVERS
+from xtrack.model.masking import masked_mean
 
 MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 #: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
@@ -89,7 +90,7 @@ def braking_label(batch: WindowBatch, ratio: float = BRAKE_RATIO) -> torch.Tenso
     """(B,) bool: the target brakes (mean future speed < ratio x speed at t0). A target standing still at t0
     (speed <= 0.1 m/s) does not: the ratio is undefined there."""
     v0 = batch.init_state[:, 2]
-    return (v0 > 0.1) & (batch.fut_state[:, :, 0].mean(1) < ratio * v0)
+    return (v0 > 0.1) & (masked_mean(batch.fut_state[:, :, 0], batch.fut_mask, 1) < ratio * v0)
 
 
 class ModeHead(nn.Module):
@@ -199,7 +200,7 @@ def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch,
                + F.cross_entropy(logits["braking_logits"], brake.long()))
     scale = modes.scale[b, win]  # (B, T_f, 2)
     err = (batch.fut_xy - modes.xy[b, win].detach()).abs()
-    nll = (torch.log(2.0 * scale) + err / scale).mean()
+    nll = masked_mean(torch.log(2.0 * scale) + err / scale, batch.fut_mask)
     total = reg + NLL_WEIGHT * nll + CLS_WEIGHT * cls
     parts = {"reg": float(reg.detach()), "nll": float(nll.detach()), "cls": float(cls.detach()),
              "loss": float(total.detach())}

@@ -18,6 +18,7 @@ import torch
 from xtrack.model.base import ModelOutput, TrajectoryModel
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import PHYSICS_BASELINES
+from xtrack.model.masking import masked_mean
 
 BASELINES: tuple[str, ...] = PHYSICS_BASELINES
 
@@ -111,7 +112,7 @@ class PhysicsBaseline(TrajectoryModel):
         return predict_baseline(self.name, batch)
 
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        mse = ((out.xy - batch.fut_xy) ** 2).mean()
+        mse = masked_mean((out.xy - batch.fut_xy) ** 2, batch.fut_mask)
         return mse, {"mse_xy": float(mse)}
 
 

@@ -343,4 +343,6 @@ def evaluate_ade_fde(
     out = predict_batched(model, part, device, batch_size, details=False)
     err = displacement_errors(out.xy.double(), part.fut_xy.double().cpu())  # (n, T_f) m
     err = collective.gather_rows(err, batch.batch_size, world)
-    return ade(err), fde(err)
+    # missing future steps (the literature's sample set) never count; every rank holds the whole mask
+    mask = None if batch.fut_mask is None else batch.fut_mask.cpu()
+    return ade(err, mask), fde(err, mask)

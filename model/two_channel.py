@@ -46,6 +46,7 @@ from torch_geometric.nn import GATConv
 from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
+from xtrack.model.masking import masked_mean
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "two-channel"
@@ -136,8 +137,9 @@ class TwoChannel(BaselineModel):
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """The reference's weighted MSE (m^2): mean over windows and steps of w_lon e_x^2 + w_lat e_y^2."""
         e2 = (out.xy - batch.fut_xy) ** 2
-        loss = (self.cfg.loss_weight_lon * e2[..., 0] + self.cfg.loss_weight_lat * e2[..., 1]).mean()
-        return loss, {"mse": float(e2.detach().sum(-1).mean()), "weighted_mse": float(loss.detach())}
+        m = batch.fut_mask
+        loss = masked_mean(self.cfg.loss_weight_lon * e2[..., 0] + self.cfg.loss_weight_lat * e2[..., 1], m)
+        return loss, {"mse": float(masked_mean(e2.detach().sum(-1), m)), "weighted_mse": float(loss.detach())}
 
 
 def build(cfg: TwoChannelConfig) -> TwoChannel:

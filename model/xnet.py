@@ -49,6 +49,7 @@ from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
 from xtrack.model.kinematic import KinematicLayer, rollout
+from xtrack.model.masking import masked_mean
 from xtrack.model.modes import ModeHead, check_modes
 from xtrack.model.slstm import FORGET_GATES, SLSTM
 
@@ -196,6 +197,9 @@ class XNet(TrajectoryModel):
         if batch.batch_size > 1:
             prev = torch.cat((batch.init_state[:, None, :2], batch.fut_xy[:, :-1]), 1)
             d = (batch.fut_xy - prev).reshape(-1, 2)  # (B * T_f, 2) per-step displacement, m
+            if batch.fut_mask is not None:  # a step counts when it and the one before it exist
+                m = batch.fut_mask
+                d = d[(m & torch.cat((torch.ones_like(m[:, :1]), m[:, :-1]), 1)).reshape(-1)]
             self.delta_mean.copy_(d.mean(0))
             self.delta_std.copy_(d.std(0).clamp_min(1e-3))
 
@@ -246,22 +250,24 @@ class XNet(TrajectoryModel):
     def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""
         cfg = self.cfg
-        err = (xy - batch.fut_xy[:, None]).square().mean(-2)  # (B, K, 2) MSE of x, y over the horizon
+        m = batch.fut_mask
+        err = masked_mean((xy - batch.fut_xy[:, None]).square(), m, -2, step_dim=2)  # (B, K, 2) MSE of x, y
         total = cfg.beta_x * err[..., 0] + cfg.beta_y * err[..., 1]
         if cfg.alpha_dyn:
-            total = total + cfg.alpha_dyn * (controls - batch.fut_kin[:, None]).square().mean(-2).sum(-1)
+            total = total + cfg.alpha_dyn * masked_mean((controls - batch.fut_kin[:, None]).square(), m, -2,
+                                                        step_dim=2).sum(-1)
         return total
 
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.cfg
         if out.modes is not None:
             return self.mode_head.loss(out, batch, lambda xy, c: self.window_loss(xy, c, batch))
-        err = (out.xy - batch.fut_xy).square().mean((0, 1))  # (2,) MSE of x, y
+        err = masked_mean((out.xy - batch.fut_xy).square(), batch.fut_mask, (0, 1))  # (2,) MSE of x, y
         e = err.detach()
         total = cfg.beta_x * err[0] + cfg.beta_y * err[1]
         parts = {"mse_x": float(e[0]), "mse_y": float(e[1])}
         if out.controls is not None and cfg.alpha_dyn:
-            dyn = (out.controls - batch.fut_kin).square().mean((0, 1))
+            dyn = masked_mean((out.controls - batch.fut_kin).square(), batch.fut_mask, (0, 1))
             total = total + cfg.alpha_dyn * dyn.sum()
             parts.update(mse_a_lon=float(dyn[0].detach()), mse_yaw_rate=float(dyn[1].detach()))
         parts["loss"] = float(total.detach())

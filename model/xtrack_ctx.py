@@ -60,6 +60,7 @@ from xtrack.model.base import ModelOutput, TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
+from xtrack.model.masking import last_step, masked_mean
 from xtrack.model.modes import ModeHead, check_modes
 from xtrack.model.recipe import TrainRecipe
 from xtrack.model.slstm import SLSTM
@@ -310,10 +311,12 @@ class XTrackCtx(TrajectoryModel):
         """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""
         cfg = self.cfg
         s = cfg.smooth_m
+        m = batch.fut_mask
         d = torch.sqrt((xy - batch.fut_xy[:, None]).square().sum(-1) + s * s) - s  # (B, K, T_f)
-        total = d.mean(-1) + cfg.fde_weight * d[..., -1]
+        total = masked_mean(d, m, -1, step_dim=2) + cfg.fde_weight * last_step(d, m, step_dim=2)
         if cfg.alpha_dyn:
-            total = total + cfg.alpha_dyn * ((controls - batch.fut_kin[:, None]) / self.control_scale).square().mean((-1, -2))
+            total = total + cfg.alpha_dyn * masked_mean(
+                ((controls - batch.fut_kin[:, None]) / self.control_scale).square(), m, (-1, -2), step_dim=2)
         return total
 
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
@@ -321,12 +324,13 @@ class XTrackCtx(TrajectoryModel):
         if out.modes is not None:
             return self.mode_head.loss(out, batch, lambda xy, c: self.window_loss(xy, c, batch))
         s = cfg.smooth_m
+        m = batch.fut_mask
         d = torch.sqrt((out.xy - batch.fut_xy).square().sum(-1) + s * s) - s  # (B, T_f) m
-        ade, fde = d.mean(), d[:, -1].mean()
+        ade, fde = masked_mean(d, m), last_step(d, m).mean()
         total = ade + cfg.fde_weight * fde
         parts = {"ade": float(ade.detach()), "fde": float(fde.detach())}
         if cfg.alpha_dyn and out.controls is not None:
-            dyn = ((out.controls - batch.fut_kin) / self.control_scale).square().mean()
+            dyn = masked_mean(((out.controls - batch.fut_kin) / self.control_scale).square(), m)
             total = total + cfg.alpha_dyn * dyn
             parts["dyn"] = float(dyn.detach())
         parts["loss"] = float(total.detach())

@@ -24,6 +24,9 @@
    without replacement (``seed``). A class absent from a split is left out of that split's minimum (a
    warning is printed) rather than emptying the split. ``balance=False`` keeps every candidate.
 
+``protocol="cslstm"`` replaces all of this by the literature's sample set (every frame with 3 s of history,
+split by vehicle id, the reference's maneuver labels; ``pipeline.cslstm``).
+
 Output: ``schema.SCENARIOS`` rows sorted by (recording_id, track_id, t0_frame), ``scenario_id`` = 0..N-1.
 Metadata: {"stage": "balance", "config": asdict(BalanceConfig), "recordings", "inputs",
 "counts": {split: {maneuver: n}} after balancing, "candidates": {split: {maneuver: n}} before}.
@@ -59,7 +62,8 @@ class BalanceConfig:
     """seed; stride_s, history_s, future_s, segment_s in seconds; ratio: per-class weights in MANEUVERS
     order; balance: down-sample to ``ratio``; split: train/val/test shares (any positive scale); folds /
     fold: grouped cross-validation (see :func:`assign_splits`); balance_train: False keeps every train
-    candidate (val/test stay balanced)."""
+    candidate (val/test stay balanced); protocol: "paper" (the above) or "cslstm" (``pipeline.cslstm``: uses
+    history_s, future_s, split and max_lane, which counts lanes beyond it as that lane; 6 for NGSIM US-101)."""
 
     seed: int = 0
     stride_s: float = 0.2
@@ -72,8 +76,16 @@ class BalanceConfig:
     folds: int = 0
     fold: int = 0
     balance_train: bool = True
+    protocol: str = schema.PROTOCOL_PAPER
+    max_lane: int = 0
 
     def validate(self) -> BalanceConfig:
+        if self.protocol not in schema.PROTOCOLS:
+            raise InputError(None, f"--protocol must be one of {', '.join(schema.PROTOCOLS)}, got {self.protocol!r}")
+        if self.protocol == schema.PROTOCOL_CSLSTM and self.folds:
+            raise InputError(None, "--folds: the cslstm protocol splits by vehicle id (--split), not in folds")
+        if not (isinstance(self.max_lane, int) and self.max_lane >= 0):
+            raise InputError(None, f"--max-lane must be an integer >= 0, got {self.max_lane}")
         if self.folds < 0 or self.folds == 1 or self.folds == 2:
             raise InputError(None, f"--folds must be 0 (no cross-validation) or >= 3, got {self.folds}")
         if self.folds and not 0 <= self.fold < self.folds:
@@ -296,6 +308,10 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``)."""
     cfg.validate()
     derived, out = Path(derived), Path(out)
+    if cfg.protocol == schema.PROTOCOL_CSLSTM:
+        from xtrack.pipeline.cslstm import balance_cslstm
+
+        return balance_cslstm(derived, out, cfg, workers)
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
     meta = io.read_meta(derived)
     check_columns(derived, NEEDED, "derived table")

@@ -150,6 +150,11 @@ LANE_CHANGE_LEFT = "lane_change_left"
 LANE_CHANGE_RIGHT = "lane_change_right"
 assert MANEUVERS == (KEEP_LANE, LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT)  # label strings == model class order
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: sample-set protocols of the balance stage: the paper's balanced anchors, or the literature's every-frame
+#: sample set of CS-LSTM's ``preprocess_data.m`` (``pipeline.cslstm``)
+PROTOCOL_PAPER = "paper"
+PROTOCOL_CSLSTM = "cslstm"
+PROTOCOLS: tuple[str, ...] = (PROTOCOL_PAPER, PROTOCOL_CSLSTM)
 
 SCENARIOS: tuple[Column, ...] = (
     Column(SCENARIO_ID, pl.Int64, "", "stable id of the scenario within the file (0..N-1, sorted order)"),
@@ -160,6 +165,19 @@ SCENARIOS: tuple[Column, ...] = (
     Column(MANEUVER, pl.String, "", "keep_lane | lane_change_left | lane_change_right over the future horizon"),
     Column(SPLIT, pl.String, "", "train | val | test"),
     Column(SPLIT_GROUP, pl.String, "", "the leak-free group the scenario was split by"),
+)
+
+# the literature's protocol (``balance --protocol cslstm``, ``pipeline.cslstm``) adds, per scenario, what its
+# row of CS-LSTM's ``.mat`` layout holds besides the geometry (``pipeline.mat_layout``):
+DS_ID = "ds_id"
+VEH_ID = "veh_id"
+LAT_MANEUVER = "lat_maneuver"
+LON_MANEUVER = "lon_maneuver"
+CSLSTM_SCENARIOS: tuple[Column, ...] = (
+    Column(DS_ID, pl.Int64, "", "the .mat's dataset id (1-based): one per recording and carriageway"),
+    Column(VEH_ID, pl.Int64, "", "the .mat's vehicle id (the track id, or a 1-based renumbering of it)"),
+    Column(LAT_MANEUVER, pl.Int64, "", "1 keep lane, 2 left, 3 right: the lane 4 s before / after t0"),
+    Column(LON_MANEUVER, pl.Int64, "", "1 normal, 2 braking: mean speed over the next 5 s < 0.8 x the past 3 s"),
 )
 
 # ----------------------------------------------------------------------------------------------------
@@ -177,6 +195,7 @@ GRID_CELL = "grid_cell"  # (S,) int64: social-grid cell (row*3+col) holding the 
 FUT_XY = "fut_xy"  # (T_f, 2) float32: ground-truth future centre, local frame, m
 FUT_KIN = "fut_kin"  # (T_f, 2) float32: ground-truth a_lon_mps2, yaw_rate_rps (local sign)
 FUT_STATE = "fut_state"  # (T_f, 2) float32: ground-truth speed_mps, heading_rad (local)
+FUT_MASK = "fut_mask"  # (T_f,) bool: the future step exists (False: the track ended; fut_* hold zeros there)
 INIT_STATE = "init_state"  # (4,) float32: x_m, y_m, speed_mps, heading_rad (local) at t0
 ORIGIN_XY = "origin_xy"  # (2,) float64: source coordinates of the local origin
 ROT_RAD = "rot_rad"  # float64: driving_dir_rad at the origin (local x direction in source frame)
@@ -217,7 +236,10 @@ WINDOW_ARRAYS: dict[str, tuple[str, tuple]] = {
     GRID_TRACK_ID: ("int64", (GRID_CELLS,)),
     GRID_HIST: ("float32", (GRID_CELLS, "T_h", 4)),
     GRID_MASK: ("bool", (GRID_CELLS, "T_h")),
+    FUT_MASK: ("bool", ("T_f",)),
 }
+#: arrays a windows file may lack (written before they existed): fut_mask reads as "every step exists"
+WINDOW_ARRAYS_OPTIONAL: frozenset[str] = frozenset({FUT_MASK})
 #: scalar columns of windows.parquet besides the arrays
 WINDOW_SCALARS: tuple[Column, ...] = (
     Column(SCENARIO_ID, pl.Int64, "", "scenario id from scenarios.parquet"),

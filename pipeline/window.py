@@ -27,7 +27,10 @@ Arrays (``schema.WINDOW_ARRAYS``, stored flat as ``pl.Array(dtype, prod(shape))`
   width (m) of the slot's vehicle (0 for absent slots)
 * init_state (4,) = local x, y, speed, local heading of the target at t0
 * fut_xy (T_f, 2) local raw centre; fut_kin (T_f, 2) = a_lon, local yaw rate; fut_state (T_f, 2) = speed,
-  local heading
+  local heading; fut_mask (T_f,) = the step's row exists. Scenarios of the paper's protocol always have their
+  whole future (a missing row is an error); those of the literature's (``balance --protocol cslstm``) keep
+  tracks that end before the horizon, as the reference loader does: missing steps are zeros and False
+  (the first step always exists)
 * the CS-LSTM social grid at t0 (``model.constants``: 13 rows of 15 ft x 3 lanes), filled, as in the
   reference code's ``preprocess_data.m``, from **every** vehicle at frame t0 of the target's recording
   (not only the 8 slots) that drives in the target's direction (driving directions less than 90 deg apart)
@@ -44,7 +47,8 @@ Arrays (``schema.WINDOW_ARRAYS``, stored flat as ``pl.Array(dtype, prod(shape))`
   (-1: slot 0, ghosts, absent slots and vehicles outside the grid).
 
 Metadata: {"stage": "window", "config", "recordings", "inputs", "t_hist", "t_fut", "dt_s", "rate_hz",
-"ghost_mode", "history_s", "future_s", "array_shapes": {name: concrete shape}}.
+"ghost_mode", "history_s", "future_s", "protocol" (the scenarios' sample-set protocol),
+"array_shapes": {name: concrete shape}}.
 """
 
 from __future__ import annotations
@@ -133,12 +137,13 @@ def _lookup(track: np.ndarray, frame: np.ndarray, q_track: np.ndarray, q_frame: 
 
 def window_frame(
     derived: pl.DataFrame, scen: pl.DataFrame, y_axis_up: bool, d: int, t_hist: int, t_fut: int,
-    ghost: bool, path=None,
+    ghost: bool, path=None, short_futures: bool = False,
 ) -> pl.DataFrame:
     """windows rows (``schema.WINDOW_SCALARS`` + flat ``schema.WINDOW_ARRAYS``) for one recording.
 
     ``derived``: that recording's rows sorted by (track, frame); ``scen``: its scenarios; ``d``: source
-    frames per model step. Output rows follow ``scen`` order.
+    frames per model step; ``short_futures``: a target's missing future rows are masked (``fut_mask``)
+    instead of refused. Output rows follow ``scen`` order.
     """
     track = derived[schema.TRACK_ID].to_numpy()
     frame = derived[schema.FRAME].to_numpy()
@@ -156,7 +161,7 @@ def window_frame(
     parts = []
     for lo in range(0, scen.height, CHUNK):
         sc = scen.slice(lo, CHUNK)
-        parts.append(_window_block(rows, nb, sc, ys, d, t_hist, t_fut, ghost, path))
+        parts.append(_window_block(rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_futures))
     return pl.concat(parts) if parts else pl.DataFrame()
 
 
@@ -204,7 +209,7 @@ def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarra
     return assign_cells(pb[sel], row[sel], col[sel], dlon[sel], rows.track[r[sel]], B)
 
 
-def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.DataFrame:
+def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_futures=False) -> pl.DataFrame:
     track, frame, feats = rows.track, rows.frame, rows.feats
     B, S = sc.height, schema.N_SLOTS
     tgt = sc[schema.TRACK_ID].to_numpy()
@@ -222,6 +227,10 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.
     slot_ids = np.where(real, slot_ids, -1)
     ih = _lookup(track, frame, slot_ids[:, :, None], hist_frames[:, None, :])  # (B, S, T_h)
     i_f = _lookup(track, frame, tgt[:, None], fut_frames)  # (B, T_f)
+    fut_mask = i_f >= 0
+    if short_futures:  # a track that ends before the horizon: its missing steps are masked, not refused
+        fut_mask &= ~np.isnan(feats[schema.SPEED_MPS][np.maximum(i_f, 0)])
+        i_f = np.where(fut_mask, i_f, i_f[:, :1])  # any existing row: its values are zeroed below
     tgt_rows = np.concatenate([ih[:, 0], i_f], axis=1)
     bad = (tgt_rows < 0).any(1) | np.isnan(feats[schema.SPEED_MPS][np.maximum(tgt_rows, 0)]).any(1)
     if bad.any():
@@ -273,6 +282,8 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.
     fut_kin = np.stack([feats[schema.A_LON_MPS2][i_f], ys * feats[schema.YAW_RATE_RPS][i_f]], axis=-1)
     fut_state = np.stack([feats[schema.SPEED_MPS][i_f],
                           heading_to_local(feats[schema.HEADING_RAD][i_f], rot[:, None], ys)], axis=-1)
+    if short_futures:
+        fut_xy, fut_kin, fut_state = (np.where(fut_mask[..., None], a, 0.0) for a in (fut_xy, fut_kin, fut_state))
 
     arrays = {
         schema.HIST_TRAJ: hist_traj, schema.HIST_KIN: hist_kin, schema.HIST_MASK: mask,
@@ -284,6 +295,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path) -> pl.
         schema.HIST_HEADING: hist_heading, schema.HIST_LANE_OFFSET: hist_lane_offset,
         schema.HIST_LANE_KNOWN: lane_known, schema.SLOT_SIZE: size,
         schema.GRID_TRACK_ID: grid_tid, schema.GRID_HIST: grid_hist, schema.GRID_MASK: grid_mask,
+        schema.FUT_MASK: fut_mask,
     }
     man = sc[schema.MANEUVER]
     unknown = ~man.is_in(list(schema.MANEUVERS))
@@ -308,13 +320,14 @@ _PL = {"float32": pl.Float32, "float64": pl.Float64, "bool": pl.Boolean, "int64"
 
 
 def _window_job(derived_path: str, scen: pl.DataFrame, rec_json: dict, cfg: WindowConfig,
-                t_hist: int, t_fut: int, d: int) -> pl.DataFrame:
+                t_hist: int, t_fut: int, d: int, short_futures: bool = False) -> pl.DataFrame:
     rec_id = rec_json["recording_id"]
     have = set(pq.read_schema(derived_path).names)
     df = read_recording(derived_path, rec_id, NEEDED + [c for c in OPTIONAL if c in have])
     if df.height == 0:
         raise InputError(derived_path, f"scenarios reference recording {rec_id}, which has no rows")
-    return window_frame(df, scen, rec_json["y_axis_up"], d, t_hist, t_fut, cfg.neighbours == GHOST, derived_path)
+    return window_frame(df, scen, rec_json["y_axis_up"], d, t_hist, t_fut, cfg.neighbours == GHOST, derived_path,
+                        short_futures)
 
 
 def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: WindowConfig = WindowConfig(),
@@ -336,12 +349,15 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
         raise InputError(scenarios, f"scenarios reference recording(s) not in {derived.name}: "
                                     f"{', '.join(missing[:5])}")
     t_hist, t_fut = steps(bcfg["history_s"], bcfg["future_s"], cfg.rate_hz)
+    protocol = bcfg.get("protocol", schema.PROTOCOL_PAPER)
+    short = protocol == schema.PROTOCOL_CSLSTM
     sc = sc.sort(schema.SCENARIO_ID)
     rec_order = sc[schema.RECORDING_ID].unique(maintain_order=True).to_list()
     jobs = []
     for r in rec_order:
         d = decimation(recs[r]["frame_rate_hz"], cfg.rate_hz, derived)
-        jobs.append((str(derived), sc.filter(pl.col(schema.RECORDING_ID) == r), recs[r], cfg, t_hist, t_fut, d))
+        jobs.append((str(derived), sc.filter(pl.col(schema.RECORDING_ID) == r), recs[r], cfg, t_hist, t_fut, d,
+                     short))
     meta = {
         "stage": "window",
         "config": asdict(cfg),
@@ -349,6 +365,7 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
         "inputs": {"derived": io.hash_file(derived), "scenarios": io.hash_file(scenarios)},
         "t_hist": t_hist, "t_fut": t_fut, "dt_s": 1.0 / cfg.rate_hz, "rate_hz": cfg.rate_hz,
         "ghost_mode": cfg.neighbours, "history_s": bcfg["history_s"], "future_s": bcfg["future_s"],
+        "protocol": protocol,
         "array_shapes": {k: list(v) for k, v in array_shapes(t_hist, t_fut).items()},
         "grid": {"rows": GRID_ROWS, "cols": GRID_COLS, "cell_ft": GRID_CELL_FT, "half_extent_ft": GRID_HALF_EXTENT_FT,
                  "row0": "furthest behind (-90 ft)", "col0": "left lane"},

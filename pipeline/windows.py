@@ -43,7 +43,10 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
 
     Returns
     -------
-    batch: WindowBatch (B rows; shapes in ``model.batch``), validated, ``dt_s`` from the metadata.
+    batch: WindowBatch (B rows; shapes in ``model.batch``), validated, ``dt_s`` from the metadata;
+        ``fut_mask`` None when every future step of the loaded windows exists (always for the paper's
+        balanced windows, and for files written before the mask existed), so losses and metrics take
+        their unmasked path.
     index: pl.DataFrame, one row per window in the same order: ``schema.WINDOW_SCALARS`` columns plus
         ``origin_x_m``, ``origin_y_m`` (source frame, m), ``fut_frames`` (Array of T_f source frames) and
         ``slot_track_id`` (Array of S track ids, -1 = none or ghost; the batch holds no ids) and
@@ -55,18 +58,21 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
     meta = io.read_meta(path)
     if meta.get("stage") != "window" or "array_shapes" not in meta:
         raise InputError(path, "not a windows artifact (no window-stage metadata; run `xtrack window`)")
-    missing = sorted(set(schema.WINDOW_ARRAYS) - set(meta["array_shapes"]))
+    missing = sorted(set(schema.WINDOW_ARRAYS) - schema.WINDOW_ARRAYS_OPTIONAL - set(meta["array_shapes"]))
     if missing:
         raise InputError(path, f"written by an older xtrack (no {', '.join(missing)}); re-run `xtrack window`")
     if split is not None and split not in schema.SPLITS:
         raise InputError(path, f"unknown split {split!r}; expected one of {', '.join(schema.SPLITS)}")
-    need = schema.names(schema.WINDOW_SCALARS) + list(schema.WINDOW_ARRAYS)
+    present = [a for a in schema.WINDOW_ARRAYS if a in meta["array_shapes"]]
+    need = schema.names(schema.WINDOW_SCALARS) + present
     df, _ = io.read_parquet(path, required=need, what="windows artifact")
     if split is not None:
         df = df.filter(pl.col(schema.SPLIT) == split)
     shapes = {k: tuple(v) for k, v in meta["array_shapes"].items()}
     arrays = {}
     for name, (dtype, _) in schema.WINDOW_ARRAYS.items():
+        if name not in present:
+            continue
         try:
             arrays[name] = _array(df, name, dtype, shapes[name])
         except (KeyError, ValueError) as e:
@@ -74,6 +80,9 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
     # Arrow-backed numpy views are read-only; torch needs writable memory, so take ownership once here.
     tensors = {f: torch.from_numpy(np.require(arrays[c], requirements="W")) for f, c in _BATCH_COLUMNS.items()}
     tensors["maneuver"] = torch.from_numpy(np.require(df[schema.MANEUVER_IDX].to_numpy(), np.int64, "W"))
+    fut_mask = arrays.get(schema.FUT_MASK)
+    if fut_mask is not None and not fut_mask.all():
+        tensors["fut_mask"] = torch.from_numpy(np.require(fut_mask, requirements="W"))
     batch = WindowBatch(**tensors, dt_s=float(meta["dt_s"]))
     try:
         batch.validate()

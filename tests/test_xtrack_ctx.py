@@ -237,6 +237,7 @@ def _synthetic_windows(path: Path, n: int = 48) -> None:
     arrays[schema.ORIGIN_XY] = np.zeros((n, 2))
     arrays[schema.HIST_FRAMES] = np.arange(b.t_hist)[None].repeat(n, 0)
     arrays[schema.FUT_FRAMES] = np.arange(b.t_hist, b.t_hist + b.t_fut)[None].repeat(n, 0)
+    arrays[schema.FUT_MASK] = np.ones((n, b.t_fut), bool)
     pl_types = {"float32": pl.Float32, "float64": pl.Float64, "bool": pl.Boolean, "int64": pl.Int64}
     cols = {
         schema.SCENARIO_ID: np.arange(n), schema.RECORDING_ID: ["syn"] * n, schema.TRACK_ID: np.arange(n),

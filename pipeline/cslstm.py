@@ -1,0 +1,479 @@
+"""The literature's sample set: the protocol of CS-LSTM's ``preprocess_data.m`` (Deo & Trivedi 2018), which
+the NGSIM / highD tables of CS-LSTM, STDAN, WSiP, BAT, HLTP and PiP are computed on.
+
+``xtrack balance --protocol cslstm`` writes it as scenarios (one per sample); ``xtrack export-mat`` writes it
+as the ``.mat`` files those codebases read (``pipeline.mat_layout``); ``xtrack evaluate --protocol cslstm``
+scores it the way their evaluation does. Written from the public code's behaviour, rule by rule:
+
+Datasets (the ``.mat``'s ``dsId``). One per recording and carriageway, numbered 1.. in the order of
+(recording id, carriageway). A recording's carriageways are told apart by the direction of travel: the
+road axis is the doubled-angle mean of every row's ``driving_dir_rad``; a track whose mean direction is
+more than 90 deg from it belongs to carriageway 1 (highD's upper roadway, SUMO's opposite direction).
+NGSIM and CommonRoad US-101 have one carriageway.
+
+Frame of each dataset (the layout's "local X lateral, local Y longitudinal, feet"): straight axes, Y along the
+dataset's mean direction of travel (the circular mean of its rows' ``driving_dir_rad``) and X to the right of
+travel, origin at the source frame's origin, every coordinate divided by 0.3048. A direction within 1e-9 rad of
+a multiple of 90 deg is taken exactly (NGSIM, highD, SUMO, and files read back by ``ingest --format
+cslstm-mat``), so those coordinates are the source's own, unrotated. The point is the vehicle's **front
+centre** (centre + length / 2 along Y), NGSIM's ``Local_Y`` convention; for an NGSIM source this gives back
+its Local_X / Local_Y. Straight axes keep every distance exact (the loaders only take differences); on a
+curved road (the CommonRoad US-101 maps turn by up to 7 deg within a scene) "lateral" is lateral to the
+dataset's mean direction, not to the lane at each point. Coordinates are rounded to float32 once (the
+MATLAB code works in single precision) and every rule below reads those float32 values, so a file read
+back and written again gives the same rows.
+
+Lanes. The file's lane id counts from the left of travel (NGSIM's numbering): the source ``lane_id`` kept
+when it grows to the right (its covariance with X over the dataset's rows is >= 0), else mirrored
+(``min + max - lane_id``: highD's upper roadway). ``max_lane`` > 0 counts every lane beyond it as that lane
+(``preprocess_data.m`` merges US-101's lanes >= 6, the auxiliary lane and the ramps, into 6).
+
+Per row, on the row index within the track (the tracks are contiguous; where a source has a gap, within
+the contiguous run, see ``derive.segments``), with R the source rate in Hz:
+
+* sample (the edge filter): at least ``history_s`` x R rows before it (the track starts >= 3 s before t0)
+  and the first 5 Hz future step (R / 5 rows after it) exists: "ends more than one frame after it" at
+  10 Hz. Short futures are kept; the loaders mask the missing steps (``fut_mask``).
+* lateral maneuver, from the lane ``LAT_WINDOW_S`` x R rows before (lb) and after (ub), both clipped to the
+  track: 3 (right) if lane(ub) > lane(t0) or lane(t0) > lane(lb), else 2 (left) if lane(ub) < lane(t0) or
+  lane(t0) < lane(lb), else 1 (keep). A move right in the next or the last 4 s wins over a move left.
+* longitudinal maneuver, from Y ``LON_FUTURE_S`` x R rows after (ub) and ``LON_PAST_S`` x R rows before
+  (lb), clipped: 2 (braking) when (Y(ub) - Y(t0)) / (ub - t0) < ``BRAKE_RATIO`` x (Y(t0) - Y(lb)) / (t0 - lb)
+  (IEEE division: a vehicle at a standstill in the past 3 s gives inf or NaN, which is "normal"), else 1;
+  1 where ub or lb is t0 itself.
+* social grid (``grid_cells``): the vehicles of the same dataset at the same frame in the lanes left, own and
+  right (lane - 1, lane, lane + 1) with dY = Y(other) - Y(t0) in (-90, 90) ft (own lane: dY != 0, which also
+  leaves out the target); cell = 13 x column (0 left, 1 own, 2 right) + round((dY + 90) / 15), halves up, so
+  cell 13c is 90 ft behind and 13c + 12 90 ft ahead, the loader's order. Of several vehicles in one cell the
+  one with the largest vehicle id is kept (the reference keeps the last it meets; its files list vehicles by
+  id).
+
+Split (``split_ids``): 70 / 10 / 20 by vehicle id. ``preprocess_data.m`` puts ids <= round(0.7 x max id) of a
+recording into train, <= round(0.8 x max id) into val and the rest into test; here the thresholds are taken
+over the id range of the split group, lo - 1 + round(share x (max - lo + 1)), which is that rule whenever the
+ids start at 1 (NGSIM, highD) and still splits CommonRoad scenes, whose ids start anywhere. The group is the
+recording, or its ``split_group`` where the source gives one: the CommonRoad scenes of one map segment
+overlap in time and share vehicles (same ids), so the split is decided per (map segment, vehicle id) and a
+vehicle that appears in several scenes is in one split in all of them. A sample that repeats one of an
+earlier scene of the same group (same vehicle, frame and position) is dropped (``balance.drop_duplicate_scenes``).
+
+Vehicle ids: the track ids where every id of the recording lies in 1..``VEH_ID_MAX`` (the ``tracks`` cell
+array is max id wide), else 1.. in the order of (first frame, track id).
+
+Recordings read from a ``.mat`` (``ingest --format cslstm-mat``, ``RecordingMeta.attributes["cslstm"]``)
+keep the file's dataset id, lanes and split: the recordings of one dsId (one per file) form one dataset again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_HALF_EXTENT_FT, GRID_ROWS
+from xtrack.pipeline import io, schema
+from xtrack.pipeline.derive import segments
+from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.frames import y_sign_for
+from xtrack.pipeline.io import check_columns, read_recording, recording_ids
+from xtrack.pipeline.runner import STDERR, map_ordered
+
+#: the source columns the protocol reads
+NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
+          schema.LENGTH_M, schema.LANE_ID, schema.DRIVING_DIR_RAD]
+#: the loaders' model rate: 3 s of history and 5 s of future down-sampled to 5 Hz (16 + 25 steps)
+MODEL_RATE_HZ = 5.0
+LAT_WINDOW_S = 4.0
+LON_FUTURE_S = 5.0
+LON_PAST_S = 3.0
+BRAKE_RATIO = 0.8
+#: the largest track id kept as the file's vehicle id (larger ids, or ids < 1, are renumbered)
+VEH_ID_MAX = 100_000
+#: a dataset direction this close to a multiple of 90 deg (rad) is taken exactly
+SNAP_RAD = 1e-9
+#: the grid's columns: lane offset -1 (left), 0 (own), +1 (right)
+GRID_LANES = 3
+N_GRID = GRID_ROWS * GRID_LANES
+
+#: RecordingMeta.attributes key of a recording read from a .mat (``ingest --format cslstm-mat``)
+ATTR = "cslstm"
+
+# per-row columns of a dataset's table (internal to the protocol and the .mat export)
+CARRIAGEWAY = "_carriageway"
+X_FT = "_x_ft"  # float32 lateral, to the right of travel
+Y_FT = "_y_ft"  # float32 longitudinal, front centre
+LANE = "_lane"  # the file's lane id
+SAMPLE = "_sample"  # passes the edge filter
+SPLIT_KEY = "_split_group"
+
+
+@dataclass(frozen=True)
+class Steps:
+    """Row counts of the protocol's windows at one source rate."""
+
+    rate_hz: float
+    history: int  # rows of history (30 at 10 Hz)
+    future: int  # rows of future (50 at 10 Hz)
+    step: int  # rows per 5 Hz step (2 at 10 Hz)
+    lat: int  # rows before / after for the lateral label (40 at 10 Hz)
+    lon_future: int
+    lon_past: int
+
+    @classmethod
+    def at(cls, rate_hz: float, history_s: float, future_s: float, path=None) -> Steps:
+        def rows(seconds: float, what: str) -> int:
+            n = seconds * rate_hz
+            if abs(n - round(n)) > 1e-6 or round(n) < 1:
+                raise InputError(path, f"the cslstm protocol's {what} ({seconds:g} s) is not a whole number of "
+                                       f"frames at {rate_hz:g} Hz")
+            return int(round(n))
+
+        step = rows(1.0 / MODEL_RATE_HZ, f"{MODEL_RATE_HZ:g} Hz step")
+        return cls(rate_hz, rows(history_s, "history"), rows(future_s, "future"), step,
+                   rows(LAT_WINDOW_S, "lateral window"), rows(LON_FUTURE_S, "braking window"),
+                   rows(LON_PAST_S, "braking reference window"))
+
+    def loader_args(self) -> dict[str, int]:
+        """The ``ngsimDataset(path, t_h, t_f, d_s)`` arguments that read this rate's files (30, 50, 2 at 10 Hz)."""
+        return {"t_h": self.history, "t_f": self.future, "d_s": self.step}
+
+
+def round_half_up(v: np.ndarray) -> np.ndarray:
+    """MATLAB's round for v >= 0 (halves away from zero), exactly: floor(v + 0.5) can round up v = 0.49999997
+    in float32."""
+    f = np.floor(v)
+    return np.where(v - f >= 0.5, f + 1, f)
+
+
+# ----------------------------------------------------------------------------------------------------
+# datasets: carriageways and their frames
+def _snap(angle: float) -> tuple[float, float]:
+    """(cos, sin) of ``angle``, exact where it is a multiple of 90 deg (within SNAP_RAD)."""
+    k = round(angle / (math.pi / 2))
+    if abs(angle - k * math.pi / 2) < SNAP_RAD:
+        return ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[k % 4]
+    return math.cos(angle), math.sin(angle)
+
+
+def carriageways(track_code: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, list[tuple[float, float]]]:
+    """Per row its carriageway (0 / 1, by its track's mean direction against the road axis) and per carriageway
+    (cos, sin) of its mean direction of travel. track_code (N,) dense 0.. per track; direction (N,) rad."""
+    c, s = np.cos(direction), np.sin(direction)
+    axis = 0.5 * math.atan2(float(np.sin(2 * direction).sum()), float(np.cos(2 * direction).sum()))
+    n_tracks = int(track_code.max()) + 1 if track_code.size else 0
+    tc = np.bincount(track_code, weights=c, minlength=n_tracks)
+    ts = np.bincount(track_code, weights=s, minlength=n_tracks)
+    back = (tc * math.cos(axis) + ts * math.sin(axis)) < 0  # per track: against the axis
+    cw = back[track_code].astype(np.int64)
+    dirs = []
+    for k in range(2 if cw.any() else 1):
+        sel = cw == k
+        dirs.append(_snap(math.atan2(float(s[sel].sum()), float(c[sel].sum()))) if sel.any() else (1.0, 0.0))
+    return cw, dirs
+
+
+def export_xy(x: np.ndarray, y: np.ndarray, length: np.ndarray, cos: float, sin: float, y_sign: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Source centre (m) -> the dataset frame's (X lateral right of travel, Y front centre along travel), ft,
+    float32 (``pipeline.frames``' local axes without the origin shift)."""
+    lat = y_sign * (-sin * x + cos * y)
+    lon = cos * x + sin * y + 0.5 * length
+    return (lat / FT_M).astype(np.float32), (lon / FT_M).astype(np.float32)
+
+
+def file_lanes(lane: np.ndarray, x_ft: np.ndarray, max_lane: int, keep: bool) -> np.ndarray:
+    """The file's lane ids (growing to the right of travel) from one dataset's source lane ids (module
+    docstring); ``keep``: the lanes are the file's already (read from a .mat)."""
+    lane = lane.astype(np.int64)
+    if not keep and lane.size > 1 and np.cov(lane.astype(np.float64), x_ft.astype(np.float64))[0, 1] < 0:
+        lane = lane.min() + lane.max() - lane
+    return np.minimum(lane, max_lane) if max_lane > 0 else lane
+
+
+def veh_ids(track: np.ndarray, first_frame: np.ndarray) -> np.ndarray:
+    """The file's vehicle id of each of one recording's tracks (unique track ids, their first frames)."""
+    if track.size == 0 or (track.min() >= 1 and track.max() <= VEH_ID_MAX):
+        return track.astype(np.int64)
+    order = np.lexsort((track, first_frame))
+    out = np.empty(track.size, np.int64)
+    out[order] = np.arange(1, track.size + 1)
+    return out
+
+
+def split_ids(ids: np.ndarray, shares: tuple[float, float, float]) -> tuple[int, int]:
+    """(train, val) id thresholds of one split group's vehicle ids (module docstring): id <= the first is
+    train, <= the second val, the rest test."""
+    lo, hi = int(ids.min()), int(ids.max())
+    n = hi - lo + 1
+    tot = float(sum(shares))
+    a1, a2 = shares[0] / tot, (shares[0] + shares[1]) / tot
+    return lo - 1 + int(round_half_up(np.float64(a1 * n))), lo - 1 + int(round_half_up(np.float64(a2 * n)))
+
+
+def assign_split(ids: np.ndarray, thresholds: tuple[int, int]) -> np.ndarray:
+    """(N,) split names of vehicle ids under ``split_ids`` thresholds."""
+    ul1, ul2 = thresholds
+    return np.where(ids <= ul1, schema.SPLITS[0], np.where(ids <= ul2, schema.SPLITS[1], schema.SPLITS[2]))
+
+
+# ----------------------------------------------------------------------------------------------------
+# labels and the edge filter, per row
+def row_labels(seg_start: np.ndarray, seg_len: np.ndarray, lane: np.ndarray, y_ft: np.ndarray, st: Steps
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sample (N,) bool, lateral (N,) int64 1..3, longitudinal (N,) int64 1..2) of rows sorted by (track,
+    frame), from the segment of every row (``derive.segments``), the file's lanes and Y (float32 ft)."""
+    n = lane.shape[0]
+    i = np.arange(n)
+    first, last = seg_start, seg_start + seg_len - 1
+    pos = i - seg_start
+    sample = (pos >= st.history) & (pos + st.step <= seg_len - 1)
+    ub, lb = np.minimum(last, i + st.lat), np.maximum(first, i - st.lat)
+    right = (lane[ub] > lane) | (lane > lane[lb])
+    left = (lane[ub] < lane) | (lane < lane[lb])
+    lat = np.where(right, 3, np.where(left, 2, 1)).astype(np.int64)
+    ub, lb = np.minimum(last, i + st.lon_future), np.maximum(first, i - st.lon_past)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_hist = (y_ft - y_ft[lb]) / (i - lb).astype(np.float32)
+        v_fut = (y_ft[ub] - y_ft) / (ub - i).astype(np.float32)
+        brake = (v_fut / v_hist) < np.float32(BRAKE_RATIO)
+    lon = np.where((ub == i) | (lb == i) | ~brake, 1, 2).astype(np.int64)
+    return sample, lat, lon
+
+
+def grid_cells(frame: np.ndarray, lane: np.ndarray, y_ft: np.ndarray, veh: np.ndarray, rows: np.ndarray,
+               chunk: int = 200_000) -> np.ndarray:
+    """(len(rows), 39) int64 vehicle ids of the social grid (module docstring; 0 = empty) of the samples
+    ``rows`` among one dataset's rows (frame, file lane, Y float32 ft, vehicle id; any order)."""
+    out = np.zeros((rows.size, N_GRID), np.int64)
+    if rows.size == 0:
+        return out
+    lmin, lmax = int(lane.min()), int(lane.max())
+    n_lanes = lmax - lmin + 3  # room for lane - 1 and lane + 1 without reaching another frame's keys
+    block = (frame - int(frame.min())) * n_lanes + (lane - lmin + 1)
+    y0 = float(y_ft.min())
+    span = float(y_ft.max()) - y0 + 4 * GRID_HALF_EXTENT_FT
+    # one sortable number per row: block, then Y; candidates are looked up with a margin, the exact test is on dY
+    key = block * span + (y_ft.astype(np.float64) - y0)
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    margin = GRID_HALF_EXTENT_FT + 1.0
+    for c0 in range(0, rows.size, chunk):
+        r = rows[c0:c0 + chunk]
+        ri = np.repeat(np.arange(r.size), GRID_LANES)
+        off = np.tile(np.arange(-1, 2), r.size)
+        kb = (block[r][ri] + off) * span + (y_ft[r][ri].astype(np.float64) - y0)
+        lo = np.searchsorted(skey, kb - margin, "left")
+        hi = np.searchsorted(skey, kb + margin, "right")
+        cnt = hi - lo
+        pi = np.repeat(ri, cnt)  # candidate pairs: sample index within the chunk, lane offset, row
+        po = np.repeat(off, cnt)
+        pj = order[np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+        ps = r[pi]
+        dy = y_ft[pj] - y_ft[ps]  # float32, as the reference
+        ok = (frame[pj] == frame[ps]) & (lane[pj] == lane[ps] + po) & (np.abs(dy) < np.float32(GRID_HALF_EXTENT_FT))
+        ok &= (po != 0) | (dy != 0)
+        pi, po, pj, dy = pi[ok], po[ok], pj[ok], dy[ok]
+        cell = (po + 1) * GRID_ROWS + round_half_up((dy + np.float32(GRID_HALF_EXTENT_FT)) / np.float32(GRID_CELL_FT)
+                                                    ).astype(np.int64)
+        v = veh[pj]
+        o = np.lexsort((v, cell, pi))  # within each (sample, cell) the largest id last
+        keep = np.ones(o.size, bool)
+        keep[:-1] = (pi[o][1:] != pi[o][:-1]) | (cell[o][1:] != cell[o][:-1])
+        o = o[keep]
+        out[c0 + pi[o], cell[o]] = v[o]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# one job: the recordings of one dataset group (one recording, or the files' parts of one .mat dsId)
+def dataset_table(df: pl.DataFrame, recs: dict[str, dict], st: Steps, max_lane: int, path=None) -> pl.DataFrame:
+    """Every row of one job's recordings (sorted by recording, track, frame) with its carriageway, X / Y
+    (float32 ft), file lane, edge filter and labels: columns ``NEEDED`` + CARRIAGEWAY, X_FT, Y_FT, LANE,
+    SAMPLE, LAT_MANEUVER, LON_MANEUVER, VEH_ID."""
+    df = df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME)
+    code = df.select(pl.struct(schema.RECORDING_ID, schema.TRACK_ID).rank("dense") - 1).to_series()
+    code = code.to_numpy().astype(np.int64)
+    rec0 = recs[df[schema.RECORDING_ID][0]]
+    from_mat = ATTR in (rec0.get("attributes") or {})
+    cw, dirs = carriageways(code, df[schema.DRIVING_DIR_RAD].to_numpy())
+    ys = y_sign_for(bool(rec0["y_axis_up"]))
+    x, y, length = (df[c].to_numpy() for c in (schema.X_M, schema.Y_M, schema.LENGTH_M))
+    x_ft = np.empty(df.height, np.float32)
+    y_ft = np.empty(df.height, np.float32)
+    lane = np.empty(df.height, np.int64)
+    src_lane = df[schema.LANE_ID].to_numpy()
+    for k, (c, s) in enumerate(dirs):
+        sel = cw == k
+        x_ft[sel], y_ft[sel] = export_xy(x[sel], y[sel], length[sel], c, s, ys)
+        lane[sel] = file_lanes(src_lane[sel], x_ft[sel], max_lane, from_mat)
+    seg_start, seg_len, _ = segments(code, df[schema.FRAME].to_numpy())
+    sample, lat, lon = row_labels(seg_start, seg_len, lane, y_ft, st)
+    veh = np.empty(df.height, np.int64)
+    for rid in df[schema.RECORDING_ID].unique(maintain_order=True).to_list():
+        sel = (df[schema.RECORDING_ID] == rid).to_numpy()
+        tr = df[schema.TRACK_ID].to_numpy()[sel]
+        ids, first = np.unique(tr, return_index=True)
+        ff = df[schema.FRAME].to_numpy()[sel][first]
+        veh[sel] = veh_ids(ids, ff)[np.searchsorted(ids, tr)]
+    return df.with_columns(
+        pl.Series(CARRIAGEWAY, cw), pl.Series(X_FT, x_ft), pl.Series(Y_FT, y_ft), pl.Series(LANE, lane),
+        pl.Series(SAMPLE, sample), pl.Series(schema.LAT_MANEUVER, lat), pl.Series(schema.LON_MANEUVER, lon),
+        pl.Series(schema.VEH_ID, veh))
+
+
+def dataset_directions(df: pl.DataFrame) -> list[tuple[float, float]]:
+    """(cos, sin) per carriageway of a ``dataset_table``'s rows (for the metadata)."""
+    code = df.select(pl.struct(schema.RECORDING_ID, schema.TRACK_ID).rank("dense") - 1).to_series().to_numpy()
+    return carriageways(code.astype(np.int64), df[schema.DRIVING_DIR_RAD].to_numpy())[1]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One dataset group: ``recordings`` read together; ``ds_ids`` its datasets' ids per carriageway when the
+    recordings came from a .mat (None: numbered later)."""
+
+    key: str
+    recordings: tuple[str, ...]
+    mat_ds_id: int | None = None
+
+
+def jobs_of(recs: dict[str, dict], path=None) -> list[Job]:
+    """The dataset groups of an artifact's recordings, in dataset order; InputError when recordings read from
+    a .mat are mixed with others, or their rates differ."""
+    from_mat = {r: (m.get("attributes") or {}).get(ATTR) for r, m in recs.items()}
+    if any(from_mat.values()) and not all(from_mat.values()):
+        raise InputError(path, "recordings read from a .mat (ingest --format cslstm-mat) cannot be mixed with "
+                               "others in one cslstm sample set")
+    rates = {float(m["frame_rate_hz"]) for m in recs.values()}
+    if len(rates) > 1:
+        raise InputError(path, f"the cslstm protocol needs one frame rate for every recording, found "
+                               f"{', '.join(f'{r:g}' for r in sorted(rates))} Hz")
+    if not any(from_mat.values()):
+        return [Job(r, (r,)) for r in sorted(recs)]
+    by_ds: dict[int, list[str]] = {}
+    for r, a in from_mat.items():
+        by_ds.setdefault(int(a["ds_id"]), []).append(r)
+    return [Job(f"ds{d}", tuple(sorted(rs)), d) for d, rs in sorted(by_ds.items())]
+
+
+def split_group(rec: dict) -> str:
+    """The group a recording's vehicles are split in (module docstring)."""
+    attrs = rec.get("attributes") or {}
+    if ATTR in attrs:
+        return str(attrs[ATTR]["split"])
+    return str(rec.get("split_group") or rec["recording_id"])
+
+
+def read_job(path: str | Path, job: Job, columns: list[str]) -> pl.DataFrame:
+    parts = [read_recording(path, r, columns) for r in job.recordings]
+    return pl.concat(parts) if len(parts) > 1 else parts[0]
+
+
+def track_splits(path: Path, recs: dict[str, dict], shares: tuple[float, float, float]) -> pl.DataFrame:
+    """(recording_id, track_id, split, split_group) of every track (the vehicle-id split of its group)."""
+    tracks = (pl.scan_parquet(path).select(schema.RECORDING_ID, schema.TRACK_ID).unique().collect()
+              .sort(schema.RECORDING_ID, schema.TRACK_ID))
+    groups = {r: split_group(m) for r, m in recs.items()}
+    tracks = tracks.with_columns(pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String)
+                                 .alias(schema.SPLIT_GROUP))
+    out = []
+    for (g,), part in tracks.group_by(schema.SPLIT_GROUP, maintain_order=True):
+        if any(ATTR in (recs[r].get("attributes") or {}) for r in part[schema.RECORDING_ID].unique()):
+            split = np.full(part.height, g if g in schema.SPLITS else schema.SPLITS[0])
+        else:
+            ids = part[schema.TRACK_ID].to_numpy()
+            split = assign_split(ids, split_ids(ids, shares))
+        out.append(part.with_columns(pl.Series(schema.SPLIT, split.astype(str))))
+    return pl.concat(out).select(schema.RECORDING_ID, schema.TRACK_ID, schema.SPLIT, schema.SPLIT_GROUP)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the balance stage under --protocol cslstm
+def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int) -> tuple[pl.DataFrame, list]:
+    df = read_job(path, job, NEEDED)
+    if df.height == 0:
+        return pl.DataFrame(), []
+    t = dataset_table(df, recs, st, max_lane, path)
+    dirs = dataset_directions(t)
+    cols = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M, CARRIAGEWAY,
+            schema.VEH_ID, schema.LAT_MANEUVER, schema.LON_MANEUVER]
+    return t.filter(pl.col(SAMPLE)).select(cols), dirs
+
+
+def dataset_ids(jobs: list[Job], dirs: list[list[tuple[float, float]]]) -> dict[tuple[str, int], int]:
+    """{(job key, carriageway): dsId}: the .mat's own where the job came from one, else 1.. in job and
+    carriageway order."""
+    out, n = {}, 0
+    for job, d in zip(jobs, dirs):
+        for k in range(len(d)):
+            n += 1
+            out[(job.key, k)] = job.mat_ds_id if job.mat_ds_id is not None else n
+    return out
+
+
+def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
+    """``balance`` under the cslstm protocol: every sample of the literature's set as a scenario (module
+    docstring), ``schema.SCENARIOS`` + ``schema.CSLSTM_SCENARIOS`` columns; metadata as the paper protocol's
+    plus "protocol": {"name", "rate_hz", "loader", "datasets": [{"ds_id", "recordings", "carriageway", "cos",
+    "sin"}]}."""
+    from xtrack.pipeline.balance import _X0, _Y0, class_counts, drop_duplicate_scenes
+
+    io.check_output(out, "balance", "scenarios table", inputs=[derived])
+    meta = io.read_meta(derived)
+    check_columns(derived, NEEDED, "tracks / derived table")
+    recs = meta.get("recordings") or {}
+    recording_ids(derived, meta, "derived table")
+    jobs = jobs_of(recs, derived)
+    rate = float(next(iter(recs.values()))["frame_rate_hz"])
+    st = Steps.at(rate, cfg.history_s, cfg.future_s, derived)
+    parts = list(map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane) for j in jobs], workers,
+                             "balance cslstm", owner=out))
+    ds_of = dataset_ids(jobs, [d for _, d in parts])
+    frames = []
+    for job, (df, _) in zip(jobs, parts):
+        if df.height:
+            ds = pl.col(CARRIAGEWAY).replace_strict({k: v for (j, k), v in ds_of.items() if j == job.key},
+                                                    return_dtype=pl.Int64)
+            frames.append(df.with_columns(ds.alias(schema.DS_ID)))
+    if not frames:
+        raise InputError(derived, f"no track holds {cfg.history_s:g} s of history and a future step: no samples")
+    cand = pl.concat(frames)
+    splits = track_splits(derived, recs, cfg.split)
+    cand = (cand.join(splits, on=[schema.RECORDING_ID, schema.TRACK_ID], how="left")
+            .rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
+            .sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME))
+    n_all = cand.height
+    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
+    man = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
+    cand = cand.with_columns(pl.col(schema.LAT_MANEUVER).replace_strict(man, return_dtype=pl.String)
+                             .alias(schema.MANEUVER))
+    kept = cand.with_row_index(schema.SCENARIO_ID).with_columns(pl.col(schema.SCENARIO_ID).cast(pl.Int64))
+    counts = class_counts(kept)
+    datasets = []
+    for job, (_, d) in zip(jobs, parts):
+        for k, (c, s) in enumerate(d):
+            datasets.append({"ds_id": ds_of[(job.key, k)], "recordings": list(job.recordings), "carriageway": k,
+                             "cos": c, "sin": s})
+    out_meta = {
+        "stage": "balance",
+        "config": json.loads(json.dumps(asdict(cfg))),
+        "recordings": recs,
+        "inputs": {"derived": io.hash_file(derived)},
+        "counts": counts,
+        "candidates": counts,
+        "groups": {s: int(kept.filter(pl.col(schema.SPLIT) == s)[schema.SPLIT_GROUP].n_unique())
+                   for s in schema.SPLITS},
+        "protocol": {"name": schema.PROTOCOL_CSLSTM, "rate_hz": rate, "loader": st.loader_args(),
+                     "duplicates_dropped": n_all - kept.height, "datasets": datasets},
+    }
+    io.write_parquet(schema.conform(kept, schema.SCENARIOS + schema.CSLSTM_SCENARIOS), out, out_meta)
+    print(f"balance cslstm: {kept.height} samples ({', '.join(f'{s} {sum(counts[s].values())}' for s in schema.SPLITS)}), "
+          f"{len(datasets)} dataset(s), {n_all - kept.height} repeated sample(s) of overlapping scenes dropped",
+          file=sys.stderr)
+    STDERR.print(f"loader: ngsimDataset(path, t_h={st.history}, t_f={st.future}, d_s={st.step})")
+    return out_meta
