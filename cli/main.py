@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from xtrack.cli import (  # noqa: F401  (imported for their @app.command side effects)
     ingest_cmd,
+    mat_cmd,
     mcap_cmd,
     model_cmd,
     run_cmd,

@@ -148,9 +148,13 @@ def evaluate_cmd(
     predictions: Annotated[list[Path], typer.Argument(help="one or more predictions.parquet files")],
     windows: Annotated[Path, typer.Option("--windows", help="windows.parquet with the ground truth")],
     out: Annotated[Path, typer.Option("--out", "-o", help="report directory")],
+    protocol: Annotated[str | None, typer.Option(
+        "--protocol", help="paper (the paper's tables) or cslstm (adds table L, the literature's: RMSE in m at "
+        "1..5 s over every test sample, missing future steps masked, NLL per horizon; needs windows of `balance "
+        "--protocol cslstm`) (default: the windows' own protocol)")] = None,
 ) -> None:
     """ADE, FDE and RMSE at 1..5 s (overall and per maneuver) and feasibility, one row per model."""
     from xtrack.pipeline.evaluate import evaluate
 
-    _, md = evaluate(predictions, windows, out)
+    _, md = evaluate(predictions, windows, out, protocol=None if protocol is None else protocol.lower())
     typer.echo(md)

@@ -66,13 +66,21 @@ def balance_cmd(
     fold: Annotated[int, typer.Option("--fold", help="With --folds: this fold is test, the next one val.")] = _BAL.fold,
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="Balance the train split too (paper) or keep every train candidate.")] = _BAL.balance_train,
+    protocol: Annotated[str, typer.Option(
+        "--protocol", help="Sample set: paper (balanced anchors, the options above) or cslstm (the literature's: "
+        "every frame with 3 s of history of every vehicle, split 70:10:20 by vehicle id (--split), CS-LSTM's "
+        "maneuver labels; for export-mat and evaluate --protocol cslstm).")] = _BAL.protocol,
+    max_lane: Annotated[int, typer.Option(
+        "--max-lane", help="cslstm: count lanes beyond this one as it (6 for NGSIM US-101, as preprocess_data.m; "
+        "0: off).")] = _BAL.max_lane,
     workers: Workers = 1,
 ) -> None:
-    """Label anchors (keep lane / lane change left / right), split leak-free by group, balance classes."""
+    """Label anchors (keep lane / lane change left / right), split leak-free by group, balance classes; or,
+    with --protocol cslstm, the literature's every-sample set."""
     cfg = BalanceConfig(
         seed=seed, stride_s=stride_s, history_s=history_s, future_s=future_s, segment_s=segment_s,
         ratio=parse_ratio(ratio, "--ratio"), balance=not no_balance, split=parse_ratio(split, "--split"),
-        folds=folds, fold=fold, balance_train=balance_train,
+        folds=folds, fold=fold, balance_train=balance_train, protocol=protocol.lower(), max_lane=max_lane,
     )
     balance(derived, out, cfg, workers=workers)
 

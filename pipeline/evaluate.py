@@ -15,6 +15,14 @@ Report directory (written atomically)::
     rmse_vs_horizon.png   RMSE against horizon, one line per model
     reliability.png       reliability diagrams of the maneuver and mode probabilities (only when some model
                           gives them; the bins are in metrics.json under each model's "reliability")
+
+Protocols (``protocol``, default the windows' own): ``paper`` gives the tables above. ``cslstm`` (windows of
+``balance --protocol cslstm``: every sample, short futures masked) puts table L first, the literature's
+table as CS-LSTM's ``evaluate.py`` computes it: per horizon h = 1..5 s the RMSE over every sample whose
+step at h exists (sqrt of the masked sum of squared Euclidean errors over their count; in metres where the
+reference multiplies its feet by 0.3048), the number of those samples, and where a model gives scales the
+mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
+other table is then computed on the same windows with the missing steps left out (``model.metrics``).
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ from xtrack.model.metrics import (
     EvalInputs,
     aggregate,
     bootstrap_interval,
+    defined,
+    horizon_step,
     paired_interval,
     per_window_values,
     reliabilities,
@@ -102,10 +112,13 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
                   maneuver: np.ndarray, dt_s: float, attention: torch.Tensor | None = None,
                   modes_xy: torch.Tensor | None = None, mode_prob: torch.Tensor | None = None,
                   modes_scale: torch.Tensor | None = None, maneuver_prob: torch.Tensor | None = None,
+                  fut_mask: torch.Tensor | None = None,
                   ) -> tuple[dict, dict[str, torch.Tensor]]:
     """Metrics of one model: pred_xy / true_xy (N, T_f, 2) local m (pred_xy: the most likely mode),
     init_state (N, 4), maneuver (N,) idx, attention (N, L, S, H) or None; a multi-modal model's modes_xy
-    (N, K, T_f, 2), mode_prob (N, K), modes_scale (N, K, T_f, 2) and maneuver_prob (N, C) where it gives them.
+    (N, K, T_f, 2), mode_prob (N, K), modes_scale (N, K, T_f, 2) and maneuver_prob (N, C) where it gives them;
+    fut_mask (N, T_f) the true step exists (None: every step does; else windows where a metric is undefined
+    are left out of its aggregate).
 
     Returns (the model's metrics.json entry: {"n_windows", one key path per ``model.metrics.METRICS``
     entry (e.g. "ade", "rmse": {"1s".."5s"}, "feasibility": {...}), "per_maneuver": {name: {"n", ...}},
@@ -113,21 +126,25 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
     values {metric name: (N,)} for intervals).
     """
     inputs = EvalInputs(pred_xy, true_xy, init_state, torch.as_tensor(maneuver), dt_s, attention, modes_xy,
-                        mode_prob, modes_scale, maneuver_prob)
+                        mode_prob, modes_scale, maneuver_prob, fut_mask)
     values = per_window_values(inputs)
+    skip = inputs.masked
     out: dict = {"n_windows": int(pred_xy.shape[0])}
     by_name = {m.name: m for m in METRICS}
     for name, v in values.items():
-        _set(out, by_name[name].key, aggregate(v, by_name[name].agg))
+        _set(out, by_name[name].key, aggregate(v, by_name[name].agg, skip))
     per: dict = {}
     for i, man in enumerate(schema.MANEUVERS):
         sel = torch.from_numpy(np.asarray(maneuver) == i)
         entry: dict = {"n": int(sel.sum())}
         for name, v in values.items():
             if by_name[name].per_maneuver:
-                _set(entry, by_name[name].key, aggregate(v[sel], by_name[name].agg))
+                _set(entry, by_name[name].key, aggregate(v[sel], by_name[name].agg, skip))
         per[man] = entry
     out["per_maneuver"] = per
+    if fut_mask is not None:  # samples whose step at each horizon exists (table L's counts)
+        out["n_at"] = {f"{h}s": int(fut_mask[:, horizon_step(h, dt_s)].sum()) for h in HORIZONS_S
+                       if 0 <= horizon_step(h, dt_s) < fut_mask.shape[1]}
     rel = reliabilities(inputs)
     if rel:
         out["reliability"] = rel
@@ -173,14 +190,17 @@ def _intervals(values: dict[str, dict[str, torch.Tensor]], rows: dict[str, np.nd
     for name, vals in values.items():
         entry: dict = {"intervals": {}}
         for m in METRICS:
-            if m.interval and m.name in vals:
-                entry["intervals"][m.name] = list(bootstrap_interval(vals[m.name], m.agg, seed))
+            if m.interval and m.name in vals:  # windows where the metric is undefined (a missing step) left out
+                entry["intervals"][m.name] = list(bootstrap_interval(defined(vals[m.name]), m.agg, seed))
         if ref is not None:
             common, ia, ib = np.intersect1d(rows[name], rows[ref], return_indices=True)
             entry["vs_cv"] = {}
             for m in METRICS:
                 if m.interval and m.name in vals and common.size:
                     a, b = vals[m.name][torch.from_numpy(ia)], values[ref][m.name][torch.from_numpy(ib)]
+                    both = ~(torch.isnan(a.double()) | torch.isnan(b.double()))
+                    if not bool(both.all()):  # the same truth: undefined on the same windows
+                        a, b = a[both], b[both]
                     d, lo, hi = paired_interval(a, b, m.agg, seed)
                     entry["vs_cv"][m.name] = {"diff": d, "ci": [lo, hi], "n": int(common.size)}
         out[name] = entry
@@ -239,7 +259,20 @@ def _seed_spread(models: list[dict]) -> dict:
     return out
 
 
-def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
+def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
+    """The report's protocol: ``protocol``, or the windows' own; InputError for an unknown one, or cslstm on
+    windows of another sample set."""
+    own = meta.get("protocol", schema.PROTOCOL_PAPER)
+    protocol = own if protocol is None else protocol
+    if protocol not in schema.PROTOCOLS:
+        raise InputError("--protocol", f"unknown protocol {protocol!r}; expected one of {', '.join(schema.PROTOCOLS)}")
+    if protocol == schema.PROTOCOL_CSLSTM and own != schema.PROTOCOL_CSLSTM:
+        raise InputError(windows, "--protocol cslstm needs windows of the literature's sample set (xtrack balance "
+                                  "--protocol cslstm, then window); these are the paper's balanced windows")
+    return protocol
+
+
+def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
     from xtrack.pipeline.windows import load_windows
 
@@ -247,6 +280,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
     windows = Path(windows)
     if not pred_paths:
         raise InputError(None, "no predictions files given")
+    protocol = resolve_protocol(protocol, io.read_meta(windows), windows)
     preds = _read_predictions(pred_paths)
     batch, index, meta = load_windows(windows, None)
     dt_s = float(meta.get("dt_s", batch.dt_s))
@@ -300,7 +334,8 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
         modes = _mode_inputs(part, k, t_fut, path, name)
         m, values[name] = model_metrics(torch.from_numpy(xy[:, 0]).double(), batch.fut_xy[r].double(),
                                         batch.init_state[r].double(), maneuver_all[rows], dt_s, att,
-                                        modes_xy=torch.from_numpy(xy).double() if k > 1 else None, **modes)
+                                        modes_xy=torch.from_numpy(xy).double() if k > 1 else None,
+                                        fut_mask=None if batch.fut_mask is None else batch.fut_mask[r], **modes)
         models.append({"model": name, **m})
         window_sets[name] = rows
     for m in models:
@@ -313,7 +348,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
         print(f"warning: models cover different window sets ({sizes}); each is evaluated on its own set, "
               "so the tables are not directly comparable", file=sys.stderr)
     return {"windows": {"file": windows.name, "hash": io.hash_file(windows)}, "dt_s": dt_s,
-            "horizons_s": list(HORIZONS_S), "same_window_set": same,
+            "horizons_s": list(HORIZONS_S), "same_window_set": same, "protocol": protocol,
             "bootstrap": {"samples": BOOTSTRAP_SAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95,
                           "reference": BASELINE_REFERENCE},
             "models": models, **({"seed_spread": spread} if spread else {})}
@@ -342,13 +377,49 @@ def _ci(v) -> str:
     return "-" if not v or any(x is None for x in v) else f"[{v[0]:.3f}, {v[1]:.3f}]"
 
 
+#: published NGSIM figures (US-101 + I-80, the standard test split of preprocess_data.m), RMSE in m at 1..5 s,
+#: quoted under table L as a reference for the CV sanity line; not computed here and not on these data
+PUBLISHED_NGSIM_RMSE_M = {
+    "cv (as re-listed by later papers)": (0.59, 1.59, 2.87, 4.44, 6.25),
+    "CS-LSTM (Deo & Trivedi 2018)": (0.61, 1.27, 2.08, 3.10, 4.37),
+}
+
+
+def render_literature(report: dict) -> str:
+    """Table L: the literature's protocol (module docstring), one row per model, CV first."""
+    ms = sorted(report["models"], key=lambda r: r["model"] != BASELINE_REFERENCE)
+    hs = report["horizons_s"]
+    nll = any(_get(r, ("nll_at", f"{h}s")) is not None for r in ms for h in hs)
+    head = ["Model", *[f"RMSE {h} s" for h in hs]] + ([f"NLL {h} s" for h in hs] if nll else [])
+    rows = []
+    for r in ms:
+        row = [r["model"], *[_fmt(_get(r, ("rmse", f"{h}s")), 2) for h in hs]]
+        if nll:
+            row += [_fmt(_get(r, ("nll_at", f"{h}s")), 2) for h in hs]
+        rows.append(row)
+    n = ms[0].get("n_at", {}) if ms else {}
+    counts = ", ".join(f"{h} s: {n[f'{h}s']}" for h in hs if f"{h}s" in n)
+    ref = "; ".join(f"{k} {' / '.join(f'{v:.2f}' for v in vals)}" for k, vals in PUBLISHED_NGSIM_RMSE_M.items())
+    title = ("## Table L: the literature's protocol (CS-LSTM / NGSIM): RMSE (m) over every sample, missing "
+             "future steps masked")
+    note = (f"Samples counted per horizon ({ms[0]['model'] if ms else '-'}): {counts or '-'}. NLL: nats of the "
+            f"position at that horizon (metres; models with scales). For reference, published on NGSIM (not "
+            f"these data): {ref}.")
+    tail = ("Tables below: the same windows, missing steps left out; the paper's own tables come from its "
+            "balanced windows (`xtrack balance` without --protocol).")
+    return f"{title}\n\n{md_table(head, rows)}\n\n{note}\n\n{tail}\n"
+
+
 def render_markdown(report: dict) -> str:
     """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
-    bootstrap intervals (table D) of the metrics that have them."""
+    bootstrap intervals (table D) of the metrics that have them; under the cslstm protocol table L first."""
     ms = report["models"]
     names = [m["model"] for m in ms]
-    parts = []
+    literature = report.get("protocol") == schema.PROTOCOL_CSLSTM
+    parts = [render_literature(report)] if literature else []
     for tkey, (title, layout) in TABLES.items():
+        if tkey == "L":  # rendered by render_literature
+            continue
         mets = [m for m in METRICS if m.table == tkey and any(_get(r, m.key) is not None for r in ms)]
         if not mets:
             continue
@@ -469,15 +540,17 @@ def plot_reliability(report: dict, path: Path) -> bool:
     return True
 
 
-def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path) -> tuple[dict, str]:
+def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
+             protocol: str | None = None) -> tuple[dict, str]:
     """Compute the report and write it into the directory ``out``. Returns (rounded report, markdown).
+    ``protocol``: "paper" or "cslstm" (module docstring; None: the windows' own).
 
     ``out`` must be absent, empty or an earlier report (its ``io.MANIFEST`` says so); only the report's own
     files are replaced, each atomically, and nothing else in the directory is touched."""
     out = Path(out)
     io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
                     inputs=[*map(Path, pred_paths), Path(windows)])
-    report = _round(compute(pred_paths, windows))
+    report = _round(compute(pred_paths, windows, protocol))
     md = render_markdown(report)
     out.mkdir(parents=True, exist_ok=True)
     io.write_manifest(out, STAGE, REPORT_FILES)

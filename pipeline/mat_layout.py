@@ -1,0 +1,274 @@
+"""CS-LSTM's ``.mat`` layout (``TrainSet.mat`` / ``ValSet.mat`` / ``TestSet.mat``), its writer and its reader.
+
+The layout of Deo & Trivedi's ``preprocess_data.m``, read by the public CS-LSTM, STDAN, WSiP, BAT and HLTP
+loaders (``scipy.io.loadmat(path)["traj"]`` / ``["tracks"]``):
+
+* ``traj`` (N, 47) single, one row per sample: 1 dsId, 2 vehicle id, 3 frame, 4 local X (lateral, ft, to the
+  right of travel), 5 local Y (longitudinal, ft, along travel), 6 lane id (from the left), 7 lateral maneuver
+  (1 keep, 2 left, 3 right), 8 longitudinal maneuver (1 normal, 2 braking), 9-47 the 13 x 3 social grid of
+  vehicle ids (0 = empty), 13 cells per lane column (left, own, right), 90 ft behind first.
+* ``tracks``: cell array (number of datasets x largest vehicle id), cell {dsId, vehId} the 3 x n single array
+  [frame; X; Y] of that vehicle (every frame it has in that dataset), ``[]`` (a 0 x 0 double) where the split
+  holds no such vehicle.
+
+xtrack writes three more variables the loaders never read, so that ``ingest --format cslstm-mat`` gets back
+exactly what was exported: ``xtrack`` (char: JSON with the format version, the source rate, the loader
+arguments and every dataset's recording, carriageway and axes), ``xtrack_tracks`` (a cell array shaped like
+``tracks``: 3 x n double [lane id; length m; width m] per vehicle and frame) and ``xtrack_vehicles`` (V x 4
+double: dsId, vehicle id, source track id, index into ``schema.VEHICLE_CLASSES``).
+
+Files are MATLAB level-5 MAT-files (MATLAB 5.0 to R2006a and later ``save -v7`` without compression; MATLAB,
+Octave and ``scipy.io.loadmat`` read them), written here element by element in one pass, little-endian,
+uncompressed, with no time stamp (same input, same bytes). Level 5 stores sizes as 32-bit counts, so one
+variable holds at most 4 GiB (90 million samples); larger sets need MATLAB's HDF5-based v7.3, which scipy
+cannot read.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xtrack.pipeline.errors import InputError
+
+#: traj columns (0-based) and width
+DS, VEH, FRAME, X, Y, LANE, LAT, LON = range(8)
+GRID0 = 8
+N_GRID = 39
+N_COLS = GRID0 + N_GRID
+#: the files, in split order
+FILES: dict[str, str] = {"train": "TrainSet.mat", "val": "ValSet.mat", "test": "TestSet.mat"}
+TRAJ, TRACKS = "traj", "tracks"
+META, EXTRA_TRACKS, VEHICLES = "xtrack", "xtrack_tracks", "xtrack_vehicles"
+FORMAT = "xtrack cslstm-mat 1"
+#: rows of an xtrack_tracks cell
+EXTRA_ROWS = 3
+
+# MAT level-5 codes (MATLAB "MAT-File Format", 2018)
+_MI_INT8, _MI_UINT16, _MI_INT32, _MI_UINT32, _MI_SINGLE, _MI_DOUBLE, _MI_MATRIX = 1, 4, 5, 6, 7, 9, 14
+_MX_CELL, _MX_CHAR, _MX_DOUBLE, _MX_SINGLE = 1, 4, 6, 7
+_DTYPES = {np.dtype("float32"): (_MI_SINGLE, _MX_SINGLE), np.dtype("float64"): (_MI_DOUBLE, _MX_DOUBLE)}
+_MAX_ELEMENT = 2**32 - 1
+
+
+def _pad(n: int) -> int:
+    return (n + 7) // 8 * 8
+
+
+def _name_bytes(name: str) -> bytes:
+    """The array-name subelement (small-element form up to 4 characters, as MATLAB writes it)."""
+    raw = name.encode("ascii")
+    if len(raw) <= 4:
+        return struct.pack("<HH", _MI_INT8, len(raw)) + raw.ljust(4, b"\0")
+    return struct.pack("<II", _MI_INT8, len(raw)) + raw.ljust(_pad(len(raw)), b"\0")
+
+
+def _header(cls: int, dims: tuple[int, int], name: str, content: int) -> bytes:
+    """miMATRIX tag + array flags + dimensions + name; ``content`` = bytes that follow (data subelements)."""
+    body = struct.pack("<IIII", _MI_UINT32, 8, cls, 0) + struct.pack("<IIii", _MI_INT32, 8, *dims) + _name_bytes(name)
+    size = len(body) + content
+    if size > _MAX_ELEMENT:
+        raise InputError(None, f"variable {name or 'cell'} needs {size / 2**30:.1f} GiB, above the MAT level-5 "
+                               "limit of 4 GiB per variable")
+    return struct.pack("<II", _MI_MATRIX, size) + body
+
+
+def _numeric_size(name: str, shape: tuple[int, int], dtype) -> int:
+    """Bytes of a numeric array element (tag included)."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    return len(_header(_DTYPES[np.dtype(dtype)][1], shape, name, 0)) + 8 + _pad(nbytes)
+
+
+def _numeric_header(name: str, shape: tuple[int, int], dtype) -> bytes:
+    mi, mx = _DTYPES[np.dtype(dtype)]
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    return _header(mx, shape, name, 8 + _pad(nbytes)) + struct.pack("<II", mi, nbytes)
+
+
+_EMPTY = _numeric_header("", (0, 0), np.float64)  # MATLAB's [] (a 0 x 0 double), what unset cells hold
+
+
+@dataclass
+class Cells:
+    """A cell array to write: ``shape`` (rows, cols); ``cells`` {(i, j) 0-based: (n, r) C-ordered array}, each
+    written as the r x n MATLAB array it is the transpose of (the layout's 3 x n tracks from (n, 3) rows, no
+    copy); all other cells ``[]``. float32 -> single, float64 -> double."""
+
+    shape: tuple[int, int]
+    cells: dict[tuple[int, int], np.ndarray]
+
+
+class MatWriter:
+    """Writes a level-5 MAT-file variable by variable into an open binary file (sizes are computed first,
+    so a variable is streamed without being copied whole)."""
+
+    def __init__(self, f, text: str = "MATLAB 5.0 MAT-file, written by xtrack export-mat"):
+        self.f = f
+        f.write(text.encode("ascii").ljust(116, b" ")[:116] + b"\0" * 8 + struct.pack("<H", 0x0100) + b"IM")
+
+    def numeric_columns(self, name: str, n_rows: int, columns: Iterable[Iterable[np.ndarray]], n_cols: int,
+                        dtype=np.float32) -> None:
+        """An (n_rows, n_cols) array given column by column, each column as a sequence of pieces (MATLAB stores
+        column-major, so no (n_rows, n_cols) copy is ever made)."""
+        dtype = np.dtype(dtype)
+        self.f.write(_numeric_header(name, (n_rows, n_cols), dtype))
+        written = 0
+        for col in columns:
+            for piece in col:
+                a = np.ascontiguousarray(piece, dtype=dtype)
+                self.f.write(memoryview(a).cast("B"))
+                written += a.nbytes
+        if written != n_rows * n_cols * dtype.itemsize:
+            raise AssertionError(f"{name}: wrote {written} bytes, expected {n_rows * n_cols * dtype.itemsize}")
+        self.f.write(b"\0" * (_pad(written) - written))
+
+    def cells(self, name: str, c: Cells) -> None:
+        """A cell array (column-major order of cells, as MATLAB stores it)."""
+        content = 0
+        for a in c.cells.values():
+            content += _numeric_size("", a.shape[::-1], a.dtype)
+        content += (c.shape[0] * c.shape[1] - len(c.cells)) * len(_EMPTY)
+        self.f.write(_header(_MX_CELL, c.shape, name, content))
+        keys = sorted(c.cells, key=lambda k: (k[1], k[0]))
+        pos = 0  # column-major index of the next cell
+        for i, j in keys:
+            k = j * c.shape[0] + i
+            if k > pos:
+                self.f.write(_EMPTY * (k - pos))
+            a = np.ascontiguousarray(c.cells[(i, j)])  # (n, r): its C order is the r x n array's column order
+            self.f.write(_numeric_header("", a.shape[::-1], a.dtype))
+            self.f.write(memoryview(a).cast("B"))
+            self.f.write(b"\0" * (_pad(a.nbytes) - a.nbytes))
+            pos = k + 1
+        total = c.shape[0] * c.shape[1]
+        if total > pos:
+            self.f.write(_EMPTY * (total - pos))
+
+    def text(self, name: str, text: str) -> None:
+        """A 1 x n char array (ASCII)."""
+        raw = np.frombuffer(text.encode("ascii"), np.uint8).astype("<u2")
+        self.f.write(_header(_MX_CHAR, (1, raw.size), name, 8 + _pad(raw.nbytes)))
+        self.f.write(struct.pack("<II", _MI_UINT16, raw.nbytes) + raw.tobytes() + b"\0" * (_pad(raw.nbytes) - raw.nbytes))
+
+
+# ----------------------------------------------------------------------------------------------------
+# reading (any writer: MATLAB's save -v7, scipy.io.savemat, this module)
+@dataclass
+class MatFile:
+    """What a CS-LSTM ``.mat`` holds, checked (``read``): ``traj`` (N, 47) float64; ``tracks`` {(dsId, vehId):
+    (n, 3) float64 frame, X, Y}; ``extra`` {(dsId, vehId): (n, 3) lane, length, width} and ``vehicles``
+    (V, 4) where the file came from xtrack (else empty / None); ``meta`` the parsed ``xtrack`` JSON or {}."""
+
+    traj: np.ndarray
+    tracks: dict[tuple[int, int], np.ndarray]
+    extra: dict[tuple[int, int], np.ndarray]
+    vehicles: np.ndarray | None
+    meta: dict
+
+
+def _cells(path: Path, obj, name: str, rows: int) -> dict[tuple[int, int], np.ndarray]:
+    """{(dsId, vehId) 1-based: (n, rows) array} of a loaded cell array (empty cells left out)."""
+    if not isinstance(obj, np.ndarray) or obj.dtype != object or obj.ndim != 2:
+        raise InputError(path, f"'{name}' is not a cell array (dsId x vehicle id)")
+    out = {}
+    for (i, j), a in np.ndenumerate(obj):
+        a = np.asarray(a)
+        if a.size == 0:
+            continue
+        if a.ndim != 2 or a.shape[0] != rows or a.dtype.kind not in "fiu":
+            raise InputError(path, f"{name}{{{i + 1},{j + 1}}} is a {'x'.join(map(str, a.shape))} "
+                                   f"{a.dtype} array, expected {rows} x n numbers")
+        a = a.T.astype(np.float64)
+        if not np.isfinite(a).all():
+            raise InputError(path, f"{name}{{{i + 1},{j + 1}}} holds a non-finite value")
+        out[(i + 1, j + 1)] = a
+    return out
+
+
+def read(path: str | Path) -> MatFile:
+    """Load and check a ``.mat`` of the layout; InputError (one line) for anything else: not a MAT-file, v7.3,
+    no ``traj`` / ``tracks``, a ``traj`` without 47 columns, non-finite values, ids or frames that are not
+    whole numbers, a sample whose frame its vehicle's track does not hold."""
+    import scipy.io
+
+    path = Path(path)
+    try:
+        d = scipy.io.loadmat(path)
+    except NotImplementedError:
+        raise InputError(path, "a MATLAB v7.3 (HDF5) file; save it as -v7 (scipy cannot read v7.3)") from None
+    except (ValueError, TypeError, OSError, scipy.io.matlab.MatReadError) as e:
+        raise InputError(path, f"not a MATLAB .mat file ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    for v in (TRAJ, TRACKS):
+        if v not in d:
+            raise InputError(path, f"no '{v}' variable (a CS-LSTM .mat holds traj and tracks)")
+    traj = np.asarray(d[TRAJ])
+    if traj.dtype.kind not in "fiu" or traj.ndim != 2:
+        raise InputError(path, "'traj' is not a numeric matrix")
+    if traj.shape[1] != N_COLS and traj.size:
+        raise InputError(path, f"'traj' has {traj.shape[1]} columns, expected {N_COLS} (dsId, vehId, frame, X, Y, "
+                               "lane, lateral, longitudinal maneuver, 39 grid ids)")
+    traj = traj.astype(np.float64).reshape(-1, N_COLS)
+    if not np.isfinite(traj).all():
+        r = int(np.flatnonzero(~np.isfinite(traj).all(1))[0])
+        raise InputError(path, f"traj row {r + 1} holds a non-finite value")
+    ints = traj[:, [DS, VEH, FRAME, LANE, LAT, LON, *range(GRID0, N_COLS)]]
+    if (ints != np.round(ints)).any():
+        raise InputError(path, "traj ids, frames, lanes, maneuvers and grid ids must be whole numbers")
+    if traj.size and ((traj[:, [DS, VEH]] < 1).any() or (traj[:, GRID0:] < 0).any()):
+        raise InputError(path, "traj dsId / vehicle ids must be >= 1 and grid ids >= 0")
+    if not np.isin(traj[:, LAT], (1, 2, 3)).all():
+        raise InputError(path, "traj lateral maneuvers (column 7) must be 1, 2 or 3")
+    if not np.isin(traj[:, LON], (1, 2)).all():
+        raise InputError(path, "traj longitudinal maneuvers (column 8) must be 1 or 2")
+    tracks = _cells(path, d[TRACKS], TRACKS, 3)
+    for k, a in tracks.items():
+        f = a[:, 0]
+        if (f != np.round(f)).any() or (f < 0).any():
+            raise InputError(path, f"tracks{{{k[0]},{k[1]}}}: frames must be whole numbers >= 0")
+    _check_samples(path, traj, tracks)
+    meta = {}
+    if META in d:
+        try:
+            meta = json.loads(str(np.asarray(d[META]).reshape(-1)[0]))
+        except (ValueError, IndexError):
+            raise InputError(path, "'xtrack' is not the JSON xtrack writes") from None
+    extra = _cells(path, d[EXTRA_TRACKS], EXTRA_TRACKS, EXTRA_ROWS) if EXTRA_TRACKS in d else {}
+    for k, a in extra.items():
+        if k not in tracks or len(a) != len(tracks[k]):
+            raise InputError(path, f"xtrack_tracks{{{k[0]},{k[1]}}} does not match tracks")
+    vehicles = np.asarray(d[VEHICLES], np.float64).reshape(-1, 4) if VEHICLES in d else None
+    return MatFile(traj, tracks, extra, vehicles, meta)
+
+
+def _check_samples(path: Path, traj: np.ndarray, tracks: dict[tuple[int, int], np.ndarray]) -> None:
+    """InputError unless every traj row's (dsId, vehId, frame) is a frame of that vehicle's track."""
+    if not traj.size:
+        return
+    keys = np.array(sorted(tracks), dtype=np.int64).reshape(-1, 2)
+    frames = [tracks[tuple(k)][:, 0] for k in keys]
+    if not frames:
+        raise InputError(path, "tracks is empty but traj has samples")
+    span = int(max(f.max() for f in frames)) + 2
+    vmax = int(max(keys[:, 1].max(), traj[:, VEH].max())) + 1
+    have = np.concatenate([(k[0] * vmax + k[1]) * span + f.astype(np.int64) for k, f in zip(keys, frames)])
+    have.sort()
+    want = (traj[:, DS].astype(np.int64) * vmax + traj[:, VEH].astype(np.int64)) * span + np.minimum(
+        traj[:, FRAME].astype(np.int64), span - 1)
+    i = np.clip(np.searchsorted(have, want), 0, have.size - 1)
+    bad = np.flatnonzero(have[i] != want)
+    if bad.size:
+        r = int(bad[0])
+        raise InputError(path, f"traj row {r + 1} (dsId {int(traj[r, DS])}, vehicle {int(traj[r, VEH])}, frame "
+                               f"{int(traj[r, FRAME])}): its track in 'tracks' does not hold that frame "
+                               f"({bad.size} such row(s))")
+
+
+def iter_blocks(blocks: list[np.ndarray], n_cols: int) -> Iterator[Iterator[np.ndarray]]:
+    """Column-wise pieces of row blocks (k, n_cols) stacked in order: what ``numeric_columns`` takes."""
+    for c in range(n_cols):
+        yield (b[:, c] for b in blocks)
