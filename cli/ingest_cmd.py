@@ -57,6 +57,9 @@ def ingest_cmd(
     sumo: SUMO FCD output (--fcd-output .xml or .parquet); vehicle sizes from --vtypes, lane directions from --net.
 
     mcap: mcap logs written by xtrack export-mcap.
+
+    cslstm-mat: CS-LSTM's TrainSet.mat / ValSet.mat / TestSet.mat (preprocess_data.m's or xtrack export-mat's), or
+    a directory of them; one recording per file and dsId, the file's split kept.
     """
     from xtrack.pipeline.ingest import ingest
 

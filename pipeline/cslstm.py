@@ -446,9 +446,9 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     splits = track_splits(derived, recs, cfg.split)
     cand = (cand.join(splits, on=[schema.RECORDING_ID, schema.TRACK_ID], how="left")
             .rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
-            .sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME))
+            .sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))  # the earlier dataset keeps a repeated sample
     n_all = cand.height
-    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
+    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
     man = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
     cand = cand.with_columns(pl.col(schema.LAT_MANEUVER).replace_strict(man, return_dtype=pl.String)
                              .alias(schema.MANEUVER))

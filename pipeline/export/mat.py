@@ -143,11 +143,11 @@ def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, worker
     loader arguments. ``out`` must be absent, empty or an earlier export (``io.MANIFEST``)."""
     table, scenarios, out = Path(table), Path(scenarios), Path(out)
     io.check_output(out, STAGE, "export folder", kind="dir", files=OUT_FILES, inputs=[table, scenarios])
-    scen, smeta = io.read_parquet(scenarios, required=_SCEN_COLS, what="cslstm scenarios table "
-                                  "(from `xtrack balance --protocol cslstm`)")
+    smeta = io.read_meta(scenarios)
     proto = smeta.get("protocol") or {}
     if smeta.get("stage") != "balance" or proto.get("name") != schema.PROTOCOL_CSLSTM:
         raise InputError(scenarios, "not a cslstm sample set: make it with `xtrack balance TABLE --protocol cslstm`")
+    scen, _ = io.read_parquet(scenarios, required=_SCEN_COLS, what="cslstm scenarios table")
     if smeta.get("inputs", {}).get("derived") != io.hash_file(table):
         raise InputError(table, f"not the table {scenarios.name} was made from (content hash differs)")
     meta = io.read_meta(table)

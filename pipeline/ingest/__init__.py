@@ -69,6 +69,8 @@ FORMATS: dict[str, SourceFormat] = {
         ),
         SourceFormat("sumo", "xtrack.pipeline.ingest.sumo", "SUMO FCD output: --fcd-output .xml or .parquet"),
         SourceFormat("mcap", "xtrack.pipeline.ingest.mcap", "mcap log written by xtrack export-mcap"),
+        SourceFormat("cslstm-mat", "xtrack.pipeline.ingest.cslstm_mat",
+                     "CS-LSTM .mat files (TrainSet/ValSet/TestSet.mat, from preprocess_data.m or export-mat)"),
     )
 }
 
