@@ -320,7 +320,7 @@ def test_export_refuses_scenarios_of_another_table_or_protocol(tmp_path):
 @pytest.fixture(scope="module")
 def us101_export(us101_dir, tmp_path_factory):
     d = tmp_path_factory.mktemp("us101_cslstm")
-    ingest([us101_dir], "commonroad", d / "tracks.parquet")
+    ingest([us101_dir], "commonroad", d / "tracks.parquet", workers=2)
     derive(d / "tracks.parquet", d / "derived.parquet")
     meta = balance(d / "derived.parquet", d / "scen.parquet", BalanceConfig(protocol="cslstm"))
     export_mat(d / "derived.parquet", d / "scen.parquet", d / "mat")
