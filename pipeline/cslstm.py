@@ -164,16 +164,16 @@ def carriageways(track_code: np.ndarray, direction: np.ndarray) -> tuple[np.ndar
     """Per row its carriageway (0 / 1, by its track's mean direction against the road axis) and per carriageway
     (cos, sin) of its mean direction of travel. track_code (N,) dense 0.. per track; direction (N,) rad."""
     c, s = np.cos(direction), np.sin(direction)
-    axis = 0.5 * math.atan2(float(np.sin(2 * direction).sum()), float(np.cos(2 * direction).sum()))
+    axis = 0.5 * math.atan2(float((2 * s * c).sum()), float((c * c - s * s).sum()))  # the doubled-angle mean
     n_tracks = int(track_code.max()) + 1 if track_code.size else 0
     tc = np.bincount(track_code, weights=c, minlength=n_tracks)
     ts = np.bincount(track_code, weights=s, minlength=n_tracks)
     back = (tc * math.cos(axis) + ts * math.sin(axis)) < 0  # per track: against the axis
     cw = back[track_code].astype(np.int64)
     dirs = []
-    for k in range(2 if cw.any() else 1):
-        sel = cw == k
-        dirs.append(_snap(math.atan2(float(s[sel].sum()), float(c[sel].sum()))) if sel.any() else (1.0, 0.0))
+    for k in range(2 if back.any() else 1):
+        sel = back == bool(k)
+        dirs.append(_snap(math.atan2(float(ts[sel].sum()), float(tc[sel].sum()))) if sel.any() else (1.0, 0.0))
     return cw, dirs
 
 
@@ -246,7 +246,7 @@ def row_labels(seg_start: np.ndarray, seg_len: np.ndarray, lane: np.ndarray, y_f
 
 
 def grid_cells(frame: np.ndarray, lane: np.ndarray, y_ft: np.ndarray, veh: np.ndarray, rows: np.ndarray,
-               chunk: int = 200_000) -> np.ndarray:
+               chunk: int = 500_000) -> np.ndarray:
     """(len(rows), 39) int64 vehicle ids of the social grid (module docstring; 0 = empty) of the samples
     ``rows`` among one dataset's rows (frame, file lane, Y float32 ft, vehicle id; any order)."""
     out = np.zeros((rows.size, N_GRID), np.int64)
@@ -257,47 +257,57 @@ def grid_cells(frame: np.ndarray, lane: np.ndarray, y_ft: np.ndarray, veh: np.nd
     block = (frame - int(frame.min())) * n_lanes + (lane - lmin + 1)
     y0 = float(y_ft.min())
     span = float(y_ft.max()) - y0 + 4 * GRID_HALF_EXTENT_FT
-    # one sortable number per row: block, then Y; candidates are looked up with a margin, the exact test is on dY
+    # one sortable number per row: (frame, lane) block, then Y; a block's keys lie within span of its start, so
+    # a lookup of Y +- (90 + 1) ft stays inside the block, and the exact test is on the float32 dY
     key = block * span + (y_ft.astype(np.float64) - y0)
     order = np.argsort(key, kind="stable")
-    skey = key[order]
+    skey, ys, vs = key[order], y_ft[order], veh[order]
     margin = GRID_HALF_EXTENT_FT + 1.0
+    half, cell_ft = np.float32(GRID_HALF_EXTENT_FT), np.float32(GRID_CELL_FT)
+    flat = out.reshape(-1)
     for c0 in range(0, rows.size, chunk):
         r = rows[c0:c0 + chunk]
-        ri = np.repeat(np.arange(r.size), GRID_LANES)
-        off = np.tile(np.arange(-1, 2), r.size)
-        kb = (block[r][ri] + off) * span + (y_ft[r][ri].astype(np.float64) - y0)
-        lo = np.searchsorted(skey, kb - margin, "left")
-        hi = np.searchsorted(skey, kb + margin, "right")
-        cnt = hi - lo
-        pi = np.repeat(ri, cnt)  # candidate pairs: sample index within the chunk, lane offset, row
-        po = np.repeat(off, cnt)
-        pj = order[np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
-        ps = r[pi]
-        dy = y_ft[pj] - y_ft[ps]  # float32, as the reference
-        ok = (frame[pj] == frame[ps]) & (lane[pj] == lane[ps] + po) & (np.abs(dy) < np.float32(GRID_HALF_EXTENT_FT))
-        ok &= (po != 0) | (dy != 0)
-        pi, po, pj, dy = pi[ok], po[ok], pj[ok], dy[ok]
-        cell = (po + 1) * GRID_ROWS + round_half_up((dy + np.float32(GRID_HALF_EXTENT_FT)) / np.float32(GRID_CELL_FT)
-                                                    ).astype(np.int64)
-        v = veh[pj]
-        o = np.lexsort((v, cell, pi))  # within each (sample, cell) the largest id last
-        keep = np.ones(o.size, bool)
-        keep[:-1] = (pi[o][1:] != pi[o][:-1]) | (cell[o][1:] != cell[o][:-1])
-        o = o[keep]
-        out[c0 + pi[o], cell[o]] = v[o]
+        yr = y_ft[r]
+        base = block[r] * span + (yr.astype(np.float64) - y0)
+        for off in (-1, 0, 1):  # the lane to the left, the own lane, the lane to the right
+            kb = base + off * span
+            lo = np.searchsorted(skey, kb - margin, "left")
+            cnt = np.searchsorted(skey, kb + margin, "right") - lo
+            pi = np.repeat(np.arange(r.size), cnt)  # candidate pairs: sample (in the chunk), sorted row
+            pos = np.arange(pi.size) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+            dy = ys[pos] - yr[pi]  # float32, as the reference
+            ok = np.abs(dy) < half
+            if off == 0:
+                ok &= dy != 0
+            pi, pos, dy = pi[ok], pos[ok], dy[ok]
+            cell = (off + 1) * GRID_ROWS + round_half_up((dy + half) / cell_ft).astype(np.int64)
+            np.maximum.at(flat, (c0 + pi) * N_GRID + cell, vs[pos])  # of several in one cell the largest id
     return out
 
 
 # ----------------------------------------------------------------------------------------------------
 # one job: the recordings of one dataset group (one recording, or the files' parts of one .mat dsId)
-def dataset_table(df: pl.DataFrame, recs: dict[str, dict], st: Steps, max_lane: int, path=None) -> pl.DataFrame:
+def track_codes(rec: np.ndarray | None, track: np.ndarray) -> np.ndarray:
+    """Dense 0.. code of each (recording, track) of rows sorted by them (rec None: one recording)."""
+    new = np.ones(track.size, bool)
+    if track.size > 1:
+        new[1:] = track[1:] != track[:-1]
+        if rec is not None:
+            new[1:] |= rec[1:] != rec[:-1]
+    return np.cumsum(new) - 1
+
+
+def dataset_table(df: pl.DataFrame, recs: dict[str, dict], st: Steps, max_lane: int, path=None
+                  ) -> tuple[pl.DataFrame, list[tuple[float, float]]]:
     """Every row of one job's recordings (sorted by recording, track, frame) with its carriageway, X / Y
     (float32 ft), file lane, edge filter and labels: columns ``NEEDED`` + CARRIAGEWAY, X_FT, Y_FT, LANE,
-    SAMPLE, LAT_MANEUVER, LON_MANEUVER, VEH_ID."""
-    df = df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME)
-    code = df.select(pl.struct(schema.RECORDING_ID, schema.TRACK_ID).rank("dense") - 1).to_series()
-    code = code.to_numpy().astype(np.int64)
+    SAMPLE, LAT_MANEUVER, LON_MANEUVER, VEH_ID; and (cos, sin) of each carriageway's direction."""
+    multi = df[schema.RECORDING_ID].n_unique() > 1
+    if multi:  # one recording comes sorted by (track, frame) from read_recording
+        df = df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME)
+    track = df[schema.TRACK_ID].to_numpy()
+    rec_codes = df[schema.RECORDING_ID].rank("dense").to_numpy().astype(np.int64) if multi else None
+    code = track_codes(rec_codes, track)
     rec0 = recs[df[schema.RECORDING_ID][0]]
     from_mat = ATTR in (rec0.get("attributes") or {})
     cw, dirs = carriageways(code, df[schema.DRIVING_DIR_RAD].to_numpy())
@@ -311,25 +321,20 @@ def dataset_table(df: pl.DataFrame, recs: dict[str, dict], st: Steps, max_lane: 
         sel = cw == k
         x_ft[sel], y_ft[sel] = export_xy(x[sel], y[sel], length[sel], c, s, ys)
         lane[sel] = file_lanes(src_lane[sel], x_ft[sel], max_lane, from_mat)
-    seg_start, seg_len, _ = segments(code, df[schema.FRAME].to_numpy())
+    frame = df[schema.FRAME].to_numpy()
+    seg_start, seg_len, _ = segments(code, frame)
     sample, lat, lon = row_labels(seg_start, seg_len, lane, y_ft, st)
-    veh = np.empty(df.height, np.int64)
-    for rid in df[schema.RECORDING_ID].unique(maintain_order=True).to_list():
-        sel = (df[schema.RECORDING_ID] == rid).to_numpy()
-        tr = df[schema.TRACK_ID].to_numpy()[sel]
-        ids, first = np.unique(tr, return_index=True)
-        ff = df[schema.FRAME].to_numpy()[sel][first]
-        veh[sel] = veh_ids(ids, ff)[np.searchsorted(ids, tr)]
+    first = np.flatnonzero(np.r_[True, code[1:] != code[:-1]])  # each track's first row
+    t_rec = rec_codes[first] if multi else np.zeros(first.size, np.int64)
+    t_veh = np.empty(first.size, np.int64)
+    for rc in np.unique(t_rec):
+        sel = t_rec == rc
+        t_veh[sel] = veh_ids(track[first][sel], frame[first][sel])
+    veh = t_veh[code]
     return df.with_columns(
         pl.Series(CARRIAGEWAY, cw), pl.Series(X_FT, x_ft), pl.Series(Y_FT, y_ft), pl.Series(LANE, lane),
         pl.Series(SAMPLE, sample), pl.Series(schema.LAT_MANEUVER, lat), pl.Series(schema.LON_MANEUVER, lon),
-        pl.Series(schema.VEH_ID, veh))
-
-
-def dataset_directions(df: pl.DataFrame) -> list[tuple[float, float]]:
-    """(cos, sin) per carriageway of a ``dataset_table``'s rows (for the metadata)."""
-    code = df.select(pl.struct(schema.RECORDING_ID, schema.TRACK_ID).rank("dense") - 1).to_series().to_numpy()
-    return carriageways(code.astype(np.int64), df[schema.DRIVING_DIR_RAD].to_numpy())[1]
+        pl.Series(schema.VEH_ID, veh)), dirs
 
 
 @dataclass(frozen=True)
@@ -374,35 +379,51 @@ def read_job(path: str | Path, job: Job, columns: list[str]) -> pl.DataFrame:
     return pl.concat(parts) if len(parts) > 1 else parts[0]
 
 
-def track_splits(path: Path, recs: dict[str, dict], shares: tuple[float, float, float]) -> pl.DataFrame:
-    """(recording_id, track_id, split, split_group) of every track (the vehicle-id split of its group)."""
-    tracks = (pl.scan_parquet(path).select(schema.RECORDING_ID, schema.TRACK_ID).unique().collect()
-              .sort(schema.RECORDING_ID, schema.TRACK_ID))
+def split_rules(path: Path, recs: dict[str, dict], shares: tuple[float, float, float]) -> dict[str, object]:
+    """{split group: (train, val) id thresholds, or the split of recordings read from a .mat}: the vehicle-id
+    split of every group over all tracks of its recordings (module docstring)."""
     groups = {r: split_group(m) for r, m in recs.items()}
-    tracks = tracks.with_columns(pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String)
-                                 .alias(schema.SPLIT_GROUP))
-    out = []
-    for (g,), part in tracks.group_by(schema.SPLIT_GROUP, maintain_order=True):
-        if any(ATTR in (recs[r].get("attributes") or {}) for r in part[schema.RECORDING_ID].unique()):
-            split = np.full(part.height, g if g in schema.SPLITS else schema.SPLITS[0])
+    ranges = (pl.scan_parquet(path).group_by(schema.RECORDING_ID)
+              .agg(pl.col(schema.TRACK_ID).min().alias("lo"), pl.col(schema.TRACK_ID).max().alias("hi"))
+              .collect())
+    out: dict[str, object] = {}
+    for r, lo, hi in ranges.sort(schema.RECORDING_ID).iter_rows():
+        g = groups[r]
+        if ATTR in (recs[r].get("attributes") or {}):
+            out[g] = g if g in schema.SPLITS else schema.SPLITS[0]
         else:
-            ids = part[schema.TRACK_ID].to_numpy()
-            split = assign_split(ids, split_ids(ids, shares))
-        out.append(part.with_columns(pl.Series(schema.SPLIT, split.astype(str))))
-    return pl.concat(out).select(schema.RECORDING_ID, schema.TRACK_ID, schema.SPLIT, schema.SPLIT_GROUP)
+            old = out.get(g, (lo, hi))
+            out[g] = (min(lo, old[0]), max(hi, old[1]))
+    return {g: v if isinstance(v, str) else split_ids(np.array(v), shares) for g, v in out.items()}
+
+
+def row_splits(rec_ids: pl.Series, track: np.ndarray, recs: dict[str, dict], rules: dict[str, object]) -> np.ndarray:
+    """(N,) split names of rows (recording id, track id) under ``split_rules``."""
+    out = np.empty(track.size, dtype=object)
+    rec = rec_ids.to_numpy()
+    for r in rec_ids.unique(maintain_order=True).to_list():
+        sel = rec == r
+        rule = rules[split_group(recs[r])]
+        out[sel] = rule if isinstance(rule, str) else assign_split(track[sel], rule)
+    return out.astype(str)
 
 
 # ----------------------------------------------------------------------------------------------------
 # the balance stage under --protocol cslstm
-def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int) -> tuple[pl.DataFrame, list]:
+def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, rules: dict
+                 ) -> tuple[pl.DataFrame, list]:
     df = read_job(path, job, NEEDED)
     if df.height == 0:
         return pl.DataFrame(), []
-    t = dataset_table(df, recs, st, max_lane, path)
-    dirs = dataset_directions(t)
+    t, dirs = dataset_table(df, recs, st, max_lane, path)
+    t = t.filter(pl.col(SAMPLE))
+    split = row_splits(t[schema.RECORDING_ID], t[schema.TRACK_ID].to_numpy(), recs, rules)
+    groups = {r: split_group(recs[r]) for r in job.recordings}
     cols = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M, CARRIAGEWAY,
             schema.VEH_ID, schema.LAT_MANEUVER, schema.LON_MANEUVER]
-    return t.filter(pl.col(SAMPLE)).select(cols), dirs
+    return t.select(cols).with_columns(
+        pl.Series(schema.SPLIT, split, dtype=pl.String),
+        pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String).alias(schema.SPLIT_GROUP)), dirs
 
 
 def dataset_ids(jobs: list[Job], dirs: list[list[tuple[float, float]]]) -> dict[tuple[str, int], int]:
@@ -431,8 +452,9 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     jobs = jobs_of(recs, derived)
     rate = float(next(iter(recs.values()))["frame_rate_hz"])
     st = Steps.at(rate, cfg.history_s, cfg.future_s, derived)
-    parts = list(map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane) for j in jobs], workers,
-                             "balance cslstm", owner=out))
+    rules = split_rules(derived, recs, cfg.split)
+    parts = list(map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane, rules) for j in jobs],
+                             workers, "balance cslstm", owner=out))
     ds_of = dataset_ids(jobs, [d for _, d in parts])
     frames = []
     for job, (df, _) in zip(jobs, parts):
@@ -442,13 +464,21 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
             frames.append(df.with_columns(ds.alias(schema.DS_ID)))
     if not frames:
         raise InputError(derived, f"no track holds {cfg.history_s:g} s of history and a future step: no samples")
-    cand = pl.concat(frames)
-    splits = track_splits(derived, recs, cfg.split)
-    cand = (cand.join(splits, on=[schema.RECORDING_ID, schema.TRACK_ID], how="left")
-            .rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
-            .sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))  # the earlier dataset keeps a repeated sample
+    cand = pl.concat(frames).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0,
+                                     schema.Y_M: _Y0})
     n_all = cand.height
-    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
+    # only a split group of several recordings (scenes of one map segment) can repeat a sample; the earlier
+    # dataset keeps it
+    rec_per_group = cand.group_by(schema.SPLIT_GROUP).agg(pl.col(schema.RECORDING_ID).n_unique().alias("_n"))
+    shared = rec_per_group.filter(pl.col("_n") > 1)[schema.SPLIT_GROUP]
+    if shared.len():
+        many = pl.col(schema.SPLIT_GROUP).is_in(shared.implode())
+        dedup = drop_duplicate_scenes(cand.filter(many).sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))
+        cand = pl.concat([cand.filter(~many), dedup])
+    cand = cand.drop(_X0, _Y0)
+    key = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+    if shared.len() or any(j.mat_ds_id is not None for j in jobs):  # else each job's rows come in this order
+        cand = cand.sort(key)
     man = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
     cand = cand.with_columns(pl.col(schema.LAT_MANEUVER).replace_strict(man, return_dtype=pl.String)
                              .alias(schema.MANEUVER))

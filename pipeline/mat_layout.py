@@ -14,7 +14,7 @@ loaders (``scipy.io.loadmat(path)["traj"]`` / ``["tracks"]``):
 xtrack writes three more variables the loaders never read, so that ``ingest --format cslstm-mat`` gets back
 exactly what was exported: ``xtrack`` (char: JSON with the format version, the source rate, the loader
 arguments and every dataset's recording, carriageway and axes), ``xtrack_tracks`` (a cell array shaped like
-``tracks``: 3 x n double [lane id; length m; width m] per vehicle and frame) and ``xtrack_vehicles`` (V x 4
+``tracks``: 3 x n single [lane id; length m; width m] per vehicle and frame) and ``xtrack_vehicles`` (V x 4
 double: dsId, vehicle id, source track id, index into ``schema.VEHICLE_CLASSES``).
 
 Files are MATLAB level-5 MAT-files (MATLAB 5.0 to R2006a and later ``save -v7`` without compression; MATLAB,
@@ -103,6 +103,29 @@ class Cells:
     cells: dict[tuple[int, int], np.ndarray]
 
 
+@dataclass
+class Region:
+    """The data of a reserved numeric variable (``MatWriter.reserve_columns``), column-major at ``start``."""
+
+    f: object
+    start: int
+    n_rows: int
+    n_cols: int
+    dtype: np.dtype
+    end: int
+
+    def write_rows(self, row0: int, block: np.ndarray) -> None:
+        """Rows ``row0 .. row0 + len(block)`` (block (k, n_cols)): one contiguous run per column."""
+        if block.shape[0] == 0:
+            return
+        if block.shape[1] != self.n_cols or row0 + block.shape[0] > self.n_rows:
+            raise AssertionError(f"block {block.shape} at row {row0} outside ({self.n_rows}, {self.n_cols})")
+        item = self.dtype.itemsize
+        for c in range(self.n_cols):
+            self.f.seek(self.start + (c * self.n_rows + row0) * item)
+            self.f.write(memoryview(np.ascontiguousarray(block[:, c], dtype=self.dtype)).cast("B"))
+
+
 class MatWriter:
     """Writes a level-5 MAT-file variable by variable into an open binary file (sizes are computed first,
     so a variable is streamed without being copied whole)."""
@@ -126,6 +149,24 @@ class MatWriter:
         if written != n_rows * n_cols * dtype.itemsize:
             raise AssertionError(f"{name}: wrote {written} bytes, expected {n_rows * n_cols * dtype.itemsize}")
         self.f.write(b"\0" * (_pad(written) - written))
+
+    def reserve_columns(self, name: str, n_rows: int, n_cols: int, dtype=np.float32) -> Region:
+        """An (n_rows, n_cols) array whose data are written later, in any order, by ``Region.write_rows``;
+        the writer continues after it (``resume``)."""
+        dtype = np.dtype(dtype)
+        self.f.write(_numeric_header(name, (n_rows, n_cols), dtype))
+        start = self.f.tell()
+        nbytes = n_rows * n_cols * dtype.itemsize
+        region = Region(self.f, start, n_rows, n_cols, dtype, start + _pad(nbytes))
+        self.resume(region)
+        return region
+
+    def resume(self, region: Region) -> None:
+        """Continue writing after ``region`` (its unwritten bytes read as zeros)."""
+        self.f.seek(region.end)
+        if region.end > region.start:  # the file must reach the region's end even if nothing follows
+            self.f.seek(region.end - 1)
+            self.f.write(b"\0")
 
     def cells(self, name: str, c: Cells) -> None:
         """A cell array (column-major order of cells, as MATLAB stores it)."""

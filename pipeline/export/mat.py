@@ -15,6 +15,7 @@ lacks (the loaders skip such neighbours).
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -35,7 +36,8 @@ from xtrack.pipeline.cslstm import (
     grid_cells,
     jobs_of,
     read_job,
-    track_splits,
+    row_splits,
+    split_rules,
 )
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.mat_layout import (
@@ -62,80 +64,76 @@ _DS = "_ds"
 
 
 def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of: dict[int, int],
-                scen: pl.DataFrame, splits: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """(traj rows: split + 47 float32 columns "c0".."c46"; track rows: split, ds, veh, track_id, class, frame,
-    X, Y, lane, length, width) of one dataset group."""
+                scen: pl.DataFrame, rules: dict) -> tuple[np.ndarray, np.ndarray, pl.DataFrame]:
+    """(split index (n,) into ``FILES``, traj rows (n, 47) float32 ordered by split, dsId, vehicle id, frame;
+    track rows: split, ds, veh, track_id, class, frame, X, Y, lane, length, width) of one dataset group."""
     df = read_job(path, job, [*NEEDED, schema.WIDTH_M, schema.VEHICLE_CLASS])
-    t = dataset_table(df, recs, st, max_lane, path)
-    t = t.with_columns(pl.col(CARRIAGEWAY).replace_strict(ds_of, return_dtype=pl.Int64).alias(_DS))
-    t = t.join(splits, on=[schema.RECORDING_ID, schema.TRACK_ID], how="left").with_row_index("_row")
-    s = scen.rename({schema.T0_FRAME: schema.FRAME, schema.SPLIT: "_scen_split"})
-    j = s.join(t, on=[schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME], how="left", suffix="_t")
+    t, _ = dataset_table(df, recs, st, max_lane, path)
+    cw = t[CARRIAGEWAY].to_numpy()
+    ds = np.vectorize(ds_of.__getitem__, otypes=[np.int64])(cw) if cw.size else cw
+    track = t[schema.TRACK_ID].to_numpy()
+    split = row_splits(t[schema.RECORDING_ID], track, recs, rules)
+    keys = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME]
+    j = (scen.rename({schema.T0_FRAME: schema.FRAME})
+         .join(t.select(keys).with_row_index("_row"), on=keys, how="left"))
     if j["_row"].null_count():
         r = j.filter(pl.col("_row").is_null()).row(0, named=True)
         raise InputError(path, f"scenario of track {r[schema.TRACK_ID]} at frame {r[schema.FRAME]} in "
                                f"{r[schema.RECORDING_ID]} has no row in this table (not the table it was made from)")
-    same = ((pl.col(schema.DS_ID) == pl.col(_DS)) & (pl.col(schema.VEH_ID) == pl.col(f"{schema.VEH_ID}_t"))
-            & (pl.col(schema.LAT_MANEUVER) == pl.col(f"{schema.LAT_MANEUVER}_t"))
-            & (pl.col(schema.LON_MANEUVER) == pl.col(f"{schema.LON_MANEUVER}_t"))
-            & (pl.col("_scen_split") == pl.col(schema.SPLIT)) & pl.col(SAMPLE))
-    if not j.select(same.all()).item():
-        r = j.filter(~same).row(0, named=True)
+    rows = j["_row"].to_numpy().astype(np.int64)
+    veh = t[schema.VEH_ID].to_numpy()
+    lat, lon = t[schema.LAT_MANEUVER].to_numpy(), t[schema.LON_MANEUVER].to_numpy()
+    same = ((j[schema.DS_ID].to_numpy() == ds[rows]) & (j[schema.VEH_ID].to_numpy() == veh[rows])
+            & (j[schema.LAT_MANEUVER].to_numpy() == lat[rows]) & (j[schema.LON_MANEUVER].to_numpy() == lon[rows])
+            & (j[schema.SPLIT].to_numpy() == split[rows]) & t[SAMPLE].to_numpy()[rows])
+    if not same.all():
+        r = j.row(int(np.flatnonzero(~same)[0]), named=True)
         raise InputError(path, f"scenarios disagree with the table at track {r[schema.TRACK_ID]}, frame "
                                f"{r[schema.FRAME]} of {r[schema.RECORDING_ID]} (edited, or made with other settings)")
-    rows = j["_row"].to_numpy().astype(np.int64)
-    n = t.height
-    frame = t[schema.FRAME].to_numpy()
-    lane = t[LANE].to_numpy()
-    y_ft = t[Y_FT].to_numpy()
-    veh = t[schema.VEH_ID].to_numpy()
-    cw = t[CARRIAGEWAY].to_numpy()
-    grid = np.zeros((rows.size, 39), np.int64)
-    for k in np.unique(cw):
-        sel = np.flatnonzero(cw == k)  # one dataset: rows of this carriageway
-        local = np.full(n, -1, np.int64)
+    frame, lane, y_ft = t[schema.FRAME].to_numpy(), t[LANE].to_numpy(), t[Y_FT].to_numpy()
+    block = np.empty((rows.size, N_COLS), np.float32)
+    for k in np.unique(cw):  # one dataset (carriageway) at a time: its rows make its grids
+        sel = np.flatnonzero(cw == k)
+        local = np.full(t.height, -1, np.int64)
         local[sel] = np.arange(sel.size)
         mine = np.flatnonzero(cw[rows] == k)
-        grid[mine] = grid_cells(frame[sel], lane[sel], y_ft[sel], veh[sel], local[rows[mine]])
-    cols = [t[_DS].to_numpy()[rows], veh[rows], frame[rows], t[X_FT].to_numpy()[rows], y_ft[rows], lane[rows],
-            t[schema.LAT_MANEUVER].to_numpy()[rows], t[schema.LON_MANEUVER].to_numpy()[rows]]
-    block = np.empty((rows.size, N_COLS), np.float32)
-    for c, v in enumerate(cols):
-        block[:, c] = v
-    block[:, 8:] = grid
-    traj = pl.DataFrame({f"c{c}": block[:, c] for c in range(N_COLS)}).with_columns(
-        t[schema.SPLIT].gather(rows))
-    traj = traj.sort(schema.SPLIT, "c0", "c1", "c2")
+        block[mine, 8:] = grid_cells(frame[sel], lane[sel], y_ft[sel], veh[sel], local[rows[mine]])
+    for c, v in enumerate((ds, veh, frame, t[X_FT].to_numpy(), y_ft, lane, lat, lon)):
+        block[:, c] = v[rows]
+    s_idx = np.zeros(rows.size, np.int64)  # index into FILES
+    for i, name in enumerate(FILES):
+        s_idx[split[rows] == name] = i
+    order = np.lexsort((block[:, 2], block[:, 1], block[:, 0], s_idx))
+    f32 = pl.Float32
     tracks = t.select(
-        schema.SPLIT, pl.col(_DS), pl.col(schema.VEH_ID), schema.TRACK_ID,
-        pl.col(schema.VEHICLE_CLASS).replace_strict(_CLASS_IDX, default=len(_CLASS_IDX) - 1, return_dtype=pl.Int64),
-        schema.FRAME, X_FT, Y_FT, LANE, schema.LENGTH_M, schema.WIDTH_M,
+        pl.Series(schema.SPLIT, split), pl.Series(_DS, ds, dtype=pl.Int32), pl.col(schema.VEH_ID).cast(pl.Int32),
+        schema.TRACK_ID, pl.col(schema.VEHICLE_CLASS).replace_strict(_CLASS_IDX, default=len(_CLASS_IDX) - 1,
+                                                                     return_dtype=pl.Int8),
+        pl.col(schema.FRAME).cast(f32), X_FT, Y_FT, pl.col(LANE).cast(f32), pl.col(schema.LENGTH_M).cast(f32),
+        pl.col(schema.WIDTH_M).cast(f32),
     ).sort(schema.SPLIT, _DS, schema.VEH_ID, schema.FRAME)
-    return traj, tracks
+    return s_idx[order], block[order], tracks
 
 
-def _write_split(tmp: Path, split: str, traj: list[np.ndarray], tracks: pl.DataFrame, meta: dict) -> dict:
-    """One .mat; returns its counts."""
-    n = sum(b.shape[0] for b in traj)
+def _finish(w: MatWriter, region, split: str, tracks: pl.DataFrame, meta: dict) -> dict:
+    """After the streamed ``traj``: the split's ``tracks`` (and xtrack's extras); returns its counts."""
+    w.resume(region)
     ds = tracks[_DS].to_numpy()
     veh = tracks[schema.VEH_ID].to_numpy()
     shape = (int(ds.max()), int(veh.max())) if tracks.height else (0, 0)
-    key = np.stack([ds, veh], 1)
-    starts = np.flatnonzero(np.r_[True, (np.diff(key, axis=0) != 0).any(1)]) if tracks.height else np.zeros(0, int)
-    ends = np.r_[starts[1:], tracks.height]
-    geo = tracks.select(pl.col(schema.FRAME).cast(pl.Float32), X_FT, Y_FT).to_numpy()  # (R, 3) float32
-    extra = tracks.select(pl.col(LANE).cast(pl.Float64), schema.LENGTH_M, schema.WIDTH_M).to_numpy()
+    starts = (np.flatnonzero(np.r_[True, (ds[1:] != ds[:-1]) | (veh[1:] != veh[:-1])]) if tracks.height
+              else np.zeros(0, np.int64))
+    ends = np.r_[starts[1:], tracks.height].astype(np.int64)
+    geo = tracks.select(schema.FRAME, X_FT, Y_FT).to_numpy()  # (R, 3) float32: a cell's C order is [frame; X; Y]'s
     cells = {(int(ds[a]) - 1, int(veh[a]) - 1): geo[a:b] for a, b in zip(starts, ends)}
-    extra_cells = {(int(ds[a]) - 1, int(veh[a]) - 1): extra[a:b] for a, b in zip(starts, ends)}
-    vehicles = tracks.select(pl.col(_DS), schema.VEH_ID, schema.TRACK_ID, schema.VEHICLE_CLASS).to_numpy()[starts]
-    with open(tmp, "wb") as f:
-        w = MatWriter(f)
-        w.numeric_columns(TRAJ, n, iter_blocks(traj, N_COLS), N_COLS)
-        w.cells(TRACKS, Cells(shape, cells))
-        w.text(META, json.dumps({**meta, "split": split}, sort_keys=True))
-        w.cells(EXTRA_TRACKS, Cells(shape, extra_cells))
-        w.numeric_columns(VEHICLES, len(starts), iter_blocks([vehicles.astype(np.float64)], 4), 4, np.float64)
-    return {"samples": n, "vehicles": len(starts), "datasets": int(np.unique(ds).size)}
+    w.cells(TRACKS, Cells(shape, cells))
+    del cells, geo
+    w.text(META, json.dumps({**meta, "split": split}, sort_keys=True))
+    extra = tracks.select(LANE, schema.LENGTH_M, schema.WIDTH_M).to_numpy()
+    w.cells(EXTRA_TRACKS, Cells(shape, {(int(ds[a]) - 1, int(veh[a]) - 1): extra[a:b] for a, b in zip(starts, ends)}))
+    vehicles = tracks.select(_DS, schema.VEH_ID, schema.TRACK_ID, schema.VEHICLE_CLASS).to_numpy()[starts]
+    w.numeric_columns(VEHICLES, len(starts), iter_blocks([vehicles.astype(np.float64)], 4), 4, np.float64)
+    return {"samples": region.n_rows, "vehicles": len(starts), "datasets": int(np.unique(ds).size)}
 
 
 def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, workers: int = 1) -> dict:
@@ -157,33 +155,41 @@ def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, worker
     st = Steps.at(float(proto["rate_hz"]), cfg["history_s"], cfg["future_s"], scenarios)
     jobs = jobs_of(recs, table)
     ds_by = {(tuple(d["recordings"]), d["carriageway"]): d["ds_id"] for d in proto["datasets"]}
-    splits = track_splits(table, recs, tuple(cfg["split"]))
+    rules = split_rules(table, recs, tuple(cfg["split"]))
     scen = scen.select(_SCEN_COLS)
     args = []
     for job in jobs:
         ds_of = {k: v for (r, k), v in ds_by.items() if r == job.recordings}
         sel = pl.col(schema.RECORDING_ID).is_in(list(job.recordings))
-        args.append((str(table), job, recs, st, int(cfg.get("max_lane", 0)), ds_of, scen.filter(sel),
-                     splits.filter(sel)))
-    traj: dict[str, list[np.ndarray]] = {s: [] for s in FILES}
-    tracks: dict[str, list[pl.DataFrame]] = {s: [] for s in FILES}
-    for tj, tr in map_ordered(_export_job, args, workers, "export-mat", owner=out):
-        for s in FILES:
-            part = tj.filter(pl.col(schema.SPLIT) == s).drop(schema.SPLIT)
-            if part.height:
-                traj[s].append(part.to_numpy())
-            tracks[s].append(tr.filter(pl.col(schema.SPLIT) == s).drop(schema.SPLIT))
+        args.append((str(table), job, recs, st, int(cfg.get("max_lane", 0)), ds_of, scen.filter(sel), rules))
     file_meta = {"format": FORMAT, "rate_hz": st.rate_hz, "loader": st.loader_args(), "units": "ft",
                  "frame": "X lateral to the right of travel, Y along travel, front centre, per dataset (cos, sin "
                           "of the travel direction in the source frame)",
                  "datasets": proto["datasets"], "max_lane": int(cfg.get("max_lane", 0))}
+    n_split = {s: scen.filter(pl.col(schema.SPLIT) == s).height for s in FILES}
     out.mkdir(parents=True, exist_ok=True)
     io.write_manifest(out, STAGE, OUT_FILES)
     counts = {}
-    for s, name in FILES.items():
-        tr = pl.concat(tracks[s]) if tracks[s] else pl.DataFrame()
-        with io.atomic_path(out / name) as tmp:
-            counts[s] = _write_split(tmp, s, traj[s], tr, file_meta)
+    with contextlib.ExitStack() as stack:
+        # the three files at once: each job's samples go straight to their rows of each file's traj (column-major,
+        # so a job's block is one run per column); only the tracks (3 numbers per row) wait for the end
+        writers, regions, rows_done = {}, {}, dict.fromkeys(FILES, 0)
+        for s, name in FILES.items():
+            tmp = stack.enter_context(io.atomic_path(out / name))
+            writers[s] = MatWriter(stack.enter_context(open(tmp, "wb")))
+            regions[s] = writers[s].reserve_columns(TRAJ, n_split[s], N_COLS)
+        tracks: dict[str, list[pl.DataFrame]] = {s: [] for s in FILES}
+        for s_idx, block, tr in map_ordered(_export_job, args, workers, "export-mat", owner=out):
+            bounds = np.searchsorted(s_idx, np.arange(len(FILES) + 1))
+            for i, s in enumerate(FILES):
+                regions[s].write_rows(rows_done[s], block[bounds[i]:bounds[i + 1]])
+                rows_done[s] += int(bounds[i + 1] - bounds[i])
+                tracks[s].append(tr.filter(pl.col(schema.SPLIT) == s).drop(schema.SPLIT))
+        for s in FILES:
+            if rows_done[s] != n_split[s]:
+                raise AssertionError(f"{s}: {rows_done[s]} traj rows written, {n_split[s]} scenarios")
+            counts[s] = _finish(writers[s], regions[s], s, pl.concat(tracks[s]), file_meta)
+            tracks[s] = []
     files = ", ".join(f"{FILES[s]} {c['samples']} samples / {c['vehicles']} vehicles" for s, c in counts.items())
     print(f"export-mat: {files} -> {out}; read with ngsimDataset(path, t_h={st.history}, t_f={st.future}, "
           f"d_s={st.step})")
