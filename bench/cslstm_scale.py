@@ -9,7 +9,7 @@ Prints one line per figure::
     balance_s / balance_cpu_s   wall and CPU seconds (user + system, children included) of `balance --protocol cslstm`
     export_s / export_cpu_s     the same for `export-mat`
     mat_gib                     size of the three .mat files
-    peak_rss_gib                the larger peak RSS of the two stage processes
+    balance_peak_rss_gib ...    peak RSS of each stage process and its workers
     reference_s                 a plain polars pass over the same table that computes what the edge filter and the
                                 lateral label need (per-track shifts of lane and frame; no grid, no file): the floor
                                 a vectorised implementation is held against (ratio printed as protocol_vs_reference)
@@ -95,8 +95,7 @@ def main() -> None:
         res["corpus_rows"] = pq.ParquetFile(tracks).metadata.num_rows
         res["samples"] = pq.ParquetFile(scen).metadata.num_rows
         for name, (wall, rss, cpu) in best.items():
-            res[f"{name}_s"], res[f"{name}_cpu_s"] = wall, cpu
-        res["peak_rss_gib"] = max(r[1] for r in best.values())
+            res[f"{name}_s"], res[f"{name}_cpu_s"], res[f"{name}_peak_rss_gib"] = wall, cpu, rss
         res["mat_gib"] = sum(p.stat().st_size for p in mat.glob("*.mat")) / 2**30
         res["protocol_vs_reference"] = (best["balance"][0] + best["export"][0]) / res["reference_s"]
     if args.us101:

@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -81,7 +80,7 @@ from xtrack.pipeline.derive import segments
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
-from xtrack.pipeline.runner import STDERR, map_ordered
+from xtrack.pipeline.runner import map_ordered
 
 #: the source columns the protocol reads
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
@@ -426,23 +425,35 @@ def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, rule
         pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String).alias(schema.SPLIT_GROUP)), dirs
 
 
-def dataset_ids(jobs: list[Job], dirs: list[list[tuple[float, float]]]) -> dict[tuple[str, int], int]:
-    """{(job key, carriageway): dsId}: the .mat's own where the job came from one, else 1.. in job and
-    carriageway order."""
-    out, n = {}, 0
-    for job, d in zip(jobs, dirs):
-        for k in range(len(d)):
-            n += 1
-            out[(job.key, k)] = job.mat_ds_id if job.mat_ds_id is not None else n
-    return out
+_LAT_NAMES = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
+
+
+def _scenario_rows(df: pl.DataFrame, ds_map: dict[int, int], keep_position: bool) -> pl.DataFrame:
+    """A job's samples as scenario rows (no scenario_id yet); the t0 position kept for the duplicate check."""
+    from xtrack.pipeline.balance import _X0, _Y0
+
+    out = df.with_columns(
+        pl.col(CARRIAGEWAY).replace_strict(ds_map, return_dtype=pl.Int64).alias(schema.DS_ID),
+        pl.col(schema.LAT_MANEUVER).replace_strict(_LAT_NAMES, return_dtype=pl.String).alias(schema.MANEUVER),
+    ).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
+    return out if keep_position else out.drop(_X0, _Y0)
+
+
+def _count(counts: dict, groups: dict, part: pl.DataFrame) -> None:
+    for sp, man, n in part.group_by(schema.SPLIT, schema.MANEUVER).len().iter_rows():
+        counts[sp][man] += int(n)
+    for sp, g in part.select(schema.SPLIT, schema.SPLIT_GROUP).unique().iter_rows():
+        groups[sp].add(g)
 
 
 def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     """``balance`` under the cslstm protocol: every sample of the literature's set as a scenario (module
     docstring), ``schema.SCENARIOS`` + ``schema.CSLSTM_SCENARIOS`` columns; metadata as the paper protocol's
-    plus "protocol": {"name", "rate_hz", "loader", "datasets": [{"ds_id", "recordings", "carriageway", "cos",
-    "sin"}]}."""
-    from xtrack.pipeline.balance import _X0, _Y0, class_counts, drop_duplicate_scenes
+    plus "protocol": {"name", "rate_hz", "loader", "duplicates_dropped", "datasets": [{"ds_id", "recordings",
+    "carriageway", "cos", "sin"}]}. Streamed job by job (one recording in memory) unless a split group spans
+    several recordings (overlapping scenes, or files read from a .mat), whose repeated samples are found over
+    the whole set."""
+    from xtrack.pipeline.balance import _X0, _Y0, drop_duplicate_scenes
 
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
     meta = io.read_meta(derived)
@@ -453,57 +464,74 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     rate = float(next(iter(recs.values()))["frame_rate_hz"])
     st = Steps.at(rate, cfg.history_s, cfg.future_s, derived)
     rules = split_rules(derived, recs, cfg.split)
-    parts = list(map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane, rules) for j in jobs],
-                             workers, "balance cslstm", owner=out))
-    ds_of = dataset_ids(jobs, [d for _, d in parts])
-    frames = []
-    for job, (df, _) in zip(jobs, parts):
-        if df.height:
-            ds = pl.col(CARRIAGEWAY).replace_strict({k: v for (j, k), v in ds_of.items() if j == job.key},
-                                                    return_dtype=pl.Int64)
-            frames.append(df.with_columns(ds.alias(schema.DS_ID)))
-    if not frames:
-        raise InputError(derived, f"no track holds {cfg.history_s:g} s of history and a future step: no samples")
-    cand = pl.concat(frames).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0,
-                                     schema.Y_M: _Y0})
-    n_all = cand.height
-    # only a split group of several recordings (scenes of one map segment) can repeat a sample; the earlier
-    # dataset keeps it
-    rec_per_group = cand.group_by(schema.SPLIT_GROUP).agg(pl.col(schema.RECORDING_ID).n_unique().alias("_n"))
-    shared = rec_per_group.filter(pl.col("_n") > 1)[schema.SPLIT_GROUP]
-    if shared.len():
-        many = pl.col(schema.SPLIT_GROUP).is_in(shared.implode())
-        dedup = drop_duplicate_scenes(cand.filter(many).sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))
-        cand = pl.concat([cand.filter(~many), dedup])
-    cand = cand.drop(_X0, _Y0)
-    key = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
-    if shared.len() or any(j.mat_ds_id is not None for j in jobs):  # else each job's rows come in this order
-        cand = cand.sort(key)
-    man = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
-    cand = cand.with_columns(pl.col(schema.LAT_MANEUVER).replace_strict(man, return_dtype=pl.String)
-                             .alias(schema.MANEUVER))
-    kept = cand.with_row_index(schema.SCENARIO_ID).with_columns(pl.col(schema.SCENARIO_ID).cast(pl.Int64))
-    counts = class_counts(kept)
-    datasets = []
-    for job, (_, d) in zip(jobs, parts):
-        for k, (c, s) in enumerate(d):
-            datasets.append({"ds_id": ds_of[(job.key, k)], "recordings": list(job.recordings), "carriageway": k,
+    group_recs: dict[str, int] = {}
+    for m in recs.values():
+        group_recs[split_group(m)] = group_recs.get(split_group(m), 0) + 1
+    shared = {g for g, n in group_recs.items() if n > 1}
+    results = map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane, rules) for j in jobs], workers,
+                          "balance cslstm", owner=out)
+    counts = {sp: dict.fromkeys(schema.MANEUVERS, 0) for sp in schema.SPLITS}
+    groups: dict[str, set] = {sp: set() for sp in schema.SPLITS}
+    datasets, n_ds, n_all, n_kept = [], 0, 0, 0
+    cols = schema.SCENARIOS + schema.CSLSTM_SCENARIOS
+
+    def add_datasets(job: Job, dirs) -> dict[int, int]:
+        nonlocal n_ds
+        ds_map = {}
+        for k, (c, s) in enumerate(dirs):
+            n_ds += 1
+            ds_map[k] = job.mat_ds_id if job.mat_ds_id is not None else n_ds
+            datasets.append({"ds_id": ds_map[k], "recordings": list(job.recordings), "carriageway": k,
                              "cos": c, "sin": s})
-    out_meta = {
-        "stage": "balance",
-        "config": json.loads(json.dumps(asdict(cfg))),
-        "recordings": recs,
-        "inputs": {"derived": io.hash_file(derived)},
-        "counts": counts,
-        "candidates": counts,
-        "groups": {s: int(kept.filter(pl.col(schema.SPLIT) == s)[schema.SPLIT_GROUP].n_unique())
-                   for s in schema.SPLITS},
-        "protocol": {"name": schema.PROTOCOL_CSLSTM, "rate_hz": rate, "loader": st.loader_args(),
-                     "duplicates_dropped": n_all - kept.height, "datasets": datasets},
-    }
-    io.write_parquet(schema.conform(kept, schema.SCENARIOS + schema.CSLSTM_SCENARIOS), out, out_meta)
-    print(f"balance cslstm: {kept.height} samples ({', '.join(f'{s} {sum(counts[s].values())}' for s in schema.SPLITS)}), "
-          f"{len(datasets)} dataset(s), {n_all - kept.height} repeated sample(s) of overlapping scenes dropped",
-          file=sys.stderr)
-    STDERR.print(f"loader: ngsimDataset(path, t_h={st.history}, t_f={st.future}, d_s={st.step})")
+        return ds_map
+
+    def numbered(part: pl.DataFrame, start: int) -> pl.DataFrame:
+        idx = pl.int_range(start, start + part.height, dtype=pl.Int64).alias(schema.SCENARIO_ID)
+        return schema.conform(part.with_columns(idx), cols)
+
+    with io.ParquetStreamWriter(out, None) as w:
+        if not shared:
+            for job, (df, dirs) in zip(jobs, results):
+                ds_map = add_datasets(job, dirs)
+                if df.height:
+                    part = _scenario_rows(df, ds_map, keep_position=False)
+                    w.write(numbered(part, n_kept))
+                    _count(counts, groups, part)
+                    n_all += part.height
+                    n_kept += part.height
+        else:
+            parts = []
+            for job, (df, dirs) in zip(jobs, results):
+                ds_map = add_datasets(job, dirs)
+                if df.height:
+                    parts.append(_scenario_rows(df, ds_map, keep_position=True))
+            cand = pl.concat(parts) if parts else pl.DataFrame()
+            if cand.height:
+                n_all = cand.height
+                many = pl.col(schema.SPLIT_GROUP).is_in(list(shared))
+                # the earlier dataset keeps a repeated sample
+                dedup = drop_duplicate_scenes(cand.filter(many).sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))
+                cand = (pl.concat([cand.filter(~many), dedup]).drop(_X0, _Y0)
+                        .sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME))
+                w.write(numbered(cand, 0))
+                _count(counts, groups, cand)
+                n_kept = cand.height
+        if n_kept == 0:
+            raise InputError(derived, f"no track holds {cfg.history_s:g} s of history and a future step: no samples")
+        out_meta = {
+            "stage": "balance",
+            "config": json.loads(json.dumps(asdict(cfg))),
+            "recordings": recs,
+            "inputs": {"derived": io.hash_file(derived)},
+            "counts": counts,
+            "candidates": counts,
+            "groups": {sp: len(g) for sp, g in groups.items()},
+            "protocol": {"name": schema.PROTOCOL_CSLSTM, "rate_hz": rate, "loader": st.loader_args(),
+                         "duplicates_dropped": n_all - n_kept, "datasets": datasets},
+        }
+        w.set_meta(out_meta)
+    per_split = ", ".join(f"{sp} {sum(counts[sp].values())}" for sp in schema.SPLITS)
+    print(f"balance cslstm: {n_kept} samples ({per_split}), {len(datasets)} dataset(s), {n_all - n_kept} repeated "
+          f"sample(s) of overlapping scenes dropped; read the export with ngsimDataset(path, t_h={st.history}, "
+          f"t_f={st.future}, d_s={st.step})")
     return out_meta

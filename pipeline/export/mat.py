@@ -60,7 +60,6 @@ OUT_FILES = tuple(FILES.values())
 _SCEN_COLS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.SPLIT, schema.DS_ID, schema.VEH_ID,
               schema.LAT_MANEUVER, schema.LON_MANEUVER]
 _CLASS_IDX = {c: i for i, c in enumerate(schema.VEHICLE_CLASSES)}
-_DS = "_ds"
 
 
 def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of: dict[int, int],
@@ -104,36 +103,45 @@ def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of
     for i, name in enumerate(FILES):
         s_idx[split[rows] == name] = i
     order = np.lexsort((block[:, 2], block[:, 1], block[:, 0], s_idx))
-    f32 = pl.Float32
-    tracks = t.select(
-        pl.Series(schema.SPLIT, split), pl.Series(_DS, ds, dtype=pl.Int32), pl.col(schema.VEH_ID).cast(pl.Int32),
-        schema.TRACK_ID, pl.col(schema.VEHICLE_CLASS).replace_strict(_CLASS_IDX, default=len(_CLASS_IDX) - 1,
-                                                                     return_dtype=pl.Int8),
-        pl.col(schema.FRAME).cast(f32), X_FT, Y_FT, pl.col(LANE).cast(f32), pl.col(schema.LENGTH_M).cast(f32),
-        pl.col(schema.WIDTH_M).cast(f32),
-    ).sort(schema.SPLIT, _DS, schema.VEH_ID, schema.FRAME)
-    return s_idx[order], block[order], tracks
+    # the tracks of each split's vehicles, compact: per vehicle (ds, veh, track id, class, rows), per row
+    # [frame, X, Y] and [lane, length, width] as float32, in (ds, veh, frame) order
+    cls = t[schema.VEHICLE_CLASS].replace_strict(_CLASS_IDX, default=len(_CLASS_IDX) - 1, return_dtype=pl.Int64)
+    geo_all = np.stack([frame.astype(np.float32), t[X_FT].to_numpy(), y_ft], 1)
+    extra_all = t.select(pl.col(LANE).cast(pl.Float32), pl.col(schema.LENGTH_M).cast(pl.Float32),
+                         pl.col(schema.WIDTH_M).cast(pl.Float32)).to_numpy()
+    parts = []
+    for name in FILES:
+        sel = np.flatnonzero(split == name)
+        o = sel[np.lexsort((frame[sel], veh[sel], ds[sel]))]
+        new = np.r_[True, (ds[o][1:] != ds[o][:-1]) | (veh[o][1:] != veh[o][:-1])] if o.size else np.zeros(0, bool)
+        first = o[new]
+        n_rows = np.diff(np.r_[np.flatnonzero(new), o.size])
+        vehicles = np.stack([ds[first], veh[first], track[first], cls.to_numpy()[first], n_rows], 1).astype(np.int64)
+        parts.append((vehicles.reshape(-1, 5), geo_all[o], extra_all[o]))
+    return s_idx[order], block[order], parts
 
 
-def _finish(w: MatWriter, region, split: str, tracks: pl.DataFrame, meta: dict) -> dict:
-    """After the streamed ``traj``: the split's ``tracks`` (and xtrack's extras); returns its counts."""
+def _finish(w: MatWriter, region, split: str, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+            meta: dict) -> dict:
+    """After the streamed ``traj``: the split's ``tracks`` and xtrack's extras from every job's (vehicles,
+    [frame, X, Y] rows, [lane, length, width] rows); returns its counts."""
     w.resume(region)
-    ds = tracks[_DS].to_numpy()
-    veh = tracks[schema.VEH_ID].to_numpy()
-    shape = (int(ds.max()), int(veh.max())) if tracks.height else (0, 0)
-    starts = (np.flatnonzero(np.r_[True, (ds[1:] != ds[:-1]) | (veh[1:] != veh[:-1])]) if tracks.height
-              else np.zeros(0, np.int64))
-    ends = np.r_[starts[1:], tracks.height].astype(np.int64)
-    geo = tracks.select(schema.FRAME, X_FT, Y_FT).to_numpy()  # (R, 3) float32: a cell's C order is [frame; X; Y]'s
-    cells = {(int(ds[a]) - 1, int(veh[a]) - 1): geo[a:b] for a, b in zip(starts, ends)}
-    w.cells(TRACKS, Cells(shape, cells))
-    del cells, geo
+    vehicles = np.concatenate([v for v, _, _ in parts]) if parts else np.zeros((0, 5), np.int64)
+    shape = (int(vehicles[:, 0].max()), int(vehicles[:, 1].max())) if vehicles.size else (0, 0)
+
+    def cells(k: int) -> Cells:
+        out = {}
+        for v, *arrays in parts:
+            ends = np.cumsum(v[:, 4])
+            for (ds, veh, *_), a, b in zip(v, ends - v[:, 4], ends):
+                out[(int(ds) - 1, int(veh) - 1)] = arrays[k][a:b]  # a view: (rows, 3) C order is the 3 x rows array's
+        return Cells(shape, out)
+
+    w.cells(TRACKS, cells(0))
     w.text(META, json.dumps({**meta, "split": split}, sort_keys=True))
-    extra = tracks.select(LANE, schema.LENGTH_M, schema.WIDTH_M).to_numpy()
-    w.cells(EXTRA_TRACKS, Cells(shape, {(int(ds[a]) - 1, int(veh[a]) - 1): extra[a:b] for a, b in zip(starts, ends)}))
-    vehicles = tracks.select(_DS, schema.VEH_ID, schema.TRACK_ID, schema.VEHICLE_CLASS).to_numpy()[starts]
-    w.numeric_columns(VEHICLES, len(starts), iter_blocks([vehicles.astype(np.float64)], 4), 4, np.float64)
-    return {"samples": region.n_rows, "vehicles": len(starts), "datasets": int(np.unique(ds).size)}
+    w.cells(EXTRA_TRACKS, cells(1))
+    w.numeric_columns(VEHICLES, len(vehicles), iter_blocks([vehicles[:, :4].astype(np.float64)], 4), 4, np.float64)
+    return {"samples": region.n_rows, "vehicles": len(vehicles), "datasets": int(np.unique(vehicles[:, 0]).size)}
 
 
 def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, workers: int = 1) -> dict:
@@ -178,17 +186,17 @@ def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, worker
             tmp = stack.enter_context(io.atomic_path(out / name))
             writers[s] = MatWriter(stack.enter_context(open(tmp, "wb")))
             regions[s] = writers[s].reserve_columns(TRAJ, n_split[s], N_COLS)
-        tracks: dict[str, list[pl.DataFrame]] = {s: [] for s in FILES}
-        for s_idx, block, tr in map_ordered(_export_job, args, workers, "export-mat", owner=out):
+        tracks: dict[str, list] = {s: [] for s in FILES}
+        for s_idx, block, parts in map_ordered(_export_job, args, workers, "export-mat", owner=out):
             bounds = np.searchsorted(s_idx, np.arange(len(FILES) + 1))
             for i, s in enumerate(FILES):
                 regions[s].write_rows(rows_done[s], block[bounds[i]:bounds[i + 1]])
                 rows_done[s] += int(bounds[i + 1] - bounds[i])
-                tracks[s].append(tr.filter(pl.col(schema.SPLIT) == s).drop(schema.SPLIT))
+                tracks[s].append(parts[i])
         for s in FILES:
             if rows_done[s] != n_split[s]:
                 raise AssertionError(f"{s}: {rows_done[s]} traj rows written, {n_split[s]} scenarios")
-            counts[s] = _finish(writers[s], regions[s], s, pl.concat(tracks[s]), file_meta)
+            counts[s] = _finish(writers[s], regions[s], s, tracks[s], file_meta)
             tracks[s] = []
     files = ", ".join(f"{FILES[s]} {c['samples']} samples / {c['vehicles']} vehicles" for s, c in counts.items())
     print(f"export-mat: {files} -> {out}; read with ngsimDataset(path, t_h={st.history}, t_f={st.future}, "
