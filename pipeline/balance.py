@@ -46,6 +46,7 @@ from rich.table import Table
 
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
+from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
@@ -53,7 +54,6 @@ from xtrack.pipeline.runner import STDERR, map_ordered
 
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
-_X0, _Y0 = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
 
@@ -242,19 +242,6 @@ def assign_splits(cand: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
         assign = {g: schema.SPLITS[b] for g, b in assign_groups(cand, np.asarray(cfg.split), cfg.seed).items()}
     return cand.with_columns(pl.col(schema.SPLIT_GROUP).replace_strict(assign, return_dtype=pl.String)
                              .alias(schema.SPLIT))
-
-
-def drop_duplicate_scenes(cand: pl.DataFrame) -> pl.DataFrame:
-    """Drop anchors that repeat an anchor of another recording of the same split group.
-
-    CommonRoad cuts several scenes per map index from the same traffic (on US-101, ``-22_1`` and ``-22_3``
-    hold the same vehicles with the same ids and positions); counting both would weight those vehicles
-    twice and, in test, count the same prediction twice. Two anchors are the same when group, track id,
-    t0 frame and the target's position at t0 (to 1 cm) agree; the first recording in sorted order is kept.
-    """
-    key = [schema.SPLIT_GROUP, schema.TRACK_ID, schema.T0_FRAME, _X0, _Y0]
-    return (cand.with_columns(pl.col(_X0).round(2), pl.col(_Y0).round(2))
-            .unique(subset=key, keep="first", maintain_order=True))
 
 
 def class_counts(df: pl.DataFrame) -> dict[str, dict[str, int]]:

@@ -55,7 +55,7 @@ ids start at 1 (NGSIM, highD) and still splits CommonRoad scenes, whose ids star
 recording, or its ``split_group`` where the source gives one: the CommonRoad scenes of one map segment
 overlap in time and share vehicles (same ids), so the split is decided per (map segment, vehicle id) and a
 vehicle that appears in several scenes is in one split in all of them. A sample that repeats one of an
-earlier scene of the same group (same vehicle, frame and position) is dropped (``balance.drop_duplicate_scenes``).
+earlier scene of the same group (same vehicle, frame and position) is dropped (``duplicates.drop_duplicate_scenes``).
 
 Vehicle ids: the track ids where every id of the recording lies in 1..``VEH_ID_MAX`` (the ``tracks`` cell
 array is max id wide), else 1.. in the order of (first frame, track id).
@@ -77,6 +77,7 @@ import polars as pl
 from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
+from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
@@ -430,8 +431,6 @@ _LAT_NAMES = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CH
 
 def _scenario_rows(df: pl.DataFrame, ds_map: dict[int, int], keep_position: bool) -> pl.DataFrame:
     """A job's samples as scenario rows (no scenario_id yet); the t0 position kept for the duplicate check."""
-    from xtrack.pipeline.balance import _X0, _Y0
-
     out = df.with_columns(
         pl.col(CARRIAGEWAY).replace_strict(ds_map, return_dtype=pl.Int64).alias(schema.DS_ID),
         pl.col(schema.LAT_MANEUVER).replace_strict(_LAT_NAMES, return_dtype=pl.String).alias(schema.MANEUVER),
@@ -453,8 +452,6 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     "carriageway", "cos", "sin"}]}. Streamed job by job (one recording in memory) unless a split group spans
     several recordings (overlapping scenes, or files read from a .mat), whose repeated samples are found over
     the whole set."""
-    from xtrack.pipeline.balance import _X0, _Y0, drop_duplicate_scenes
-
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
     meta = io.read_meta(derived)
     check_columns(derived, NEEDED, "tracks / derived table")

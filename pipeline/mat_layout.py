@@ -20,7 +20,7 @@ double: dsId, vehicle id, source track id, index into ``schema.VEHICLE_CLASSES``
 Files are MATLAB level-5 MAT-files (MATLAB 5.0 to R2006a and later ``save -v7`` without compression; MATLAB,
 Octave and ``scipy.io.loadmat`` read them), written here element by element in one pass, little-endian,
 uncompressed, with no time stamp (same input, same bytes). Level 5 stores sizes as 32-bit counts, so one
-variable holds at most 4 GiB (90 million samples); larger sets need MATLAB's HDF5-based v7.3, which scipy
+variable holds at most 4 GiB (22 million samples in one file's ``traj``); larger sets need MATLAB's HDF5-based v7.3, which scipy
 cannot read.
 """
 

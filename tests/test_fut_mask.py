@@ -155,3 +155,27 @@ def test_a_masked_step_does_not_move_the_loss(name):
     assert float(same) == pytest.approx(float(full), rel=1e-5)
     assert float(a) == pytest.approx(float(b), rel=1e-6)
     assert float(a) != pytest.approx(float(full), rel=1e-3)
+
+
+def test_nll_at_a_horizon_is_the_mixture_density_of_that_position():
+    """Two Laplace modes (p 0.75 / 0.25, scales 1 and 2 m); at 1 s (step 5) the truth is 1 m from mode 0 in x,
+    3 m from mode 1 in y; window 1's track ends before 1 s."""
+    n, t = 2, 25
+    truth = torch.zeros(n, t, 2, dtype=torch.float64)
+    modes = torch.zeros(n, 2, t, 2, dtype=torch.float64)
+    modes[:, 0, 4, 0] = 1.0
+    modes[:, 1, 4, 1] = 3.0
+    scale = torch.ones_like(modes)
+    scale[:, 1] = 2.0
+    prob = torch.tensor([[0.75, 0.25]] * n, dtype=torch.float64)
+    mask = torch.ones(n, t, dtype=torch.bool)
+    mask[1, 3:] = False
+    e = EvalInputs(modes[:, 0], truth, torch.zeros(n, 4, dtype=torch.float64), torch.zeros(n, dtype=torch.int64), 0.2,
+                   modes_xy=modes, mode_prob=prob, modes_scale=scale, fut_mask=mask)
+    lap = lambda d, b: math.exp(-abs(d) / b) / (2 * b)  # noqa: E731
+    expect = -math.log(0.75 * lap(1, 1) * lap(0, 1) + 0.25 * lap(0, 2) * lap(3, 2))
+    v = e.nll_at(1)
+    assert float(v[0]) == pytest.approx(expect) and torch.isnan(v[1])
+    m, _ = model_metrics(modes[:, 0], truth, torch.zeros(n, 4, dtype=torch.float64), np.zeros(n, np.int64), 0.2,
+                         modes_xy=modes, mode_prob=prob, modes_scale=scale, fut_mask=mask)
+    assert m["nll_at"]["1s"] == pytest.approx(expect)  # the window without that step is left out
