@@ -88,6 +88,7 @@ NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema
           schema.LENGTH_M, schema.LANE_ID, schema.DRIVING_DIR_RAD]
 #: the loaders' model rate: 3 s of history and 5 s of future down-sampled to 5 Hz (16 + 25 steps)
 MODEL_RATE_HZ = 5.0
+#: preprocess_data.m's label windows (40, 50 and 30 frames at 10 Hz) and braking ratio
 LAT_WINDOW_S = 4.0
 LON_FUTURE_S = 5.0
 LON_PAST_S = 3.0
@@ -109,7 +110,6 @@ X_FT = "_x_ft"  # float32 lateral, to the right of travel
 Y_FT = "_y_ft"  # float32 longitudinal, front centre
 LANE = "_lane"  # the file's lane id
 SAMPLE = "_sample"  # passes the edge filter
-SPLIT_KEY = "_split_group"
 
 
 @dataclass(frozen=True)
@@ -339,8 +339,8 @@ def dataset_table(df: pl.DataFrame, recs: dict[str, dict], st: Steps, max_lane: 
 
 @dataclass(frozen=True)
 class Job:
-    """One dataset group: ``recordings`` read together; ``ds_ids`` its datasets' ids per carriageway when the
-    recordings came from a .mat (None: numbered later)."""
+    """One dataset group: ``recordings`` read together (one recording, or the parts of one .mat dsId, one per
+    file); ``mat_ds_id``: that dsId (None: datasets are numbered in job order)."""
 
     key: str
     recordings: tuple[str, ...]

@@ -354,3 +354,30 @@ def test_us101_export_reads_back_as_the_windows_of_the_same_samples(us101_export
             np.testing.assert_allclose(h[i], hm, atol=2e-3)
             assert mask[b].sum() == len(fm)
             np.testing.assert_allclose(f[i, : len(fm)], fm, atol=2e-3)
+
+
+def test_train_predict_evaluate_on_the_literature_sample_set(tmp_path):
+    """A learned model trains on masked windows and table L comes first in the report, CV's row first."""
+    from xtrack.pipeline.evaluate import evaluate
+    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.train import train
+    from xtrack.pipeline.train_config import TrainConfig
+
+    tracks = write_scene(tmp_path)
+    derive(tracks, tmp_path / "derived.parquet")
+    balance(tmp_path / "derived.parquet", tmp_path / "scen.parquet", BalanceConfig(protocol="cslstm", split=(1, 1, 1)))
+    window(tmp_path / "derived.parquet", tmp_path / "scen.parquet", tmp_path / "win.parquet")
+    train(tmp_path / "win.parquet", tmp_path / "run", TrainConfig(model="x-track", epochs=1, device="cpu"),
+          progress=False)
+    predict(tmp_path / "win.parquet", tmp_path / "m.parquet", PredictConfig(source=str(tmp_path / "run")))
+    predict(tmp_path / "win.parquet", tmp_path / "cv.parquet", PredictConfig(source="cv"))
+    report, md = evaluate([tmp_path / "m.parquet", tmp_path / "cv.parquet"], tmp_path / "win.parquet", tmp_path / "r")
+    assert report["protocol"] == "cslstm"
+    assert md.index("## Table L") < md.index("## Table A")
+    table = md[md.index("## Table L"):md.index("## Table A")]
+    assert table.index("| cv |") < table.index("| run |")
+    cv = next(m for m in report["models"] if m["model"] == "cv")
+    # split 1:1:1 by id: train <= round(10 / 3) = 3, val <= round(20 / 3) = 7; test 8 (9 samples, its track ends
+    # after frame 60: none reaches 5 s), 9 and 10 (68 each; 5 s ahead exists for t0 30..49)
+    assert cv["n_windows"] == 9 + 2 * 68 and cv["n_at"]["5s"] == 2 * 20
+    assert all(v is not None and math.isfinite(v) for v in cv["rmse"].values())
