@@ -398,14 +398,20 @@ def split_rules(path: Path, recs: dict[str, dict], shares: tuple[float, float, f
 
 
 def row_splits(rec_ids: pl.Series, track: np.ndarray, recs: dict[str, dict], rules: dict[str, object]) -> np.ndarray:
-    """(N,) split names of rows (recording id, track id) under ``split_rules``."""
-    out = np.empty(track.size, dtype=object)
-    rec = rec_ids.to_numpy()
-    for r in rec_ids.unique(maintain_order=True).to_list():
-        sel = rec == r
-        rule = rules[split_group(recs[r])]
-        out[sel] = rule if isinstance(rule, str) else assign_split(track[sel], rule)
-    return out.astype(str)
+    """(N,) int8 split of rows (recording id, track id; grouped by recording) under ``split_rules``: an index
+    into ``schema.SPLITS``."""
+    out = np.empty(track.size, np.int8)
+    start = 0
+    for run in rec_ids.rle().to_list():  # rows come grouped by recording: one run each
+        sel = slice(start, start + run["len"])
+        start += run["len"]
+        rule = rules[split_group(recs[run["value"]])]
+        if isinstance(rule, str):
+            out[sel] = schema.SPLITS.index(rule)
+        else:
+            ids = track[sel]
+            out[sel] = np.where(ids <= rule[0], 0, np.where(ids <= rule[1], 1, 2))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -422,7 +428,7 @@ def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, rule
     cols = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M, CARRIAGEWAY,
             schema.VEH_ID, schema.LAT_MANEUVER, schema.LON_MANEUVER]
     return t.select(cols).with_columns(
-        pl.Series(schema.SPLIT, split, dtype=pl.String),
+        pl.Series(schema.SPLIT, split).replace_strict(dict(enumerate(schema.SPLITS)), return_dtype=pl.String),
         pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String).alias(schema.SPLIT_GROUP)), dirs
 
 

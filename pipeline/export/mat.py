@@ -56,6 +56,7 @@ from xtrack.pipeline.mat_layout import (
 from xtrack.pipeline.runner import map_ordered
 
 STAGE = "export-mat"
+assert tuple(FILES) == schema.SPLITS  # a split index is an index into FILES
 OUT_FILES = tuple(FILES.values())
 _SCEN_COLS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.SPLIT, schema.DS_ID, schema.VEH_ID,
               schema.LAT_MANEUVER, schema.LON_MANEUVER]
@@ -69,7 +70,7 @@ def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of
     df = read_job(path, job, [*NEEDED, schema.WIDTH_M, schema.VEHICLE_CLASS])
     t, _ = dataset_table(df, recs, st, max_lane, path)
     cw = t[CARRIAGEWAY].to_numpy()
-    ds = np.vectorize(ds_of.__getitem__, otypes=[np.int64])(cw) if cw.size else cw
+    ds = np.array([ds_of.get(k, 0) for k in range(int(cw.max()) + 1)] if cw.size else [0], np.int64)[cw]
     track = t[schema.TRACK_ID].to_numpy()
     split = row_splits(t[schema.RECORDING_ID], track, recs, rules)
     keys = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME]
@@ -84,7 +85,8 @@ def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of
     lat, lon = t[schema.LAT_MANEUVER].to_numpy(), t[schema.LON_MANEUVER].to_numpy()
     same = ((j[schema.DS_ID].to_numpy() == ds[rows]) & (j[schema.VEH_ID].to_numpy() == veh[rows])
             & (j[schema.LAT_MANEUVER].to_numpy() == lat[rows]) & (j[schema.LON_MANEUVER].to_numpy() == lon[rows])
-            & (j[schema.SPLIT].to_numpy() == split[rows]) & t[SAMPLE].to_numpy()[rows])
+            & (j[schema.SPLIT].replace_strict({n: i for i, n in enumerate(schema.SPLITS)}, return_dtype=pl.Int8)
+               .to_numpy() == split[rows]) & t[SAMPLE].to_numpy()[rows])
     if not same.all():
         r = j.row(int(np.flatnonzero(~same)[0]), named=True)
         raise InputError(path, f"scenarios disagree with the table at track {r[schema.TRACK_ID]}, frame "
@@ -99,9 +101,7 @@ def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of
         block[mine, 8:] = grid_cells(frame[sel], lane[sel], y_ft[sel], veh[sel], local[rows[mine]])
     for c, v in enumerate((ds, veh, frame, t[X_FT].to_numpy(), y_ft, lane, lat, lon)):
         block[:, c] = v[rows]
-    s_idx = np.zeros(rows.size, np.int64)  # index into FILES
-    for i, name in enumerate(FILES):
-        s_idx[split[rows] == name] = i
+    s_idx = split[rows].astype(np.int64)  # index into schema.SPLITS, the order of FILES
     order = np.lexsort((block[:, 2], block[:, 1], block[:, 0], s_idx))
     # the tracks of each split's vehicles, compact: per vehicle (ds, veh, track id, class, rows), per row
     # [frame, X, Y] and [lane, length, width] as float32, in (ds, veh, frame) order
@@ -110,8 +110,8 @@ def _export_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, ds_of
     extra_all = t.select(pl.col(LANE).cast(pl.Float32), pl.col(schema.LENGTH_M).cast(pl.Float32),
                          pl.col(schema.WIDTH_M).cast(pl.Float32)).to_numpy()
     parts = []
-    for name in FILES:
-        sel = np.flatnonzero(split == name)
+    for i in range(len(FILES)):
+        sel = np.flatnonzero(split == i)
         o = sel[np.lexsort((frame[sel], veh[sel], ds[sel]))]
         new = np.r_[True, (ds[o][1:] != ds[o][:-1]) | (veh[o][1:] != veh[o][:-1])] if o.size else np.zeros(0, bool)
         first = o[new]
