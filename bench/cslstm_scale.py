@@ -13,6 +13,8 @@ Prints one line per figure::
     reference_s                 a plain polars pass over the same table that computes what the edge filter and the
                                 lateral label need (per-track shifts of lane and frame; no grid, no file): the floor
                                 a vectorised implementation is held against (ratio printed as protocol_vs_reference)
+    writer_s / savemat_s        TestSet.mat's traj + tracks written by xtrack's MatWriter and by scipy.io.savemat
+                                (same arrays, alternating, best of 2): the ratio savemat_vs_writer
     us101_s / us101_cpu_s       ingest-free protocol + export over the 53 scenes (from their tracks table)
 
 Usage: python bench/cslstm_scale.py [--workdir /tmp/xtrack-cslstm] [--recordings 60] [--minutes 15]
@@ -57,6 +59,33 @@ def reference(tracks: Path) -> float:
     return time.perf_counter() - t
 
 
+def writers(mat: Path, repeat: int) -> tuple[float, float]:
+    """Best-of-``repeat`` seconds to write ``mat``'s traj + tracks with xtrack's MatWriter and with
+    scipy.io.savemat (the same arrays, alternating, in this process)."""
+    import numpy as np
+    import scipy.io
+
+    from xtrack.pipeline.mat_layout import Cells, MatWriter, iter_blocks
+
+    d = scipy.io.loadmat(mat)
+    traj, tracks = d["traj"], d["tracks"]
+    cells = {(i, j): np.ascontiguousarray(a.T) for (i, j), a in np.ndenumerate(tracks) if a.size}
+    out = mat.parent / "_writer_bench.mat"
+    best = [1e9, 1e9]
+    for _ in range(repeat):
+        t = time.perf_counter()
+        with open(out, "wb") as f:
+            w = MatWriter(f)
+            w.numeric_columns("traj", traj.shape[0], iter_blocks([traj], traj.shape[1]), traj.shape[1])
+            w.cells("tracks", Cells(tracks.shape, cells))
+        best[0] = min(best[0], time.perf_counter() - t)
+        t = time.perf_counter()
+        scipy.io.savemat(out, {"traj": traj, "tracks": tracks})
+        best[1] = min(best[1], time.perf_counter() - t)
+    out.unlink()
+    return best[0], best[1]
+
+
 def stage(cmd: list[str]) -> tuple[float, float, float]:
     return _run(PY + cmd)
 
@@ -98,6 +127,8 @@ def main() -> None:
             res[f"{name}_s"], res[f"{name}_cpu_s"], res[f"{name}_peak_rss_gib"] = wall, cpu, rss
         res["mat_gib"] = sum(p.stat().st_size for p in mat.glob("*.mat")) / 2**30
         res["protocol_vs_reference"] = (best["balance"][0] + best["export"][0]) / res["reference_s"]
+        res["writer_s"], res["savemat_s"] = writers(mat / "TestSet.mat", max(args.repeat, 2))
+        res["savemat_vs_writer"] = res["savemat_s"] / res["writer_s"]
     if args.us101:
         d = work / "us101"
         if d.exists():
