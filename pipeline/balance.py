@@ -24,6 +24,9 @@
    without replacement (``seed``). A class absent from a split is left out of that split's minimum (a
    warning is printed) rather than emptying the split. ``balance=False`` keeps every candidate.
 
+``protocol="cslstm"`` replaces all of this by the literature's sample set (every frame with 3 s of history,
+split by vehicle id, the reference's maneuver labels; ``pipeline.cslstm``).
+
 Output: ``schema.SCENARIOS`` rows sorted by (recording_id, track_id, t0_frame), ``scenario_id`` = 0..N-1.
 Metadata: {"stage": "balance", "config": asdict(BalanceConfig), "recordings", "inputs",
 "counts": {split: {maneuver: n}} after balancing, "candidates": {split: {maneuver: n}} before}.
@@ -43,6 +46,7 @@ from rich.table import Table
 
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
+from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
@@ -50,7 +54,6 @@ from xtrack.pipeline.runner import STDERR, map_ordered
 
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
-_X0, _Y0 = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
 
@@ -59,7 +62,8 @@ class BalanceConfig:
     """seed; stride_s, history_s, future_s, segment_s in seconds; ratio: per-class weights in MANEUVERS
     order; balance: down-sample to ``ratio``; split: train/val/test shares (any positive scale); folds /
     fold: grouped cross-validation (see :func:`assign_splits`); balance_train: False keeps every train
-    candidate (val/test stay balanced)."""
+    candidate (val/test stay balanced); protocol: "paper" (the above) or "cslstm" (``pipeline.cslstm``: uses
+    history_s, future_s, split and max_lane, which counts lanes beyond it as that lane; 6 for NGSIM US-101)."""
 
     seed: int = 0
     stride_s: float = 0.2
@@ -72,8 +76,16 @@ class BalanceConfig:
     folds: int = 0
     fold: int = 0
     balance_train: bool = True
+    protocol: str = schema.PROTOCOL_PAPER
+    max_lane: int = 0
 
     def validate(self) -> BalanceConfig:
+        if self.protocol not in schema.PROTOCOLS:
+            raise InputError(None, f"--protocol must be one of {', '.join(schema.PROTOCOLS)}, got {self.protocol!r}")
+        if self.protocol == schema.PROTOCOL_CSLSTM and self.folds:
+            raise InputError(None, "--folds: the cslstm protocol splits by vehicle id (--split), not in folds")
+        if not (isinstance(self.max_lane, int) and self.max_lane >= 0):
+            raise InputError(None, f"--max-lane must be an integer >= 0, got {self.max_lane}")
         if self.folds < 0 or self.folds == 1 or self.folds == 2:
             raise InputError(None, f"--folds must be 0 (no cross-validation) or >= 3, got {self.folds}")
         if self.folds and not 0 <= self.fold < self.folds:
@@ -232,19 +244,6 @@ def assign_splits(cand: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
                              .alias(schema.SPLIT))
 
 
-def drop_duplicate_scenes(cand: pl.DataFrame) -> pl.DataFrame:
-    """Drop anchors that repeat an anchor of another recording of the same split group.
-
-    CommonRoad cuts several scenes per map index from the same traffic (on US-101, ``-22_1`` and ``-22_3``
-    hold the same vehicles with the same ids and positions); counting both would weight those vehicles
-    twice and, in test, count the same prediction twice. Two anchors are the same when group, track id,
-    t0 frame and the target's position at t0 (to 1 cm) agree; the first recording in sorted order is kept.
-    """
-    key = [schema.SPLIT_GROUP, schema.TRACK_ID, schema.T0_FRAME, _X0, _Y0]
-    return (cand.with_columns(pl.col(_X0).round(2), pl.col(_Y0).round(2))
-            .unique(subset=key, keep="first", maintain_order=True))
-
-
 def class_counts(df: pl.DataFrame) -> dict[str, dict[str, int]]:
     """{split: {maneuver: n}} over every split and maneuver (zeros included)."""
     out = {s: dict.fromkeys(schema.MANEUVERS, 0) for s in schema.SPLITS}
@@ -296,6 +295,10 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``)."""
     cfg.validate()
     derived, out = Path(derived), Path(out)
+    if cfg.protocol == schema.PROTOCOL_CSLSTM:
+        from xtrack.pipeline.cslstm import balance_cslstm
+
+        return balance_cslstm(derived, out, cfg, workers)
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
     meta = io.read_meta(derived)
     check_columns(derived, NEEDED, "derived table")
