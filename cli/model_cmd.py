@@ -35,7 +35,7 @@ def train_cmd(
     optimizer: Annotated[str | None, typer.Option(help=f"adam | adamw ({RECIPE})")] = None,
     weight_decay: Annotated[float | None, typer.Option(help=f"weight decay ({RECIPE})")] = None,
     grad_clip: Annotated[float | None, typer.Option(help=f"max gradient norm, 0 = off ({RECIPE})")] = None,
-    schedule: Annotated[str | None, typer.Option(help=f"constant | cosine learning rate ({RECIPE})")] = None,
+    schedule: Annotated[str | None, typer.Option(help=f"constant | cosine | exponential learning rate ({RECIPE})")] = None,
     warmup_frac: Annotated[float | None, typer.Option(help=f"share of steps of linear warm-up ({RECIPE})")] = None,
     mirror_p: Annotated[float | None, typer.Option(
         help=f"probability of mirroring a training window left<->right ({RECIPE})")] = None,
@@ -47,6 +47,11 @@ def train_cmd(
     min_epoch_steps: Annotated[int | None, typer.Option(
         help=f"optimiser steps an epoch has at least: a small train split is passed over several times per "
              f"epoch; 0 = one pass ({RECIPE})")] = None,
+    epoch_steps: Annotated[int | None, typer.Option(
+        help=f"optimiser steps of every epoch, whatever the train split's size (the budget is epochs x "
+             f"epoch-steps updates); 0 = an epoch is a pass ({RECIPE})")] = None,
+    lr_decay: Annotated[float | None, typer.Option(
+        help=f"learning-rate factor per epoch of --schedule exponential ({RECIPE})")] = None,
     ema_epochs: Annotated[float | None, typer.Option(
         help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
@@ -71,7 +76,7 @@ def train_cmd(
                   "schedule": schedule, "warmup_frac": warmup_frac, "mirror_p": mirror_p, "sampling": sampling,
                   "seed": seed, "device": device, "patience": patience, "max_minutes": max_minutes,
                   "ema_epochs": ema_epochs, "min_val_windows": min_val_windows,
-                  "min_epoch_steps": min_epoch_steps}
+                  "min_epoch_steps": min_epoch_steps, "epoch_steps": epoch_steps, "lr_decay": lr_decay}
     given = {k for k, v in given_vals.items() if v is not None}
     # Unset options keep TrainConfig's own defaults (one place); ``given`` tells --resume what the user set.
     cfg = replace(TrainConfig(), **{k: given_vals[k] for k in given})

@@ -32,7 +32,8 @@ Choices made here:
     defined attention output (a softmax over an all-masked set would be NaN);
   * d = 32 per head (the re-implementation's); ``multimodal=False`` decodes one trajectory from all heads;
   * the recipe: the paper gives none in code; this uses CS-LSTM's reference one (Adam lr 1e-3, batch 128,
-    gradient norm clipped at 10) for 30 epochs with early stopping (patience 5) on validation ADE;
+    gradient norm clipped at 10) for 30 epochs of 67 optimiser steps with early stopping (patience 5) on
+    validation ADE;
   * ``ModelOutput.attention`` reports the weights per slot (slot 0 = the target's key, slot s = the cell
     holding slot s's vehicle, 0 for a slot outside the grid), so they sum to at most 1: grid vehicles in
     no slot hold the rest.
@@ -74,8 +75,11 @@ class MHALSTMConfig:
 
 _REF = MHALSTMConfig()
 PRESETS: dict[str, MHALSTMConfig] = {ARCH: _REF, "mha-lstm-cv": replace(_REF, output="cv")}
+#: CS-LSTM's reference recipe (the paper publishes no code), 30 epochs with early stopping, each epoch 67
+#: optimiser steps (``TrainRecipe.epoch_steps``): the 2,000 updates every learned baseline gets here
+#: (docs/results.md)
 _RECIPE = TrainRecipe(epochs=30, batch_size=128, lr=1e-3, optimizer="adam", grad_clip=10.0,
-                      schedule="constant", patience=5)
+                      schedule="constant", patience=5, epoch_steps=67)
 RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
 
 

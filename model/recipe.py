@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 OPTIMIZERS = ("adam", "adamw")
-SCHEDULES = ("constant", "cosine")
+SCHEDULES = ("constant", "cosine", "exponential")
 SAMPLINGS = ("uniform", "balanced")
 #: how a run computes, not part of a recipe: "fp32" everywhere, or "bf16": the networks' forward pass under
 #: bfloat16 autocast (matmuls in bf16; kinematic rollouts, sLSTM states and losses in float32 or wider)
@@ -27,7 +27,9 @@ class TrainRecipe:
     """epochs: passes over the train split. batch_size: windows per optimiser step. lr: peak learning rate.
     optimizer: "adam" | "adamw" (decoupled weight decay). weight_decay: L2 (adam) or decoupled (adamw).
     grad_clip: max global gradient norm (0 = no clipping). schedule: "constant" | "cosine" (per step, from
-    lr to lr * min_lr_ratio over the whole run, after ``warmup_frac`` of the steps of linear warm-up).
+    lr to lr * min_lr_ratio over the whole run, after ``warmup_frac`` of the steps of linear warm-up) |
+    "exponential" (lr x ``lr_decay`` ** (epochs done), stepped at each epoch's end like torch's ExponentialLR:
+    STDAN's recipe). lr_decay: factor per epoch of the "exponential" schedule (unused by the others).
     patience: epochs without a better validation ADE before early stopping.
     mirror_p: probability that a training window is mirrored left <-> right (0 = off; it can hurt where
     traffic is not left-right symmetric, e.g. keep-right rules). sampling: "uniform" (every window once
@@ -45,6 +47,14 @@ class TrainRecipe:
     ``min_epoch_steps`` x ``batch_size`` windows is passed over several times per epoch (each pass in a fresh
     order, :func:`epoch_passes`), so a small data set gets the optimiser steps the recipe was designed for
     while epochs, patience, the schedule and the weight average keep their meaning. 0 = one pass per epoch.
+    epoch_steps: > 0: every epoch is exactly this many optimiser steps, whatever the size of the train
+    split, so the run's budget is ``epochs x epoch_steps`` optimiser updates (a recipe stated in updates, as
+    the baselines' are: their original code's number of updates, or what of it this machine affords, not
+    its number of passes over a data set 10^3 times larger). The mini-batches are drawn from one seeded
+    stream of shuffled passes over the split, cut into epochs (:func:`model.training.stream_order`; a
+    mini-batch may span two passes), validation and checkpoint selection happen after each epoch, and a
+    loss schedule in epochs (CS-LSTM's MSE pre-training) is in steps too. It overrides ``min_epoch_steps``;
+    0 = epochs are passes over the split.
     init: the weights training starts from: ``"none"`` (random initialisation) or ``"pretrained"`` (the
     shipped simulation-trained model, ``pipeline/pretrained/``; only for the preset it was trained as).
     ``xtrack train --init`` overrides it with a run directory, a checkpoint or ``none``.
@@ -70,6 +80,8 @@ class TrainRecipe:
     min_val_windows: int = 0
     min_epoch_steps: int = 0
     init: str = NO_INIT
+    epoch_steps: int = 0
+    lr_decay: float = 1.0
 
     def __post_init__(self) -> None:
         for name, val, ok in (("optimizer", self.optimizer, OPTIMIZERS), ("schedule", self.schedule, SCHEDULES),
@@ -78,6 +90,15 @@ class TrainRecipe:
                 raise ValueError(f"{name} {val!r}: expected one of {', '.join(ok)}")
         if not self.init:
             raise ValueError(f"init {self.init!r}: expected {NO_INIT!r}, 'pretrained' or a run")
+
+
+def steps_per_epoch(n_windows: int, batch_size: int, min_epoch_steps: int, epoch_steps: int) -> int:
+    """Optimiser steps of one epoch: ``epoch_steps`` when it is set (> 0), whatever ``n_windows``; else the
+    mini-batches of :func:`epoch_passes` passes over ``n_windows`` windows (the last one of the epoch may be
+    short)."""
+    if epoch_steps > 0:
+        return epoch_steps
+    return -(-epoch_passes(n_windows, batch_size, min_epoch_steps) * n_windows // batch_size)
 
 
 def epoch_passes(n_windows: int, batch_size: int, min_epoch_steps: int) -> int:

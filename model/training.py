@@ -23,7 +23,7 @@ from xtrack.model.base import ModelOutput, Modes, TrajectoryModel
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import MANEUVERS
 from xtrack.model.metrics import ade, displacement_errors, fde
-from xtrack.model.recipe import PRECISIONS
+from xtrack.model.recipe import PRECISIONS, SCHEDULES
 
 INFERENCE_BATCH = 1024
 
@@ -76,6 +76,27 @@ def epoch_order(maneuver: torch.Tensor, sampling: str, seed: int, epoch: int, pa
     return torch.multinomial(w, n, replacement=True, generator=g)
 
 
+def stream_order(maneuver: torch.Tensor, sampling: str, seed: int, epoch: int, epoch_steps: int,
+                 batch_size: int) -> torch.Tensor:
+    """(epoch_steps * batch_size,) int64 window indices of epoch ``epoch`` (1-based) of a run whose epochs
+    are ``epoch_steps`` optimiser steps each (``TrainRecipe.epoch_steps``), a function of its arguments only.
+
+    The run draws its mini-batches from one stream: pass p = 1, 2, ... over the N windows is
+    ``epoch_order(maneuver, sampling, seed, p)``, the passes concatenated; epoch e is the stream's positions
+    [(e - 1) * S * B, e * S * B) with S = epoch_steps, B = batch_size. So every epoch has S full mini-batches
+    whatever N (a mini-batch may span two passes), the number of optimiser updates of a run is epochs x S,
+    and a resumed run draws what an uninterrupted one would have.
+    """
+    n = int(maneuver.numel())
+    if n == 0 or epoch_steps <= 0:
+        raise ValueError(f"stream_order: {n} windows, epoch_steps {epoch_steps}: both must be > 0")
+    lo = (epoch - 1) * epoch_steps * batch_size
+    hi = lo + epoch_steps * batch_size
+    first, last = lo // n, (hi - 1) // n  # 0-based passes the epoch touches
+    order = torch.cat([epoch_order(maneuver, sampling, seed, p + 1) for p in range(first, last + 1)])
+    return order[lo - first * n : hi - first * n]
+
+
 def make_optimizer(model: torch.nn.Module, kind: str, lr: float, weight_decay: float) -> torch.optim.Optimizer:
     """Adam (L2 ``weight_decay``) or AdamW (decoupled); AdamW leaves biases and 1-d parameters (norm gains,
     embeddings' scales) undecayed, as is usual."""
@@ -90,9 +111,12 @@ def make_optimizer(model: torch.nn.Module, kind: str, lr: float, weight_decay: f
     raise ValueError(f"optimizer {kind!r}: expected adam or adamw")
 
 
-def lr_lambda(schedule: str, total_steps: int, warmup_frac: float, min_ratio: float) -> Callable[[int], float]:
+def lr_lambda(schedule: str, total_steps: int, warmup_frac: float, min_ratio: float, decay: float = 1.0,
+              epoch_steps: int = 1) -> Callable[[int], float]:
     """Multiplier of the peak lr at optimiser step ``k`` (for ``LambdaLR``): "constant" is 1 (after the
-    linear warm-up over ``warmup_frac`` of the steps); "cosine" decays from 1 to ``min_ratio`` over the rest."""
+    linear warm-up over ``warmup_frac`` of the steps); "cosine" decays from 1 to ``min_ratio`` over the rest;
+    "exponential" is ``decay`` ** (epochs completed), epochs of ``epoch_steps`` steps (torch's ExponentialLR
+    stepped once per epoch)."""
     warm = int(round(warmup_frac * total_steps))
 
     def f(k: int) -> float:
@@ -100,11 +124,13 @@ def lr_lambda(schedule: str, total_steps: int, warmup_frac: float, min_ratio: fl
             return (k + 1) / warm
         if schedule == "constant":
             return 1.0
+        if schedule == "exponential":
+            return decay ** (k // max(1, epoch_steps))
         t = min(1.0, (k - warm) / max(1, total_steps - warm))
         return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
 
-    if schedule not in ("constant", "cosine"):
-        raise ValueError(f"schedule {schedule!r}: expected constant or cosine")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule {schedule!r}: expected one of {', '.join(SCHEDULES)}")
     return f
 
 

@@ -21,7 +21,8 @@ What the reference code does, and this module follows:
   * the loss (``maskedMSE``): mean over steps of 20 x (lateral error)^2 + 0.5 x (longitudinal error)^2 (the
     reference's x is NGSIM's lateral ``Local_X``);
   * training (``train.py``, single target): Adam lr 1e-3 (constant), batch 16, gradient norm clipped at 10,
-    50 epochs, the weights with the best validation error kept (``RECIPES["two-channel"]``).
+    50 epochs, the weights with the best validation error kept (``RECIPES["two-channel"]``: epochs of a
+    fixed number of optimiser steps).
 
 Where this code departs from the reference, and why:
   * the output parameterisation (``model.baseline_parts``): the reference's linear layer gives the
@@ -71,9 +72,13 @@ class TwoChannelConfig:
 
 _REF = TwoChannelConfig()
 PRESETS: dict[str, TwoChannelConfig] = {ARCH: _REF, "two-channel-cv": replace(_REF, output="cv")}
-#: the reference ``train.py`` (single target): Adam lr 1e-3 constant, batch 16, clip 10, 50 epochs, best val
+#: the reference ``train.py`` (single target): Adam lr 1e-3 constant, batch 16, clip 10, 50 epochs, best val,
+#: with each epoch a fixed number of optimiser steps (``TrainRecipe.epoch_steps``): the reference's epochs
+#: pass over every frame within 13 s of a lane change of US-101's single-lane-change vehicles (its size is
+#: not published; 10^4-10^5 steps per epoch at batch 16); 40 per epoch is the 2,000 updates every learned
+#: baseline gets here (docs/results.md)
 _REF_RECIPE = TrainRecipe(epochs=50, batch_size=16, lr=1e-3, optimizer="adam", grad_clip=10.0,
-                          schedule="constant", patience=50)
+                          schedule="constant", patience=50, epoch_steps=40)
 RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
 
 

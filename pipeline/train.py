@@ -33,7 +33,7 @@ from rich.progress import Progress
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.collective import any_rank
-from xtrack.model.recipe import NO_INIT, epoch_passes
+from xtrack.model.recipe import NO_INIT, epoch_passes, steps_per_epoch
 from xtrack.model.training import (
     epoch_order,
     evaluate_ade_fde,
@@ -42,6 +42,7 @@ from xtrack.model.training import (
     resolve_device,
     seed_everything,
     set_cuda_math,
+    stream_order,
     train_epoch,
 )
 from xtrack.pipeline import distributed, io
@@ -83,9 +84,10 @@ def _resolve_resume(out: Path, cfg: TrainConfig, given: set[str]) -> TrainConfig
         raise InputError(out, f"nothing to resume: {LAST} or {CONFIG_FILE} missing")
     try:
         saved_train = json.loads(cfg_path.read_text())["train"]
-        # runs saved before these recipe fields existed made one pass per epoch and, with init null,
-        # started from random weights
-        saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train, "init": saved_train.get("init") or NO_INIT})
+        # runs saved before these recipe fields existed made one pass per epoch (epochs of no fixed step
+        # count, no exponential decay) and, with init null, started from random weights
+        saved = TrainConfig(**{"min_epoch_steps": 0, "epoch_steps": 0, "lr_decay": 1.0, **saved_train,
+                               "init": saved_train.get("init") or NO_INIT})
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(cfg_path, f"not a valid train config ({e})") from None
     for f in FIXED_ON_RESUME:
@@ -260,14 +262,18 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
-    passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
-    n_batches = math.ceil(passes * train_b.batch_size / cfg.batch_size)
-    if passes > 1 and writer:
+    passes = 1 if cfg.epoch_steps > 0 else epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
+    n_batches = steps_per_epoch(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps, cfg.epoch_steps)
+    if writer and cfg.epoch_steps > 0:
+        print(f"{windows}: {cfg.epochs} epochs x {cfg.epoch_steps} optimiser steps = {cfg.epochs * cfg.epoch_steps} "
+              f"updates of {cfg.batch_size} windows ({cfg.epoch_steps * cfg.batch_size / train_b.batch_size:.3g} passes "
+              f"over the {train_b.batch_size} train windows per epoch)", file=sys.stderr)
+    elif passes > 1 and writer:
         print(f"{windows}: {train_b.batch_size} train windows are {math.ceil(train_b.batch_size / cfg.batch_size)} "
               f"steps per pass (< min_epoch_steps {cfg.min_epoch_steps}): {passes} passes per epoch", file=sys.stderr)
     total_steps = n_batches * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio))
+        opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio, cfg.lr_decay, n_batches))
     ema = None
     if cfg.ema_epochs > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
@@ -323,7 +329,8 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             model.set_epoch(epoch - 1)
         if world > 1:
             distributed.seed_rank(cfg.seed, epoch, rank)
-        order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, passes)
+        order = (stream_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, cfg.epoch_steps, cfg.batch_size)
+                 if cfg.epoch_steps > 0 else epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, passes))
         loss, _, timed_out = train_epoch(
             model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
             grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch),

@@ -49,6 +49,8 @@ class TrainConfig:
     ema_epochs: float | None = None
     min_val_windows: int | None = None
     min_epoch_steps: int | None = None
+    epoch_steps: int | None = None
+    lr_decay: float | None = None
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""
@@ -105,6 +107,8 @@ class TrainConfig:
             ("--ema-epochs", c.ema_epochs >= 0, c.ema_epochs),
             ("--min-val-windows", c.min_val_windows >= 0, c.min_val_windows),
             ("--min-epoch-steps", c.min_epoch_steps >= 0, c.min_epoch_steps),
+            ("--epoch-steps", c.epoch_steps >= 0, c.epoch_steps),
+            ("--lr-decay", 0 < c.lr_decay <= 1, c.lr_decay),
             ("--seed", c.seed >= 0, c.seed),
             ("--modes", c.modes is None or c.modes >= 1, c.modes),
             ("--max-minutes", c.max_minutes is None or c.max_minutes >= 0, c.max_minutes),

@@ -72,7 +72,8 @@ def _assert_same_curve(a: pl.DataFrame, b: pl.DataFrame) -> None:
 
 #: CS-LSTM: 1 step per epoch (shards of 13 and 12 rows), MSE pre-training for 5 epochs, then NLL + maneuver
 #: cross-entropy: its maneuver heads sit out the first 5 epochs (DDP must find them unused, then used)
-CS_LSTM = ["--model", "cs-lstm", "--batch-size", "25", "--patience", "1000", "--device", "cpu", "--seed", "3"]
+CS_LSTM = ["--model", "cs-lstm", "--batch-size", "25", "--epoch-steps", "1", "--patience", "1000", "--device", "cpu",
+           "--seed", "3"]
 
 
 @pytest.mark.parametrize(("recipe", "epochs"), [(RECIPE, 3), (CS_LSTM, 7)],
