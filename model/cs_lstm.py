@@ -24,7 +24,8 @@ What the reference code does, and this module follows:
     the mean speed over the next 5 s with that over the last 3 s; the ratio is the same);
   * training (``train.py``): Adam lr 1e-3, batch 128, gradient norm clipped at 10, 5 epochs of MSE on the
     means decoded with the true maneuver (``maskedMSE``), then 3 epochs of bivariate-Gaussian NLL + lateral
-    + longitudinal cross-entropy, then the last weights are kept (``RECIPES["cs-lstm"]``);
+    + longitudinal cross-entropy, then the last weights are kept (``RECIPES["cs-lstm"]``: the same in
+    optimiser steps);
   * point prediction (``evaluate.py``): the mean trajectory of the most likely maneuver (argmax of p_lat
     and of p_lon).
 
@@ -50,31 +51,35 @@ Where this code departs from the reference, and why:
     in checkpoints and a resumed run continues the schedule.
 
 Presets: ``cs-lstm`` = the reference (output "displacement", its recipe); ``cs-lstm-cv`` = the output
-anchored on constant velocity and 40 epochs instead of 8. The reference's 8 epochs are ~370 000 optimiser
-steps on its 5.9 M NGSIM windows; on US-101's cross-validation folds (300-2300 training windows) they are
-24-150 steps, too few to learn highway displacements from standing still or from the mean motion, and
-still few for a residual on constant velocity (docs/results.md has both measured).
+anchored on constant velocity, the same recipe. The recipe is the reference's in optimiser steps
+(``RECIPES``): with its 8 epochs as passes, US-101's cross-validation folds (300-2300 training windows) got
+24-150 steps, too few to learn highway displacements from standing still or from the mean motion
+(docs/results.md has the figures of that recipe).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, run_rnn
-from xtrack.model.baseline_parts import BaselineModel, encode_grid, grid_image, repeat_decode
+from xtrack.model.base import run_rnn
+from xtrack.model.baseline_parts import encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_ROWS
+from xtrack.model.maneuver_parts import (  # noqa: F401 (re-exported: CS-LSTM's definitions)
+    LOG_2PI,
+    N_LAT,
+    N_LON,
+    ManeuverLSTMBaseline,
+    bivariate_nll,
+    lon_maneuver,
+)
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "cs-lstm"
-N_LAT = 3  # index order = model.constants.MANEUVERS: keep, left, right
-N_LON = 2  # 0 = normal, 1 = braking
-LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -104,37 +109,15 @@ class CSLSTMConfig:
 
 _REF = CSLSTMConfig()
 PRESETS: dict[str, CSLSTMConfig] = {ARCH: _REF, "cs-lstm-cv": replace(_REF, output="cv")}
-#: the reference ``train.py``: Adam (lr 1e-3), batch 128, clip 10, 5 + 3 epochs, the last weights kept
+#: the reference ``train.py`` (Adam lr 1e-3, batch 128, clip 10, 5 MSE + 3 NLL epochs) with each epoch a
+#: fixed number of optimiser steps (``TrainRecipe.epoch_steps``), so a small data set gets updates, not
+#: passes. The reference's epochs are ~46,000 steps each on NGSIM's ~5.9 M training samples (~370,000 in
+#: all, days on 2 CPU cores); 250 per epoch (2,000 updates, 5 x 250 of them MSE) is what every learned
+#: baseline gets here (docs/results.md: the budgets and what they cost). patience = epochs: every epoch is
+#: trained and the best on validation kept (the reference keeps the last).
 _REF_RECIPE = TrainRecipe(epochs=8, batch_size=128, lr=1e-3, optimizer="adam", grad_clip=10.0,
-                          schedule="constant", patience=8)
-#: cs-lstm-cv: the same with 40 epochs (5 MSE + 35 NLL), the best validation epoch kept. On the simulated
-#: highway the reference's 8 epochs had their best validation ADE at epoch 2 of 8; over 40, at epoch 40.
-_CV_RECIPE = replace(_REF_RECIPE, epochs=40, patience=40)
-RECIPES: dict[str, TrainRecipe] = {ARCH: _REF_RECIPE, "cs-lstm-cv": _CV_RECIPE}
-
-
-def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
-    """(B,) int64: 1 (braking) where mean future speed < brake_ratio x speed at t0, else 0 (normal).
-
-    A target standing still at t0 (speed <= 0.1 m/s) is "normal": the ratio is undefined there.
-    """
-    v0 = batch.init_state[:, 2]
-    v_fut = batch.fut_state[:, :, 0].mean(1)
-    return ((v0 > 0.1) & (v_fut < brake_ratio * v0)).long()
-
-
-def bivariate_nll(params: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-    """Per-step negative log-likelihood (nats) of ``xy`` under a bivariate Gaussian.
-
-    params: (..., 5) mu_x, mu_y (m), sigma_x, sigma_y (m, > 0), rho in (-1, 1); xy: (..., 2) m.
-    """
-    mx, my, sx, sy, rho = params.unbind(-1)
-    rho = rho.clamp(-0.999, 0.999)  # keep 1 - rho^2 away from 0
-    zx = (xy[..., 0] - mx) / sx
-    zy = (xy[..., 1] - my) / sy
-    one_m = 1.0 - rho**2
-    quad = (zx**2 + zy**2 - 2.0 * rho * zx * zy) / one_m
-    return 0.5 * quad + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + LOG_2PI
+                          schedule="constant", patience=8, epoch_steps=250)
+RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
 
 
 class LSTMEncoder(nn.Module):
@@ -153,11 +136,12 @@ class LSTMEncoder(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------
-class CSLSTM(BaselineModel):
-    """forward(batch) -> ModelOutput(xy (B, T_f, 2) m, extra: see :meth:`forward`)."""
+class CSLSTM(ManeuverLSTMBaseline):
+    """forward(batch) -> ModelOutput(xy (B, T_f, 2) m, modes (the six maneuvers, evaluation only), extra:
+    see :meth:`model.maneuver_parts.ManeuverLSTMBaseline.forward`)."""
 
     def __init__(self, cfg: CSLSTMConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output)
+        super().__init__(cfg.inputs, cfg.output, cfg.pretrain_epochs, cfg.pretrain_steps, cfg.brake_ratio)
         self.cfg = cfg
         self.enc = LSTMEncoder(self.n_inputs, cfg.input_embedding, cfg.encoder_hidden)
         self.dyn_emb = nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding)
@@ -166,29 +150,7 @@ class CSLSTM(BaselineModel):
         self.soc_maxpool = nn.MaxPool2d((2, 1), padding=(1, 0))
         # 13 rows -> 11 (3x3) -> 9 (3x1) -> 5 (pool 2 with padding 1); the 3 columns -> 1
         self.soc_embedding = ((GRID_ROWS - 4) + 1) // 2 * cfg.conv_3x1_depth
-        ctx = self.soc_embedding + cfg.dyn_embedding
-        self.op_lat = nn.Linear(ctx, N_LAT)
-        self.op_lon = nn.Linear(ctx, N_LON)
-        self.dec_lstm = nn.LSTM(ctx + N_LAT + N_LON, cfg.decoder_hidden, batch_first=True)
-        self.op = nn.Linear(cfg.decoder_hidden, 5)
-        self.act = nn.LeakyReLU(0.1)
-        self._epoch: int | None = None
-        self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))
-        # the 6 maneuver one-hots, lon-major like the reference's evaluation loop: mode = lon * 3 + lat
-        lat = torch.eye(N_LAT).repeat(N_LON, 1)
-        lon = torch.eye(N_LON).repeat_interleave(N_LAT, 0)
-        self.register_buffer("mode_onehot", torch.cat([lat, lon], 1), persistent=False)  # (6, 5)
-
-    # -- training schedule -------------------------------------------------------------------------
-    def set_epoch(self, epoch: int) -> None:
-        """Called by the training driver at the start of each epoch (0-based)."""
-        self._epoch = int(epoch)
-
-    @property
-    def use_nll(self) -> bool:
-        if self._epoch is not None:
-            return self._epoch >= self.cfg.pretrain_epochs
-        return int(self.train_steps) >= self.cfg.pretrain_steps
+        self.build_decoder(self.soc_embedding + cfg.dyn_embedding, cfg.decoder_hidden)
 
     # -- model -------------------------------------------------------------------------------------
     def encode(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -200,65 +162,6 @@ class CSLSTM(BaselineModel):
         soc = self.soc_maxpool(self.act(self.conv_3x1(self.act(self.soc_conv(grid)))))  # (B, 16, 5, 1)
         dyn = self.act(self.dyn_emb(self.enc(tgt)))  # (B, 32)
         return torch.cat([soc.flatten(1), dyn], 1), grid
-
-    def forward(self, batch: WindowBatch) -> ModelOutput:
-        """xy (B, T_f, 2) m: mean of the most likely maneuver. extra:
-        ``traj_modes`` (B, 6, T_f, 5) mu_x, mu_y, sigma_x, sigma_y (m), rho per maneuver mode
-        (mode = lon * 3 + lat); ``lat_prob`` (B, 3); ``lon_prob`` (B, 2); ``mode_prob`` (B, 6).
-
-        While training (``self.training`` and grad enabled) only the true maneuver's trajectory is decoded,
-        as in the reference (``train_flag``): ``traj_modes`` is then (B, 1, T_f, 5) and ``xy`` its mean.
-        """
-        B, T_f = batch.batch_size, batch.t_fut
-        ctx, _ = self.encode(batch)
-        lat_logit, lon_logit = self.op_lat(ctx), self.op_lon(ctx)
-        if self.training and torch.is_grad_enabled():
-            onehot = self.mode_onehot[self.true_mode(batch)][:, None]  # (B, 1, 5)
-        else:
-            onehot = self.mode_onehot[None].expand(B, -1, -1)  # (B, 6, 5)
-        n_modes = onehot.shape[1]
-        dec_in = torch.cat([ctx[:, None].expand(-1, n_modes, -1), onehot], 2)  # (B, M, 117)
-        raw = repeat_decode(self.dec_lstm, self.op, dec_in.reshape(B * n_modes, -1), T_f)
-        raw = raw.view(B, n_modes, T_f, 5)
-        mu = self.positions(raw[..., :2], batch)
-        sig = torch.exp(raw[..., 2:4].clamp(-10.0, 10.0)) * self.scale(batch)
-        modes = torch.cat([mu, sig, torch.tanh(raw[..., 4:5])], -1)
-        lat_p, lon_p = lat_logit.softmax(1), lon_logit.softmax(1)
-        mode_p = (lon_p[:, :, None] * lat_p[:, None, :]).reshape(B, N_LON * N_LAT)
-        best = mode_p.argmax(1) if n_modes > 1 else torch.zeros_like(mode_p[:, 0], dtype=torch.long)
-        xy = mu[torch.arange(B, device=mu.device), best]
-        extra = {"traj_modes": modes, "lat_prob": lat_p, "lon_prob": lon_p, "mode_prob": mode_p,
-                 "lat_logit": lat_logit, "lon_logit": lon_logit}
-        return ModelOutput(xy=xy, extra=extra)
-
-    def true_mode(self, batch: WindowBatch) -> torch.Tensor:
-        """(B,) int64 mode index lon * 3 + lat of the observed maneuver."""
-        return lon_maneuver(batch, self.cfg.brake_ratio) * N_LAT + batch.maneuver
-
-    def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        """MSE (m^2) of the true maneuver's mean while pre-training; afterwards mean per-step NLL
-        + lateral CE + longitudinal CE."""
-        lat = batch.maneuver
-        lon = lon_maneuver(batch, self.cfg.brake_ratio)
-        modes = out.extra["traj_modes"]
-        B = batch.batch_size
-        # all 6 modes (evaluation) or only the true one (training)
-        true_mode = lon * N_LAT + lat if modes.shape[1] > 1 else torch.zeros_like(lat)
-        pred = modes[torch.arange(B, device=lat.device), true_mode]  # (B, T_f, 5)
-        mse = ((pred[..., :2] - batch.fut_xy) ** 2).sum(-1).mean()
-        nll_phase = self.use_nll
-        if self.training and torch.is_grad_enabled():
-            self.train_steps += 1
-        parts = {"mse": float(mse.detach())}
-        if not nll_phase:
-            parts["phase_nll"] = 0.0
-            return mse, parts
-        nll = bivariate_nll(pred, batch.fut_xy).mean()
-        ce_lat = F.cross_entropy(out.extra["lat_logit"], lat)
-        ce_lon = F.cross_entropy(out.extra["lon_logit"], lon)
-        parts.update(nll=float(nll.detach()), ce_lat=float(ce_lat.detach()), ce_lon=float(ce_lon.detach()),
-                     phase_nll=1.0)
-        return nll + ce_lat + ce_lon, parts
 
 
 def build(cfg: CSLSTMConfig) -> CSLSTM:

@@ -15,7 +15,8 @@ from typing import Any
 from xtrack.model.base import TrajectoryModel
 from xtrack.model.recipe import TrainRecipe
 
-MODEL_MODULES: tuple[str, ...] = ("xtrack.model.xnet", "xtrack.model.xtrack_ctx", "xtrack.model.cs_lstm", "xtrack.model.two_channel", "xtrack.model.mha_lstm")
+MODEL_MODULES: tuple[str, ...] = ("xtrack.model.xnet", "xtrack.model.xtrack_ctx", "xtrack.model.cs_lstm", "xtrack.model.two_channel", "xtrack.model.mha_lstm",
+                                  "xtrack.model.stdan", "xtrack.model.wsip")
 
 
 @lru_cache(maxsize=1)

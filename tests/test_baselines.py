@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from xtrack.model import cs_lstm, mha_lstm, two_channel
+from xtrack.model import cs_lstm, mha_lstm, stdan, two_channel, wsip
 from xtrack.model.base import TrajectoryModel
 from xtrack.model.baseline_parts import anchor, encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
@@ -79,9 +79,17 @@ def test_config_roundtrip_and_preset(name, mod):
 def test_reference_recipes():
     r = cs_lstm.RECIPES["cs-lstm"]
     assert (r.batch_size, r.epochs, r.lr, r.optimizer, r.schedule) == (128, 8, 1e-3, "adam", "constant")
-    assert cs_lstm.PRESETS["cs-lstm"].pretrain_epochs == 5 and r.patience >= r.epochs  # 5 MSE + 3 NLL, last kept
+    assert cs_lstm.PRESETS["cs-lstm"].pretrain_epochs == 5 and r.patience >= r.epochs  # 5 MSE + 3 NLL, all run
     r = two_channel.RECIPES["two-channel"]
     assert (r.batch_size, r.epochs, r.lr, r.patience) == (16, 50, 1e-3, 50)
+    # every learned baseline's budget is 2,000 optimiser updates (~2,010 for MHA-LSTM's 30 epochs), whatever
+    # the size of its train split
+    for mod in (cs_lstm, two_channel, mha_lstm, stdan, wsip):
+        for name, rec in mod.RECIPES.items():
+            assert 2000 <= rec.epochs * rec.epoch_steps <= 2010, name
+    r = stdan.RECIPES["stdan"]
+    assert (r.batch_size, r.epochs, r.lr, r.schedule, r.lr_decay) == (128, 20, 5e-4, "exponential", 0.6)
+    assert stdan.PRESETS["stdan"].pretrain_epochs == 6 and wsip.PRESETS["wsip"].pretrain_epochs == 4
     assert cs_lstm.PRESETS["cs-lstm"].output == "displacement" and cs_lstm.PRESETS["cs-lstm-cv"].output == "cv"
 
 

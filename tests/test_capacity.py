@@ -27,7 +27,7 @@ N_WINDOWS = 16
 LR = 3e-3
 #: optimiser steps per preset: the baselines that start from the mean motion (not from CV) need more
 STEPS = {"cs-lstm": 150, "two-channel": 250, "mha-lstm": 150, "cs-lstm-cv": 100, "two-channel-cv": 100,
-         "mha-lstm-cv": 100}
+         "mha-lstm-cv": 100, "wsip": 150, "wsip-cv": 100}
 DEFAULT_STEPS = 50
 LEARNED = preset_names()
 
