@@ -25,6 +25,7 @@ ORDER = (
     "x-track-ctx", "scratch-x-track-ctx", "x-track-ctx+mirror", "x-track-ctx-noint", "x-track-ctx-slstm", "x-track-ctx-gat",
     "x-track-ctx-mm", "x-track-ctx-man", "pretrained",
     "cs-lstm", "cs-lstm-cv", "two-channel", "two-channel-cv", "mha-lstm", "mha-lstm-cv",
+    "stdan", "stdan-cv", "stdan-man", "wsip", "wsip-cv",
     "cv", "ca", "ctra",
 )
 
