@@ -14,7 +14,7 @@ import torch
 
 from xtrack.model.masking import last_step, masked_mean
 from xtrack.model.metrics import EvalInputs, ade, fde, per_window_values
-from xtrack.model.registry import build_model, preset
+from xtrack.model.registry import build_model, preset, preset_names
 from xtrack.model.xnet import synthetic_batch
 from xtrack.pipeline.evaluate import model_metrics
 
@@ -133,7 +133,7 @@ def test_training_without_a_mask_is_bit_identical_to_the_pre_mask_loss(name, old
     assert all(torch.equal(new[k], ref[k]) for k in new)
 
 
-@pytest.mark.parametrize("name", ["x-track-ctx", "x-track", "cs-lstm", "two-channel", "mha-lstm", "x-track-ctx-mm"])
+@pytest.mark.parametrize("name", preset_names())  # every learned preset: a new model gets the check too
 def test_a_masked_step_does_not_move_the_loss(name):
     """Whatever the truth holds at a missing step, the loss is the same; with every step present it is the
     unmasked loss (to rounding)."""
