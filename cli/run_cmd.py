@@ -126,6 +126,11 @@ def crossval_cmd(
     val_report: Annotated[bool, typer.Option(
         "--val-report", help="also predict every fold's validation split and score it in report_val/ (the "
                              "report to choose settings on)")] = False,
+    protocol: Annotated[str | None, typer.Option(
+        "--protocol", help="samples the learned models train on: paper (the fold's balanced windows) or cslstm "
+                           "(the literature's every-frame set of the same folds, as the baselines' papers "
+                           "train; scored in report/ on the balanced windows and in report_cslstm/ as table "
+                           "L over every sample; default paper)")] = None,
 ) -> None:
     """Grouped N-fold cross-validation: every split group (map index / time segment) is tested exactly once
     by models that never saw it; the test folds together are the balanced set, evaluated in one report."""
@@ -136,6 +141,7 @@ def crossval_cmd(
                 **({} if stride_s is None else {"stride_s": stride_s}))
     cfg = replace(base, models=_models(models), balance=b, **({} if folds is None else {"folds": folds}),
                   seeds=None if seeds is None else _seeds(seeds), val_report=val_report,
+                  **({} if protocol is None else {"protocol": protocol.lower()}),
                   train=_train_cfg(base.train, seed=seed, device=device, epochs=epochs, max_minutes=max_minutes,
                                    init=init, min_val_windows=min_val_windows, min_epoch_steps=min_epoch_steps))
     crossval(cfg)

@@ -73,6 +73,10 @@ def balance_cmd(
     max_lane: Annotated[int, typer.Option(
         "--max-lane", help="cslstm: count lanes beyond this one as it (6 for NGSIM US-101, as preprocess_data.m; "
         "0: off).")] = _BAL.max_lane,
+    cslstm_split: Annotated[str, typer.Option(
+        "--cslstm-split", help="cslstm: split by vehicle id (vehicle, the literature's) or by whole split groups "
+        "(groups: each sample where the paper protocol of the same --seed / --split / --folds / --fold puts its "
+        "map segment, so models trained on these samples can be scored on the paper's windows).")] = _BAL.cslstm_split,
     workers: Workers = 1,
 ) -> None:
     """Label anchors (keep lane / lane change left / right), split leak-free by group, balance classes; or,
@@ -81,6 +85,7 @@ def balance_cmd(
         seed=seed, stride_s=stride_s, history_s=history_s, future_s=future_s, segment_s=segment_s,
         ratio=parse_ratio(ratio, "--ratio"), balance=not no_balance, split=parse_ratio(split, "--split"),
         folds=folds, fold=fold, balance_train=balance_train, protocol=protocol.lower(), max_lane=max_lane,
+        cslstm_split=cslstm_split.lower(),
     )
     balance(derived, out, cfg, workers=workers)
 

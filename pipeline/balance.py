@@ -37,7 +37,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +63,12 @@ class BalanceConfig:
     order; balance: down-sample to ``ratio``; split: train/val/test shares (any positive scale); folds /
     fold: grouped cross-validation (see :func:`assign_splits`); balance_train: False keeps every train
     candidate (val/test stay balanced); protocol: "paper" (the above) or "cslstm" (``pipeline.cslstm``: uses
-    history_s, future_s, split and max_lane, which counts lanes beyond it as that lane; 6 for NGSIM US-101)."""
+    history_s, future_s, split and max_lane, which counts lanes beyond it as that lane; 6 for NGSIM US-101).
+    cslstm_split (cslstm only): "vehicle" (the literature's split by vehicle id, ``split`` shares) or
+    "groups": every sample in the split the paper protocol of this config assigns its split group (seed,
+    split or folds / fold, stride_s and segment_s as above; a group without paper candidates is train), so
+    the literature's samples can train models scored on the paper's windows of the same config without a
+    leak; needs split groups from the source (CommonRoad map index, .mat files)."""
 
     seed: int = 0
     stride_s: float = 0.2
@@ -78,12 +83,17 @@ class BalanceConfig:
     balance_train: bool = True
     protocol: str = schema.PROTOCOL_PAPER
     max_lane: int = 0
+    cslstm_split: str = schema.CSLSTM_SPLIT_VEHICLE
 
     def validate(self) -> BalanceConfig:
         if self.protocol not in schema.PROTOCOLS:
             raise InputError(None, f"--protocol must be one of {', '.join(schema.PROTOCOLS)}, got {self.protocol!r}")
-        if self.protocol == schema.PROTOCOL_CSLSTM and self.folds:
-            raise InputError(None, "--folds: the cslstm protocol splits by vehicle id (--split), not in folds")
+        if self.cslstm_split not in schema.CSLSTM_SPLITS:
+            raise InputError(None, f"--cslstm-split must be one of {', '.join(schema.CSLSTM_SPLITS)}, got "
+                                   f"{self.cslstm_split!r}")
+        if self.protocol == schema.PROTOCOL_CSLSTM and self.folds and self.cslstm_split != schema.CSLSTM_SPLIT_GROUPS:
+            raise InputError(None, "--folds: the cslstm protocol splits by vehicle id (--split), not in folds "
+                                   "(--cslstm-split groups takes the folds' split groups)")
         if not (isinstance(self.max_lane, int) and self.max_lane >= 0):
             raise InputError(None, f"--max-lane must be an integer >= 0, got {self.max_lane}")
         if self.folds < 0 or self.folds == 1 or self.folds == 2:
@@ -291,6 +301,39 @@ def _print_counts(before: dict, after: dict) -> None:
     STDERR.print(t)
 
 
+def split_candidates(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None
+                     ) -> tuple[pl.DataFrame, dict]:
+    """(the labelled candidate anchors of every recording, repeated scenes dropped, with their ``split``;
+    the recordings' metadata): steps 1-4 of the module docstring."""
+    meta = io.read_meta(derived)
+    check_columns(derived, NEEDED, "derived table")
+    recs = meta["recordings"] if meta.get("recordings") else {}
+    rec_ids = recording_ids(derived, meta, "derived table")
+    jobs = [(str(derived), recs[r], cfg) for r in rec_ids]
+    parts = list(map_ordered(_balance_job, jobs, workers, "balance", owner=owner))
+    cand = pl.concat(parts) if parts else _empty()
+    if cand.height == 0:
+        raise InputError(derived, f"no track holds a full {cfg.history_s:g} s + {cfg.future_s:g} s window "
+                                  "without gaps: no scenarios")
+    cand = cand.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
+    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
+    return assign_splits(cand, cfg), recs
+
+
+def group_splits(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None) -> dict[str, str]:
+    """{split group: split} as the paper protocol of ``cfg`` assigns them (``cslstm_split="groups"``).
+    InputError where the source gives no split groups: its groups are time segments of tracks, which the
+    literature's samples (every frame of a track) do not respect."""
+    recs = io.read_meta(derived).get("recordings") or {}
+    missing = sorted(r for r, m in recs.items() if not m.get("split_group"))
+    if missing or not recs:
+        raise InputError(derived, f"--cslstm-split groups needs split groups from the source (CommonRoad map "
+                         f"index, .mat files); recording {missing[0] if missing else '-'} has none (its paper "
+                         "split is by time segment)")
+    cand, _ = split_candidates(derived, replace(cfg, protocol=schema.PROTOCOL_PAPER), workers, owner)
+    return dict(cand.select(schema.SPLIT_GROUP, schema.SPLIT).unique().iter_rows())
+
+
 def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceConfig(), workers: int = 1) -> dict:
     """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``)."""
     cfg.validate()
@@ -298,21 +341,13 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     if cfg.protocol == schema.PROTOCOL_CSLSTM:
         from xtrack.pipeline.cslstm import balance_cslstm
 
-        return balance_cslstm(derived, out, cfg, workers)
+        groups = None
+        if cfg.cslstm_split == schema.CSLSTM_SPLIT_GROUPS:
+            io.check_output(out, "balance", "scenarios table", inputs=[derived])
+            groups = group_splits(derived, cfg, workers, out)
+        return balance_cslstm(derived, out, cfg, workers, groups)
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
-    meta = io.read_meta(derived)
-    check_columns(derived, NEEDED, "derived table")
-    recs = meta["recordings"] if meta.get("recordings") else {}
-    rec_ids = recording_ids(derived, meta, "derived table")
-    jobs = [(str(derived), recs[r], cfg) for r in rec_ids]
-    parts = list(map_ordered(_balance_job, jobs, workers, "balance", owner=out))
-    cand = pl.concat(parts) if parts else _empty()
-    if cand.height == 0:
-        raise InputError(derived, f"no track holds a full {cfg.history_s:g} s + {cfg.future_s:g} s window "
-                                  "without gaps: no scenarios")
-    cand = cand.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
-    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
-    cand = assign_splits(cand, cfg)
+    cand, recs = split_candidates(derived, cfg, workers, out)
     before = class_counts(cand)
     kept = balance_classes(cand, cfg) if cfg.balance else cand
     after = class_counts(kept)

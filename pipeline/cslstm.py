@@ -451,13 +451,19 @@ def _count(counts: dict, groups: dict, part: pl.DataFrame) -> None:
         groups[sp].add(g)
 
 
-def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
+def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1, group_split: dict[str, str] | None = None
+                   ) -> dict:
     """``balance`` under the cslstm protocol: every sample of the literature's set as a scenario (module
     docstring), ``schema.SCENARIOS`` + ``schema.CSLSTM_SCENARIOS`` columns; metadata as the paper protocol's
     plus "protocol": {"name", "rate_hz", "loader", "duplicates_dropped", "datasets": [{"ds_id", "recordings",
-    "carriageway", "cos", "sin"}]}. Streamed job by job (one recording in memory) unless a split group spans
-    several recordings (overlapping scenes, or files read from a .mat), whose repeated samples are found over
-    the whole set."""
+    "carriageway", "cos", "sin"}], "split"}. Streamed job by job (one recording in memory) unless a split
+    group spans several recordings (overlapping scenes, or files read from a .mat), whose repeated samples are
+    found over the whole set.
+
+    ``group_split`` ({split group: split}, ``BalanceConfig.cslstm_split == "groups"``): every sample takes
+    its group's split instead of the vehicle-id split; a group it does not name (one the paper's candidates
+    never reach: its scenes are shorter than a whole 8 s window, so no paper window is in it) is train.
+    Groups share no vehicle and no time, so neither choice leaks."""
     io.check_output(out, "balance", "scenarios table", inputs=[derived])
     meta = io.read_meta(derived)
     check_columns(derived, NEEDED, "tracks / derived table")
@@ -467,6 +473,8 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
     rate = float(next(iter(recs.values()))["frame_rate_hz"])
     st = Steps.at(rate, cfg.history_s, cfg.future_s, derived)
     rules = split_rules(derived, recs, cfg.split)
+    if group_split is not None:
+        rules = {g: group_split.get(g, schema.SPLITS[0]) for g in rules}
     group_recs: dict[str, int] = {}
     for m in recs.values():
         group_recs[split_group(m)] = group_recs.get(split_group(m), 0) + 1
@@ -530,7 +538,8 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1) -> dict:
             "candidates": counts,
             "groups": {sp: len(g) for sp, g in groups.items()},
             "protocol": {"name": schema.PROTOCOL_CSLSTM, "rate_hz": rate, "loader": st.loader_args(),
-                         "duplicates_dropped": n_all - n_kept, "datasets": datasets},
+                         "duplicates_dropped": n_all - n_kept, "datasets": datasets,
+                         "split": cfg.cslstm_split},
         }
         w.set_meta(out_meta)
     per_split = ", ".join(f"{sp} {sum(counts[sp].values())}" for sp in schema.SPLITS)

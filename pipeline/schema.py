@@ -155,6 +155,12 @@ SPLITS: tuple[str, ...] = ("train", "val", "test")
 PROTOCOL_PAPER = "paper"
 PROTOCOL_CSLSTM = "cslstm"
 PROTOCOLS: tuple[str, ...] = (PROTOCOL_PAPER, PROTOCOL_CSLSTM)
+#: how the cslstm protocol splits its samples: by vehicle id within each split group (the literature's
+#: 70 / 10 / 20), or whole split groups where the paper protocol's balance of the same config puts them
+#: (its seed, shares or folds), so the samples fall in the splits of the paper's windows
+CSLSTM_SPLIT_VEHICLE = "vehicle"
+CSLSTM_SPLIT_GROUPS = "groups"
+CSLSTM_SPLITS: tuple[str, ...] = (CSLSTM_SPLIT_VEHICLE, CSLSTM_SPLIT_GROUPS)
 
 SCENARIOS: tuple[Column, ...] = (
     Column(SCENARIO_ID, pl.Int64, "", "stable id of the scenario within the file (0..N-1, sorted order)"),

@@ -12,7 +12,7 @@ from test_derive import make_tracks, rec, write_tracks
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
-from xtrack.pipeline import schema
+from xtrack.pipeline import schema, stamps
 from xtrack.pipeline.derive import derive
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})
@@ -153,3 +153,34 @@ def test_val_report_scores_every_folds_validation_split_with_that_folds_models(t
     assert torch.allclose(torch.from_numpy(got).view(ref.shape), ref, atol=1e-4)
     # every run picked its epoch on >= 1 validation window: the report says it flatters them
     assert "note: fold 0: x-track-ctx" in res.stderr and "flatters it" in res.stderr
+
+
+def test_cslstm_protocol_trains_on_the_literature_samples_of_each_fold_and_scores_both(tmp_path):
+    """--protocol cslstm: each fold's literature samples lie in the split of their map segment in that fold's
+    paper split (so no test group is trained on), the learned run trains on them, and both reports exist:
+    the paper's on the balanced windows, table L over every literature test sample."""
+    derived = _scene(tmp_path)
+    wd = tmp_path / "cv"
+    res = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(wd), "--folds", "3", "--models",
+                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--device", "cpu",
+                              "--protocol", "cslstm"])
+    assert res.exit_code == 0, res.output
+    for k in range(3):
+        fd = wd / f"fold{k}"
+        pap, lit = pl.read_parquet(fd / "scenarios.parquet"), pl.read_parquet(fd / "scenarios_cslstm.parquet")
+        of = dict(pap.select(schema.SPLIT_GROUP, schema.SPLIT).unique().iter_rows())
+        assert len(of) == 6 and lit.height > pap.height  # every frame with 3 s of history, not balanced anchors
+        assert all(of[g] == sp for g, sp in lit.select(schema.SPLIT_GROUP, schema.SPLIT).iter_rows())
+        # the run's training windows are the literature's: its stamp names the cslstm windows file
+        stamp = json.loads(stamps.stamp_path(fd / "runs" / "x-track-ctx").read_text())
+        assert stamp["inputs"] == {"windows": stamps.hash_file(fd / "windows_cslstm.parquet")}
+    lit_test = pl.read_parquet(wd / "test_windows_cslstm.parquet")
+    n_lit = sum(pl.read_parquet(wd / f"fold{k}" / "scenarios_cslstm.parquet")
+                .filter(pl.col(schema.SPLIT) == "test").height for k in range(3))
+    assert lit_test.height == n_lit and lit_test[schema.SPLIT].unique().to_list() == ["test"]
+    paper = json.loads((wd / "report" / "metrics.json").read_text())
+    lit_report = json.loads((wd / "report_cslstm" / "metrics.json").read_text())
+    assert {m["model"] for m in paper["models"]} == {m["model"] for m in lit_report["models"]} == {"x-track-ctx", "cv"}
+    assert (paper["protocol"], lit_report["protocol"]) == ("paper", "cslstm")  # table L on the literature's
+    pred = pl.read_parquet(wd / "predictions_cslstm" / "cv.parquet")
+    assert pred.select(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME).unique().height == n_lit

@@ -296,6 +296,15 @@ def test_protocol_refuses_folds_and_evaluate_refuses_balanced_windows(tmp_path):
         BalanceConfig(protocol="cslstm", folds=5).validate()
     with pytest.raises(InputError, match="--protocol"):
         BalanceConfig(protocol="ngsim").validate()
+    with pytest.raises(InputError, match="--cslstm-split"):
+        BalanceConfig(protocol="cslstm", cslstm_split="lane").validate()
+    BalanceConfig(protocol="cslstm", cslstm_split="groups", folds=5).validate()  # the folds' groups: allowed
+    # a source without named split groups (its paper split is by time segment) cannot give whole groups
+    tracks = write_scene(tmp_path)
+    out = tmp_path / "g.parquet"
+    with pytest.raises(InputError, match="split groups"):
+        balance(tracks, out, BalanceConfig(protocol="cslstm", cslstm_split="groups"))
+    assert not out.exists()
     from xtrack.pipeline.evaluate import resolve_protocol
 
     with pytest.raises(InputError, match="balanced"):

@@ -14,6 +14,13 @@ the map-index groups tests every group exactly once with a model that never saw 
 Layout of ``WORKDIR``: ``fold<k>/`` (scenarios, windows, runs, predictions of fold k), ``test_windows.parquet``,
 ``predictions/``, ``report/``. Every artifact is stamped like `xtrack run`'s, so a re-run skips what is done.
 
+With ``protocol="cslstm"`` (``--protocol cslstm``) every fold also builds the literature's sample set
+(``balance --protocol cslstm --cslstm-split groups``: every frame with 3 s of history, CS-LSTM's labels, each
+sample in the split of its map segment in this fold) into ``fold<k>/{scenarios,windows}_cslstm.parquet``; the
+learned models train (and pick their epoch) on it, as the baselines' papers train, and every model predicts
+both test sets: ``report/`` holds the paper's tables on the balanced windows, ``report_cslstm/`` table L over
+every sample of the test folds (``test_windows_cslstm.parquet``, ``predictions_cslstm/``).
+
 With ``val_report`` (``--val-report``) every fold's models also predict the fold's *validation* split,
 and ``val_windows.parquet``, ``predictions_val/`` and ``report_val/`` score them the same way: each fold is
 validation once, so this is the report to choose settings on (the test report is for the final figure). A
@@ -67,6 +74,9 @@ class CrossvalConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     #: also predict and score every fold's validation split (``report_val/``, module docstring)
     val_report: bool = False
+    #: the samples the learned models train on: "paper" (the fold's windows) or "cslstm" (the literature's
+    #: sample set of the same folds, scored in both protocols; module docstring)
+    protocol: str = schema.PROTOCOL_PAPER
 
 
 def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
@@ -108,6 +118,9 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     from xtrack.pipeline.window import window
 
     check_models(cfg.models)
+    if cfg.protocol not in schema.PROTOCOLS:
+        raise InputError("--protocol", f"{cfg.protocol!r}: expected one of {', '.join(schema.PROTOCOLS)}")
+    lit = cfg.protocol == schema.PROTOCOL_CSLSTM
     derived, wd = Path(cfg.derived), Path(cfg.workdir)
     io.read_meta(derived)  # clear error for a missing / non-Parquet input before anything is created
     b0 = replace(cfg.balance, folds=cfg.folds)
@@ -118,51 +131,65 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     def out(path: Path, stage: str, what: str):
         return lambda: io.check_output(path, stage, what, inputs=[derived])
     stages: list[Stage] = []
-    fold_windows: list[Path] = []
     seeds = cfg.seeds or (cfg.train.seed,)
     named = model_names(cfg.models, seeds)
     names = [n for n, _, _ in named]
-    fold_preds: dict[str, list[Path]] = {n: [] for n in names}
-    val_preds: dict[str, list[Path]] = {n: [] for n in names}
+    # per scored sample set ("" = the paper's windows, "_cslstm" = the literature's): the folds' windows
+    # files and every model's (test, val) prediction files per fold
+    sets = ("", "_cslstm") if lit else ("",)
+    fold_windows: dict[str, list[Path]] = {p: [] for p in sets}
+    preds: dict[tuple[str, str], dict[str, list[Path]]] = {(p, sp): {n: [] for n in names}
+                                                           for p in sets for sp in ("test", "val")}
     for k in range(cfg.folds):
         fd = wd / f"fold{k}"
         b_cfg = replace(b0, fold=k)
-        scen, win = fd / "scenarios.parquet", fd / "windows.parquet"
-        fold_windows.append(win)
-        stages += [
-            Stage(f"balance:fold{k}", scen, {"derived": derived}, asdict(b_cfg),
-                  lambda b_cfg=b_cfg, scen=scen: balance(derived, scen, b_cfg),
-                  check=out(scen, "balance", "scenarios table")),
-            Stage(f"window:fold{k}", win, {"derived": derived, "scenarios": scen}, asdict(w_cfg),
-                  lambda scen=scen, win=win: window(derived, scen, win, w_cfg),
-                  check=out(win, "window", "windows file")),
-        ]
+        for p in sets:
+            bp = b_cfg if not p else replace(b_cfg, protocol=schema.PROTOCOL_CSLSTM,
+                                             cslstm_split=schema.CSLSTM_SPLIT_GROUPS)
+            scen, win = fd / f"scenarios{p}.parquet", fd / f"windows{p}.parquet"
+            fold_windows[p].append(win)
+            stages += [
+                Stage(f"balance:fold{k}{p}", scen, {"derived": derived}, asdict(bp),
+                      lambda bp=bp, scen=scen: balance(derived, scen, bp),
+                      check=out(scen, "balance", "scenarios table")),
+                Stage(f"window:fold{k}{p}", win, {"derived": derived, "scenarios": scen}, asdict(w_cfg),
+                      lambda scen=scen, win=win: window(derived, scen, win, w_cfg),
+                      check=out(win, "window", "windows file")),
+            ]
+        win, train_win = fold_windows[""][k], fold_windows[sets[-1]][k]
         m_stages, paths = model_stages(cfg.models, win, fd / "runs", fd / "predictions", cfg.train, f":fold{k}",
-                                       cfg.seeds)
+                                       cfg.seeds, train_windows=train_win)
         stages += m_stages
         for n, pth in zip(names, paths):
-            fold_preds[n].append(pth)
-        if cfg.val_report:
-            v_stages, paths = predict_stages(cfg.models, win, fd / "runs", fd / "predictions_val", seeds, "val",
-                                             f":fold{k}")
-            stages += v_stages
-            for n, pth in zip(names, paths):
-                val_preds[n].append(pth)
+            preds["", "test"][n].append(pth)
+        for p in sets:
+            for split in ("test", "val")[:1 + cfg.val_report]:
+                if (p, split) == ("", "test"):
+                    continue
+                tag = p + ("" if split == "test" else "_val")
+                v_stages, paths = predict_stages(cfg.models, fold_windows[p][k], fd / "runs", fd / f"predictions{tag}",
+                                                 seeds, split, f":fold{k}{p}")
+                stages += v_stages
+                for n, pth in zip(names, paths):
+                    preds[p, split][n].append(pth)
     trained = [(k, wd / f"fold{k}" / "runs" / n) for k in range(cfg.folds) for n, _, s in named if s is not None]
-    for split, preds, tag in (("test", fold_preds, ""), ("val", val_preds, "_val"))[:1 + cfg.val_report]:
-        stages += _scored(wd, split, tag, fold_windows, preds, cfg.models, out,
-                          (lambda: _selected_on_val(fold_windows, trained)) if split == "val" else None)
+    train_windows = fold_windows[sets[-1]]  # what the runs picked their epochs on
+    for p in sets:
+        for split in ("test", "val")[:1 + cfg.val_report]:
+            stages += _scored(wd, split, p + ("" if split == "test" else "_val"), fold_windows[p], preds[p, split],
+                              cfg.models, out, (lambda: _selected_on_val(train_windows, trained))
+                              if split == "val" else None, windows_name=f"{split}_windows{p}.parquet")
     return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
 
 
 def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds: dict[str, list[Path]],
-            models: tuple[str, ...], out, flattered=None) -> list[Stage]:
-    """Stages that merge the folds' ``split`` windows and predictions and evaluate them: ``<split>_windows.parquet``,
-    ``predictions<tag>/``, ``report<tag>/``. ``flattered()``: runs to name as having picked their epoch on
-    the scored windows."""
+            models: tuple[str, ...], out, flattered=None, windows_name: str | None = None) -> list[Stage]:
+    """Stages that merge the folds' ``split`` windows and predictions and evaluate them: ``windows_name``
+    (default ``<split>_windows.parquet``), ``predictions<tag>/``, ``report<tag>/``. ``flattered()``: runs to
+    name as having picked their epoch on the scored windows."""
     from xtrack.pipeline.evaluate import evaluate
 
-    windows = wd / f"{split}_windows.parquet"
+    windows = wd / (windows_name or f"{split}_windows.parquet")
     stages = [Stage(f"merge:windows{tag}", windows, {f"fold{k}": p for k, p in enumerate(fold_windows)}, {},
                     lambda: _merge_windows(fold_windows, windows, split), check=out(windows, "window", "windows file"))]
     merged: list[Path] = []

@@ -122,21 +122,24 @@ def model_names(models: tuple[str, ...], seeds: tuple[int, ...]) -> list[tuple[s
 
 
 def model_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Path, train_cfg: TrainConfig,
-                 suffix: str = "", seeds: tuple[int, ...] | None = None) -> tuple[list[Stage], list[Path]]:
-    """train + predict (test split) stages of every model (and seed: ``seeds`` default the train config's
-    own), predictions at ``preds/<name>.parquet``."""
+                 suffix: str = "", seeds: tuple[int, ...] | None = None, train_windows: Path | None = None
+                 ) -> tuple[list[Stage], list[Path]]:
+    """train + predict (test split of ``windows``) stages of every model (and seed: ``seeds`` default the
+    train config's own), predictions at ``preds/<name>.parquet``; the learned models train on
+    ``train_windows`` (default ``windows``: e.g. the literature's samples, scored on the paper's windows)."""
     from xtrack.pipeline.train import train
 
     stages: list[Stage] = []
     pred_paths: list[Path] = []
+    fit_on = windows if train_windows is None else train_windows
     for name, m, seed in model_names(models, seeds or (train_cfg.seed,)):
         pred = preds / f"{name}.parquet"
         pred_paths.append(pred)
         if seed is not None:
             run_dir = runs / name
             tc = replace(train_cfg, model=m, seed=seed)
-            stages.append(Stage(f"train:{name}{suffix}", run_dir, {"windows": windows}, asdict(tc),
-                                lambda tc=tc, run_dir=run_dir: train(windows, run_dir, tc,
+            stages.append(Stage(f"train:{name}{suffix}", run_dir, {"windows": fit_on}, asdict(tc),
+                                lambda tc=tc, run_dir=run_dir: train(fit_on, run_dir, tc,
                                                                      progress=sys.stderr.isatty()),
                                 is_dir=True, check=lambda tc=tc, run_dir=run_dir: _check_train(tc, run_dir)))
         stages.append(_predict_stage(name, m, seed, windows, runs, pred, "test", suffix))
