@@ -11,6 +11,7 @@ in Xiaoyu006/SATP-with-GNN ``stp_data_pre.py``):
     "xy"    [x - x_target(t0), y - y_target(t0)] / POSITION_SCALE_M          (the references: x, y only)
     "xyva"  the same plus speed and a_lon, standardised with the model's fitted ``traj_mean`` / ``traj_std``
             (MHA-LSTM's "+f" variant adds such motion features)
+    "xy-ft" [x - x_target(t0), y - y_target(t0)] in feet, unscaled: exactly the references' input
 
 The references feed raw feet (hundreds at the far end of the grid); a fixed division (25 m along the road,
 4 m across) keeps the first layer out of saturation without fitting anything. Samples outside the mask are
@@ -30,6 +31,9 @@ output ``raw`` (B, ..., T_f, 2) is read as a standardised mean velocity over [t0
 
 with p0, v0, h0 = ``init_state``'s position, speed and heading and t_k = k * dt. Both are an affine map of
 the references' linear output, so the model class is theirs; what changes is where training starts.
+"feet" is the references' own reading, kept to check an implementation against its public code on the
+same samples (presets ``*-ref``): xy_k = p0 + FT_M * raw_k, the displacement in feet straight from the
+linear layer (sigmas in feet too), so an untrained model stands still.
 """
 
 from __future__ import annotations
@@ -41,10 +45,10 @@ from torch import nn
 
 from xtrack.model.base import TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import GRID_CELLS, GRID_COLS, GRID_ROWS
+from xtrack.model.constants import FT_M, GRID_CELLS, GRID_COLS, GRID_ROWS
 
-INPUTS = {"xy": 2, "xyva": 4}
-OUTPUTS = ("displacement", "cv")
+INPUTS = {"xy": 2, "xyva": 4, "xy-ft": 2}
+OUTPUTS = ("displacement", "cv", "feet")
 #: metres per unit of relative position input (along the road, across it)
 POSITION_SCALE_M = (25.0, 4.0)
 
@@ -62,7 +66,7 @@ def step_times(batch: WindowBatch) -> torch.Tensor:
 def anchor(batch: WindowBatch, output: str) -> torch.Tensor:
     """(B, T_f, 2) the trajectory the output is relative to: p0 ("displacement") or constant velocity ("cv")."""
     p0 = batch.init_state[:, None, :2]
-    if output == "displacement":
+    if output in ("displacement", "feet"):
         return p0.expand(-1, batch.t_fut, -1)
     v, h = batch.init_state[:, 2], batch.init_state[:, 3]
     vel = torch.stack((v * torch.cos(h), v * torch.sin(h)), -1)  # (B, 2) m/s
@@ -87,7 +91,8 @@ class BaselineModel(TrajectoryModel):
         check_choice("inputs", inputs, INPUTS)
         check_choice("output", output, OUTPUTS)
         self.inputs, self.output = inputs, output
-        self.register_buffer("pos_scale", torch.tensor(POSITION_SCALE_M), persistent=False)
+        scale = (FT_M, FT_M) if inputs == "xy-ft" else POSITION_SCALE_M
+        self.register_buffer("pos_scale", torch.tensor(scale), persistent=False)
         self.register_buffer("out_mean", torch.zeros(2))
         self.register_buffer("out_std", torch.ones(2))
 
@@ -98,7 +103,7 @@ class BaselineModel(TrajectoryModel):
     @torch.no_grad()
     def fit_normalization(self, batch: WindowBatch) -> None:
         super().fit_normalization(batch)
-        if batch.batch_size > 1:
+        if batch.batch_size > 1 and self.output != "feet":  # the references' output fits nothing
             r = (batch.fut_xy - anchor(batch, self.output)) / step_times(batch)[None, :, None]  # (B, T_f, 2)
             r = r.reshape(-1, 2) if batch.fut_mask is None else r[batch.fut_mask]  # existing steps only
             self.out_mean.copy_(r.mean(0))
@@ -112,12 +117,16 @@ class BaselineModel(TrajectoryModel):
         return rel * mask[..., None].to(rel.dtype)
 
     def scale(self, batch: WindowBatch) -> torch.Tensor:
-        """(T_f, 2) metres per unit of raw output at each step (t_k * std)."""
+        """(T_f, 2) metres per unit of raw output at each step (t_k * std; FT_M for "feet")."""
+        if self.output == "feet":
+            return self.out_std.new_full((batch.t_fut, 2), FT_M)
         return step_times(batch)[:, None] * self.out_std
 
     def positions(self, raw: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """raw (B, [M,] T_f, 2) linear output -> positions (B, [M,] T_f, 2) m (see the module docstring)."""
-        base = anchor(batch, self.output) + step_times(batch)[None, :, None] * self.out_mean
+        base = anchor(batch, self.output)
+        if self.output != "feet":
+            base = base + step_times(batch)[None, :, None] * self.out_mean
         if raw.dim() == 4:
             base = base[:, None]
         return base + raw * self.scale(batch)

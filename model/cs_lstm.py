@@ -51,7 +51,10 @@ Where this code departs from the reference, and why:
     in checkpoints and a resumed run continues the schedule.
 
 Presets: ``cs-lstm`` = the reference (output "displacement", its recipe); ``cs-lstm-cv`` = the output
-anchored on constant velocity, the same recipe. The recipe is the reference's in optimiser steps
+anchored on constant velocity, the same recipe; ``cs-lstm-ref`` = the reference's own input and output
+(relative positions in feet, unscaled; the displacement in feet straight from the linear layer, so an
+untrained model stands still), the same recipe: the implementation checked against the public code on the
+same ``.mat`` samples (docs/results.md), not a model to use. The recipe is the reference's in optimiser steps
 (``RECIPES``): with its 8 epochs as passes, US-101's cross-validation folds (300-2300 training windows) got
 24-150 steps, too few to learn highway displacements from standing still or from the mean motion
 (docs/results.md has the figures of that recipe).
@@ -86,7 +89,7 @@ ARCH = "cs-lstm"
 class CSLSTMConfig:
     """Layer sizes follow the reference code's defaults.
 
-    inputs / output: see ``model.baseline_parts`` ("xy" | "xyva"; "displacement" | "cv").
+    inputs / output: see ``model.baseline_parts`` ("xy" | "xyva" | "xy-ft"; "displacement" | "cv" | "feet").
     pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (reference: 5).
     pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
         (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start).
@@ -108,7 +111,8 @@ class CSLSTMConfig:
 
 
 _REF = CSLSTMConfig()
-PRESETS: dict[str, CSLSTMConfig] = {ARCH: _REF, "cs-lstm-cv": replace(_REF, output="cv")}
+PRESETS: dict[str, CSLSTMConfig] = {ARCH: _REF, "cs-lstm-cv": replace(_REF, output="cv"),
+                                    "cs-lstm-ref": replace(_REF, inputs="xy-ft", output="feet")}
 #: the reference ``train.py`` (Adam lr 1e-3, batch 128, clip 10, 5 MSE + 3 NLL epochs) with each epoch a
 #: fixed number of optimiser steps (``TrainRecipe.epoch_steps``), so a small data set gets updates, not
 #: passes. The reference's epochs are ~46,000 steps each on NGSIM's ~5.9 M training samples (~370,000 in

@@ -144,6 +144,25 @@ def test_untrained_output_starts_at_the_fitted_motion(output, batch):
     assert torch.allclose(model.positions(one, batch) - expect, t[None, :, None] * model.out_std, atol=1e-5)
 
 
+def test_reference_reading_is_feet_from_the_t0_position(batch):
+    """cs-lstm-ref reads the linear output as the public code does: the displacement in feet from the t0
+    position (zero output stands still, whatever was fitted), sigmas in feet, inputs the relative positions
+    in feet."""
+    from xtrack.model.constants import FT_M
+
+    model = cs_lstm.build(cs_lstm.PRESETS["cs-lstm-ref"])
+    model.fit_normalization(batch)
+    p0 = batch.init_state[:, None, :2].expand(-1, batch.t_fut, -1)
+    zero = torch.zeros(batch.batch_size, batch.t_fut, 2)
+    assert torch.equal(model.positions(zero, batch), p0)
+    raw = torch.tensor([100.0, -3.0]).expand_as(zero)  # 100 ft ahead, 3 ft to the left
+    assert torch.allclose(model.positions(raw, batch) - p0, torch.tensor([30.48, -0.9144]), atol=1e-4)
+    assert torch.allclose(model.scale(batch), torch.full((batch.t_fut, 2), FT_M))
+    x = model.features(batch.hist_traj[:, :1], batch.hist_mask[:, :1], batch)[:, 0]  # (B, T_h, 2) ft
+    rel = (batch.hist_traj[:, 0, :, :2] - batch.init_state[:, None, :2]) / FT_M
+    assert torch.allclose(x, rel * batch.hist_mask[:, 0, :, None], atol=1e-3)
+
+
 @pytest.mark.parametrize("name", ["cs-lstm", "two-channel-cv", "mha-lstm"])
 def test_deterministic(name, batch):
     """Same seed -> identical outputs, and identical losses after a few Adam steps."""

@@ -29,7 +29,10 @@ LR = 3e-3
 STEPS = {"cs-lstm": 150, "two-channel": 250, "mha-lstm": 150, "cs-lstm-cv": 100, "two-channel-cv": 100,
          "mha-lstm-cv": 100, "wsip": 150, "wsip-cv": 100}
 DEFAULT_STEPS = 50
-LEARNED = preset_names()
+#: every learned preset but the ``-ref`` ones: they keep a reference code's own output (the displacement in
+#: feet from a linear layer, an untrained model stands still), which needs thousands of updates to reach
+#: highway displacements; they exist to check an implementation against its public code (docs/results.md)
+LEARNED = [n for n in preset_names() if not n.endswith("-ref")]
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
