@@ -4,12 +4,46 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import sys
 import time
 
 import typer
 
 from xtrack.pipeline.errors import REPORT_GRACE_S, InputError, reports_errors
+
+
+def _plain_help() -> None:
+    """Help as people write it (typer 0.29's own rendering reads ``xtrack train [OPTIONS] {windows}`` and
+    ``--help <bool>``): an argument is ``WINDOWS`` in the usage line (``[NAME]`` when optional, ``NAME...``
+    when repeatable) and a flag, which takes no value, shows no type. Applied once, to typer's parameter
+    classes; a typer without these hooks keeps its own rendering (``tests/test_cli_streams.py`` checks it).
+    Types read ``<path>``, ``<int>``, ``<float>`` (a repeatable option says so in its help)."""
+    from typer import core
+
+    def usage_name(arg) -> str:
+        name = (arg.metavar or arg.name or "").upper()
+        name = name if arg.required else f"[{name}]"
+        return name + ("..." if arg.nargs != 1 else "")
+
+    def readable(shown):  # "<list[Path]>" -> "<path>" (repeatability is in the help), "<int range>" -> "<int>"
+        if not isinstance(shown, str):
+            return shown
+        shown = re.sub(r"^<list\[(\w+)\]>$", lambda m: f"<{m.group(1).lower()}>", shown)
+        return shown.replace(" range>", ">")
+
+    def wrap(cls, flags: bool):
+        own = cls.display_type_rich
+        cls.display_type_rich = lambda p, ctx: None if flags and getattr(p, "is_flag", False) else readable(own(p, ctx))
+
+    if hasattr(core.TyperArgument, "_usage_display_name"):
+        core.TyperArgument._usage_display_name = usage_name
+    for cls, flags in ((core.TyperOption, True), (core.TyperArgument, False)):
+        if hasattr(cls, "display_type_rich"):
+            wrap(cls, flags)
+
+
+_plain_help()
 
 app = typer.Typer(
     name="xtrack",

@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -62,7 +61,4 @@ def ingest_cmd(
 
     fmt = fmt.lower()
     stats = ingest(sources, fmt, out, workers=workers, location=location, vtypes=vtypes, net=net)
-    print(
-        f"ingest {fmt}: {stats['rows']} rows, {stats['tracks']} tracks, {stats['recordings']} recording(s) -> {out}",
-        file=sys.stderr,
-    )
+    typer.echo(f"{out}: {stats['rows']} rows, {stats['tracks']} tracks, {stats['recordings']} recording(s) ({fmt})")

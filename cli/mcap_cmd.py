@@ -5,7 +5,6 @@ The file layout is documented in ``pipeline.mcap_layout``; ``xtrack ingest --for
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -50,7 +49,4 @@ def export_mcap_cmd(
     write_mcap(df, recs, out, predictions=pred, source=tracks)
     n_rec = df[S.RECORDING_ID].n_unique()
     n_pred = 0 if pred is None else pred.select(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME).n_unique()
-    print(
-        f"export-mcap: {df.height} rows, {n_rec} recording(s), {n_pred} prediction(s) -> {out}",
-        file=sys.stderr,
-    )
+    typer.echo(f"{out}: {df.height} rows, {n_rec} recording(s), {n_pred} prediction(s)")

@@ -1,5 +1,7 @@
 """``xtrack derive``, ``xtrack balance``, ``xtrack window``: thin wrappers over ``pipeline.derive``,
-``pipeline.balance`` and ``pipeline.window`` (parse options, build the frozen config, call one function)."""
+``pipeline.balance`` and ``pipeline.window`` (parse options, build the frozen config, call one function).
+
+Like every command: the result (what was written) on stdout, progress and diagnostics on stderr."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import typer
 from xtrack.cli.app import app, guarded
 from xtrack.pipeline.balance import BalanceConfig, balance, parse_ratio
 from xtrack.pipeline.derive import DeriveConfig, derive
+from xtrack.pipeline.io import num_rows
 from xtrack.pipeline.window import WindowConfig, window
 
 _DERIVE, _BAL, _WIN = DeriveConfig(), BalanceConfig(), WindowConfig()
@@ -41,8 +44,9 @@ def derive_cmd(
     workers: Workers = 1,
 ) -> None:
     """Smooth positions per track segment (Savitzky-Golay) and add speed, heading, a_lon, yaw rate."""
-    derive(tracks, out, replace(_DERIVE, window_s=window_s, polyorder=polyorder, standstill_mps=standstill_mps),
-           workers=workers)
+    report = derive(tracks, out, replace(_DERIVE, window_s=window_s, polyorder=polyorder,
+                                         standstill_mps=standstill_mps), workers=workers)
+    typer.echo(f"{out}: {report['total']['rows']} rows, {report['total']['segments']} track segments")
 
 
 @app.command("balance")
@@ -74,7 +78,9 @@ def balance_cmd(
         ratio=parse_ratio(ratio, "--ratio"), balance=not no_balance, split=parse_ratio(split, "--split"),
         folds=folds, fold=fold, balance_train=balance_train,
     )
-    balance(derived, out, cfg, workers=workers)
+    counts = balance(derived, out, cfg, workers=workers)["counts"]
+    per_split = ", ".join(f"{s} {sum(counts[s].values())}" for s in counts)
+    typer.echo(f"{out}: {sum(sum(c.values()) for c in counts.values())} scenarios ({per_split})")
 
 
 class Neighbours(str, Enum):
@@ -96,3 +102,4 @@ def window_cmd(
 ) -> None:
     """Cut model-ready fixed-size windows (local frame, 9 slots, social grid) for every scenario."""
     window(derived, scenarios, out, WindowConfig(rate_hz=rate_hz, neighbours=neighbours.value), workers=workers)
+    typer.echo(f"{out}: {num_rows(out)} windows")

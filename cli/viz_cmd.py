@@ -66,14 +66,14 @@ def viz(
     cfg = replace(VizConfig(), sidecars=not no_sidecars, **{k: v for k, v in given.items() if v is not None})
     scene = load_scene(windows, list(predictions or []), attention=list(attention or []), tracks=tracks, cfg=cfg)
     counts = write_recording(scene, out)
-    print(
-        f"wrote {out}: {counts['windows']} scenario(s) of recording {scene.recording.recording_id}, "
+    typer.echo(
+        f"{out}: {counts['windows']} scenario(s) of recording {scene.recording.recording_id}, "
         f"{counts['vehicles']} vehicles, models: {', '.join(counts['models']) or 'none'}"
         + (f", attention: {', '.join(counts['attention_models'])}" if counts["attention_targets"] else "")
     )
     exe = _viewer()
     if spawn and _has_display() and exe:
         subprocess.Popen([exe, str(out)], start_new_session=True)  # detached: the CLI returns at once
-        print("opened the Rerun viewer")
+        print("opened the Rerun viewer", file=sys.stderr)
     elif spawn:
-        print(f"no display (DISPLAY / WAYLAND_DISPLAY unset): saved {out}; open it with `rerun {out}`")
+        print(f"no display (DISPLAY / WAYLAND_DISPLAY unset): open the recording with `rerun {out}`", file=sys.stderr)

@@ -239,6 +239,23 @@ def _seed_spread(models: list[dict]) -> dict:
     return out
 
 
+def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
+    """{model: the ``time_cap`` record its run left} for the models whose training the wall-clock cap ended
+    (``pipeline.train``; carried in the predictions' metadata by ``predict``)."""
+    out = {}
+    for p in pred_paths:
+        meta = io.read_meta(p)
+        src = meta.get("source")
+        cap = src.get("time_cap") if isinstance(src, dict) else None
+        if cap and meta.get("model"):
+            out[str(meta["model"])] = cap
+    return out
+
+
+#: marks a model whose training the wall-clock cap ended, in every table of metrics.md
+TIME_CAP_MARK = " (time-capped)"
+
+
 def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
     from xtrack.pipeline.windows import load_windows
@@ -305,6 +322,10 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
         window_sets[name] = rows
     for m in models:
         m.update(_intervals(values, window_sets, BOOTSTRAP_SEED)[m["model"]])
+    caps = _time_caps(pred_paths)
+    for m in models:
+        if m["model"] in caps:
+            m["time_cap"] = caps[m["model"]]
     spread = _seed_spread(models)
     sets = list(window_sets.values())
     same = all(len(s) == len(sets[0]) and np.array_equal(s, sets[0]) for s in sets)
@@ -345,7 +366,10 @@ def _ci(v) -> str:
 def render_markdown(report: dict) -> str:
     """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
     bootstrap intervals (table D) of the metrics that have them."""
-    ms = report["models"]
+    from xtrack.pipeline.train_config import time_cap_text
+
+    capped = [m for m in report["models"] if m.get("time_cap")]
+    ms = [dict(m, model=m["model"] + TIME_CAP_MARK) if m.get("time_cap") else m for m in report["models"]]
     names = [m["model"] for m in ms]
     parts = []
     for tkey, (title, layout) in TABLES.items():
@@ -399,6 +423,7 @@ def render_markdown(report: dict) -> str:
         parts.append(f"## Table F: spread over training seeds (each seed scored on the same windows)\n\n"
                      f"{md_table(head, rows)}\n")
     note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
+    note += "".join(f"\n**Warning:** {m['model']}{TIME_CAP_MARK}: {time_cap_text(m['time_cap'])}.\n" for m in capped)
     return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
 
 

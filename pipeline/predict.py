@@ -61,12 +61,33 @@ def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict]:
     if source in BASELINES and not p.exists():
         return PhysicsBaseline(source), source, {"baseline": source}
     if not p.exists() and source != PRETRAINED:
-        raise InputError(source, f"neither a run directory nor a physics baseline ({', '.join(BASELINES)})")
+        from xtrack.model.registry import preset_names
+
+        what = "a model preset, not a trained run" if source in preset_names() else "no such run, checkpoint or model"
+        raise InputError(source, f"{what}: predict takes a run directory or .pt checkpoint of a trained preset "
+                                 f"({', '.join(preset_names())}: `xtrack train WINDOWS --model NAME --out "
+                                 f"runs/NAME`), {PRETRAINED!r} (the shipped model) or a physics baseline "
+                                 f"({', '.join(BASELINES)})")
     ck_path = resolve_run(source)
     ck = load_checkpoint(ck_path)
     model = model_from_checkpoint(ck, ck_path)
     name = PRETRAINED if source == PRETRAINED else (p.resolve().name if p.is_dir() else p.stem)
-    return model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0))}
+    cap = _time_cap(p) if p.is_dir() else None
+    return model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0)),
+                         **({"time_cap": cap} if cap else {})}
+
+
+def _time_cap(run_dir: Path) -> dict | None:
+    """The run's ``time_cap`` record (``pipeline.train``: the wall-clock cap ended its training), or None.
+    Carried into the predictions' metadata so that ``evaluate`` marks the model's rows."""
+    import json
+
+    from xtrack.pipeline.train import CONFIG_FILE
+
+    try:
+        return json.loads((run_dir / CONFIG_FILE).read_text()).get("time_cap")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def fut_frames_matrix(index: pl.DataFrame, t_fut: int) -> np.ndarray:

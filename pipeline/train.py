@@ -62,6 +62,8 @@ from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
     FIXED_ON_RESUME,
     TrainConfig,
     TrainRuntime,
+    time_cap,
+    time_cap_text,
 )
 
 METRICS_FILE = "metrics.parquet"
@@ -202,13 +204,14 @@ def train(
         val_b, val_name = train_b, "train"
     select_last = val_b.batch_size < cfg.min_val_windows
     if select_last and rank == 0:
+        # (what this means, not what will happen: a wall-clock cap may still end the run early, and says so)
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
-              f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
+              f"pick an epoch: no early stopping, best.pt is the last epoch trained", file=sys.stderr)
     if from_recipe and init_ck is not None and rank == 0:
         print(f"{cfg.model}: starting from the weights of --init {cfg.init} (the preset's recipe; --init none "
               f"trains from a random start)", file=sys.stderr)
 
-    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
+    bar = progress_bar(extra=("loss {task.fields[loss]}",), enabled=progress and rank == 0, transient=False)
     with _kept_on_success(bar), distributed.process_group(worker, device):
         return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name, select_last,
                     init_ck, init_info, windows_hash, bar)
@@ -309,7 +312,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
     stop = "early_stopping" if bad >= cfg.patience else "epochs"
     epochs_run = 0
-    task = bar.add_task("train", total=n_batches, loss=float("nan"))
+    task = bar.add_task("train", total=n_batches, loss="-")  # "-" until the first mini-batch's loss
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
         if stop == "early_stopping":
             break
@@ -317,7 +320,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
 
         def on_step(i: int, lv: float) -> None:
-            bar.update(task, completed=i, loss=lv)
+            bar.update(task, completed=i, loss=f"{lv:.4f}")
 
         if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
             model.set_epoch(epoch - 1)
@@ -339,8 +342,9 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             best_ade, best_epoch, bad = v_ade, epoch, 0
         else:
             bad += 1
-        if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
-            stop = "max_minutes"
+        if timed_out or (epoch < cfg.epochs and deadline is not None
+                         and any_rank(time.monotonic() > deadline, world)):
+            stop = "max_minutes"  # (a cap passed after the last epoch ended nothing)
         elif bad >= cfg.patience:
             stop = "early_stopping"
         if writer:
@@ -358,6 +362,11 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             save_checkpoint(ck, out / LAST)
             _write_metrics(history, out, meta)
         if stop == "max_minutes":
+            if writer:
+                record["time_cap"] = time_cap(cfg, epoch, int(sched.last_epoch), total_steps)
+                _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
+                print(f"warning: {out}: {time_cap_text(record['time_cap'])}; best.pt is epoch {best_epoch}"
+                      + (" (the last trained)" if select_last else ""), file=sys.stderr)
             break
     return {"epochs_run": epochs_run, "epoch": history[-1][EPOCH] if history else start_epoch,
             "best_epoch": best_epoch, "best_val_ade": best_ade, "stop_reason": stop, "out": str(out)}

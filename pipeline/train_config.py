@@ -142,3 +142,15 @@ class TrainRuntime:
 FIXED_ON_RESUME = ("model", "seed", "modes", "mode_kind", *[f for f in RECIPE_FIELDS if f != "epochs"])
 
 
+def time_cap(cfg: TrainConfig, epoch: int, steps: int, planned_steps: int) -> dict:
+    """The ``time_cap`` record of ``train_config.json`` for a run the wall-clock cap ended in ``epoch`` after
+    ``steps`` optimiser steps in all (``cfg.epochs`` epochs, ``planned_steps`` steps planned)."""
+    return {"max_minutes": cfg.max_minutes, "epoch": epoch, "epochs": cfg.epochs, "steps": steps,
+            "planned_steps": planned_steps}
+
+
+def time_cap_text(cap: dict) -> str:
+    """One line on a ``time_cap`` record, e.g. for the run's warning and the report's footnote."""
+    return (f"the wall-clock cap (max_minutes {cap['max_minutes']:g}) stopped training at epoch {cap['epoch']} "
+            f"of {cap['epochs']} (step {cap['steps']} of {cap['planned_steps']}), so the result depends on "
+            "this machine's speed")

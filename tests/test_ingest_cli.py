@@ -46,7 +46,7 @@ def test_good_run(tmp_path):
     out = tmp_path / "tracks.parquet"
     res = runner.invoke(app, ["ingest", str(DATA), "--format", "highd", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "11 rows, 4 tracks, 2 recording(s)" in res.stderr
+    assert "11 rows, 4 tracks, 2 recording(s)" in res.stdout  # the result on stdout (README: output streams)
     df, meta = read_parquet(out)
     assert df.height == 11 and sorted(meta["recordings"]) == ["07", "08"]
 

@@ -264,14 +264,53 @@ def test_resume_on_another_windows_file_needs_allow_other_data(data, run_a, tmp_
     assert torch.load(run / "last.pt", weights_only=True)["epoch"] == 2
 
 
-def test_max_minutes_stops_cleanly(data):
+def test_max_minutes_stops_cleanly_says_so_records_it_and_the_report_marks_it(data):
+    """A run the wall-clock cap ends: one line on stderr with the epoch reached of the planned ones, a
+    ``time_cap`` record in train_config.json, carried by predict into the predictions and marked in every
+    table of the report; the few-validation-windows warning says only what is true of such a run."""
     out = data["dir"] / "runs" / "short"
+    # 10 val windows < --min-val-windows 50: no early stopping, best.pt = the last epoch trained
     r = _ok(["train", data["windows"], "--model", MODEL, "--out", out, "--epochs", 5, "--batch-size", 4,
-             "--max-minutes", 0, "--device", "cpu"])
+             "--max-minutes", 0, "--min-val-windows", 50, "--device", "cpu"])
     assert "max_minutes" in r.stdout
     ck = torch.load(out / "last.pt", weights_only=True)
     assert ck["epoch"] == 1 and ck["stop_reason"] == "max_minutes"
     assert (out / "best.pt").exists()
+    few = [ln for ln in r.stderr.splitlines() if "too few to pick an epoch" in ln]
+    assert len(few) == 1 and "10 val windows (< 50)" in few[0] and "best.pt is the last epoch trained" in few[0]
+    assert "all 5 epochs" not in r.stderr  # the old warning promised epochs the cap then did not train
+    capped = [ln for ln in r.stderr.splitlines() if "wall-clock cap" in ln]
+    # the cap (0 minutes) is checked before every mini-batch but the first: epoch 1 ran 1 of its 7 steps
+    assert capped == [f"warning: {out}: the wall-clock cap (max_minutes 0) stopped training at epoch 1 of 5 "
+                      "(step 1 of 35), so the result depends on this machine's speed; best.pt is epoch 1 (the "
+                      "last trained)"]
+    rec = json.loads((out / "train_config.json").read_text())
+    assert rec["time_cap"] == {"max_minutes": 0.0, "epoch": 1, "epochs": 5, "steps": 1, "planned_steps": 35}
+
+    pred = data["dir"] / "pred_short.parquet"
+    _ok(["predict", out, data["windows"], "--out", pred])
+    assert io.read_meta(pred)["source"]["time_cap"] == rec["time_cap"]
+    _ok(["predict", "cv", data["windows"], "--out", data["dir"] / "pred_cv_short.parquet"])
+    rep = data["dir"] / "rep_short"
+    r = _ok(["evaluate", pred, data["dir"] / "pred_cv_short.parquet", "--windows", data["windows"], "--out", rep])
+    rows = {m["model"]: m for m in json.loads((rep / "metrics.json").read_text())["models"]}
+    assert rows["short"]["time_cap"] == rec["time_cap"] and "time_cap" not in rows["cv"]
+    md = (rep / "metrics.md").read_text()
+    assert r.stdout.strip() == md.strip()
+    assert md.count("**Warning:** short (time-capped): the wall-clock cap (max_minutes 0) stopped training at "
+                    "epoch 1 of 5") == 1
+    table_b = md.split("## Table B")[1].split("##")[0]
+    assert "| short (time-capped) |" in table_b and "| cv |" in table_b and "| short |" not in table_b
+
+
+def test_a_cap_that_passes_after_the_last_epoch_stops_nothing(data):
+    """The cap is checked between epochs too; one that passes after the last epoch ended nothing, so the
+    run records no time cap."""
+    out = data["dir"] / "runs" / "fits"
+    r = _ok(["train", data["windows"], "--model", MODEL, "--out", out, "--epochs", 1, "--batch-size", 32,
+             "--max-minutes", 0, "--device", "cpu"])  # one epoch of one step: the cap is never checked inside
+    assert "wall-clock cap" not in r.stderr and "stop: epochs" in r.stdout
+    assert "time_cap" not in json.loads((out / "train_config.json").read_text())
 
 
 def test_bad_inputs_exit_2_and_write_nothing(data, run_a):
@@ -280,8 +319,13 @@ def test_bad_inputs_exit_2_and_write_nothing(data, run_a):
     _fails(["train", w, "--model", "no-such-model", "--out", d / "runs" / "bad"], "unknown model preset", d / "runs" / "bad")
     _fails(["train", w, "--out", d / "runs" / "nores", "--resume"], "nothing to resume", d / "runs" / "nores")
     _fails(["train", d / "missing.parquet", "--out", d / "runs" / "nofile"], "file not found", d / "runs" / "nofile")
-    _fails(["predict", d / "no_such_run", w, "--out", d / "p_bad.parquet"], "neither a run directory",
-           d / "p_bad.parquet")
+    r = _fails(["predict", d / "no_such_run", w, "--out", d / "p_bad.parquet"], "no such run, checkpoint or model",
+               d / "p_bad.parquet")
+    # every valid source is named: the presets (to train first), the shipped model, the physics baselines
+    words = set(r.stderr.replace("(", " ").replace(")", " ").replace(",", " ").replace(":", " ").split())
+    assert {"x-track", "x-traj", "cs-lstm", "x-track-ctx", "'pretrained'", "cv", "ca", "ctra"} <= words
+    r = _fails(["predict", "x-track", w, "--out", d / "p_bad.parquet"], "x-track: a model preset, not a trained run",
+               d / "p_bad.parquet")
     (d / "empty_run").mkdir()
     _fails(["predict", d / "empty_run", w, "--out", d / "p_bad.parquet"], "best.pt missing", d / "p_bad.parquet")
     # predictions for windows that are not in the windows file

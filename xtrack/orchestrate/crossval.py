@@ -175,8 +175,7 @@ def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds
     report = wd / f"report{tag}"
 
     def _eval() -> None:
-        _, md = evaluate(merged, windows, report)
-        print(md)
+        evaluate(merged, windows, report)  # (the CLI prints the test report once, when everything ran)
         for line in flattered() if flattered else []:
             print(f"note: {line}: it picked its epoch on these validation windows, so this report flatters it "
                   "(--min-val-windows above every validation fold's size trains all epochs)", file=sys.stderr)

@@ -215,7 +215,7 @@ def plan(cfg: RunConfig) -> list[Stage]:
     stages += m_stages
     stages.append(Stage("evaluate", p["report"], {"windows": p["windows"]} | {m: q for m, q in zip(cfg.models, pred_paths)},
                         {"models": list(cfg.models)},
-                        lambda: _evaluate(evaluate, pred_paths, p["windows"], p["report"]), is_dir=True,
+                        lambda: evaluate(pred_paths, p["windows"], p["report"]), is_dir=True,
                         check=lambda: check_evaluate(p["report"])))
     # Learned models that return attention write it beside their predictions; models without attention
     # (physics baselines, CS-LSTM) write none, and a missing sidecar is an absent optional input.
@@ -226,11 +226,6 @@ def plan(cfg: RunConfig) -> list[Stage]:
                                      cfg.viz_scenarios),
                         check=lambda: check_viz(p["viz"], inputs=sources)))
     return stages
-
-
-def _evaluate(evaluate, pred_paths, windows, out) -> None:
-    _, md = evaluate(pred_paths, windows, out)
-    print(md)
 
 
 def _viz(windows: Path, preds: list[Path], attention: list[Path], tracks: Path, out: Path, n: int) -> None:
@@ -258,17 +253,20 @@ def run(cfg: RunConfig) -> dict[str, str]:
 @dataclass(frozen=True)
 class DemoConfig:
     """`xtrack demo`: a simulated highway of ``minutes`` (seed = the run's training seed), split into
-    ``segment_s`` time segments, every model trained for at most ``epochs`` epochs and ``max_minutes``
-    each (a safety net: the epoch limit normally ends training first; the whole demo stays within 10
-    minutes on 2 cores). ``min_epoch_steps`` 0: one pass over the train split per epoch, whatever the
-    recipe says (the x-track-ctx recipe's small-data rule would make 5 passes of the demo's ~800 train
-    windows, 5x the training time, and bring the time cap close enough to decide the result on a slow
-    machine)."""
+    ``segment_s`` time segments, every model trained for ``epochs`` epochs (fewer where early stopping
+    ends it), one pass over the train split each.
+
+    The budget is counted in epochs and optimiser steps, never in seconds, so the demo's table is the same
+    on a fast and on a loaded machine; it is chosen so that the whole demo takes about a minute and a half
+    on 2 idle cores (docs/benchmarks.md). ``max_minutes`` per model is only a safety net against a
+    machine far too slow to finish (a cap that ends a training says so, and the report marks the model).
+    ``min_epoch_steps`` 0: one pass per epoch, whatever the recipe says (the x-track-ctx recipe's
+    small-data rule would make 5 passes of the demo's ~800 train windows, 5x the training time)."""
 
     minutes: float = 10.0
     segment_s: float = 30.0
     epochs: int = 30
-    max_minutes: float = 3.0
+    max_minutes: float = 60.0
     min_epoch_steps: int = 0
 
 
