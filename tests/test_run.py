@@ -4,6 +4,7 @@ leaves earlier artifacts and removes later ones."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -40,6 +41,16 @@ def _stage_lines(output: str, tag: str) -> list[str]:
             if ln.startswith(f"[{tag}")]
 
 
+def _printed_once(res, md: Path) -> None:
+    """The report is printed once, on stdout (each of its tables once), and the stage lines on stderr."""
+    tables = re.findall(r"^## Table \w+", md.read_text(), re.M)
+    assert tables and len(set(tables)) == len(tables)
+    for t in tables:
+        assert res.stdout.count(t) == 1 and t not in res.stderr, (t, res.stdout)
+    assert "[run " not in res.stdout and "[skip]" not in res.stdout
+    assert res.stdout.rstrip().endswith(f"(open with: rerun {md.parent.parent / 'viz.rrd'})")
+
+
 def test_run_twice_skips_everything_and_a_source_change_reruns_from_ingest(highd_dir, tmp_path):
     src = tmp_path / "src"
     shutil.copytree(highd_dir, src)
@@ -57,11 +68,13 @@ def test_run_twice_skips_everything_and_a_source_change_reruns_from_ingest(highd
     ents = {c.entity_path for c in RrdReader(str(p["viz"])).stream().collect().stream()}
     assert any(e.startswith("/world/attention/") and e.endswith("/x-track/mean") for e in ents)
     report = json.loads((p["report"] / "metrics.json").read_text())
+    _printed_once(first, p["report"] / "metrics.md")
     ran = _stage_lines(first.output, "run ")
     assert ran[:4] == ["ingest", "derive", "balance", "window"]
 
     second = _run(src, wd)
     assert second.exit_code == 0, second.output
+    _printed_once(second, p["report"] / "metrics.md")  # a skipped evaluate still shows its report, once
     assert _stage_lines(second.output, "run ") == []
     skipped = _stage_lines(second.output, "skip")
     assert skipped[:4] == ["ingest", "derive", "balance", "window"]
