@@ -40,7 +40,11 @@ def viz(
     ] = None,
     recording: Annotated[str | None, typer.Option("--recording", help="recording id to show")] = None,
     scenarios: Annotated[
-        int | None, typer.Option("--scenarios", min=1, help="number of windows to show (default 20)")
+        int | None, typer.Option("--scenarios", min=1, help="number of windows to show, spread over vehicles "
+                                 "and maneuver classes (default 12)")
+    ] = None,
+    per_vehicle: Annotated[
+        int | None, typer.Option("--per-vehicle", min=1, help="windows of one vehicle at most (default 1)")
     ] = None,
     tracks: Annotated[
         Path | None, typer.Option("--tracks", help="tracks/derived.parquet: draw every vehicle of the time span")
@@ -52,8 +56,9 @@ def viz(
 ) -> None:
     """Write ONE Rerun recording: road, vehicles, predicted vs true futures, attention, kinematic plots.
 
-    Reads artifacts only. Shows the first N windows of one recording (--recording, default the first
-    recording with predictions), preferring windows that have predictions or attention.
+    Reads artifacts only. Shows N windows of one recording (--recording, default the first recording with
+    predictions), preferring windows that have predictions or attention: one per vehicle (--per-vehicle),
+    taken in turn from each maneuver class, so every class is present; each target gets a tab.
     """
     from dataclasses import replace
 
@@ -62,7 +67,7 @@ def viz(
 
     check_out(out, inputs=[windows, *(predictions or []), *(attention or []), *([tracks] if tracks else [])])
     # Unset options keep VizConfig's own defaults (stated once there).
-    given = {"scenarios": scenarios, "recording": recording}
+    given = {"scenarios": scenarios, "recording": recording, "per_vehicle": per_vehicle}
     cfg = replace(VizConfig(), sidecars=not no_sidecars, **{k: v for k, v in given.items() if v is not None})
     scene = load_scene(windows, list(predictions or []), attention=list(attention or []), tracks=tracks, cfg=cfg)
     counts = write_recording(scene, out)

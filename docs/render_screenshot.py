@@ -88,13 +88,31 @@ def _port_free(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) != 0
 
 
+#: the viewer's command that shows / hides its top panel (the menu bar with the "Software rasterizer" and
+#: "Docker" badges of a headless software-rendered viewer; the recording's tabs are below it and stay)
+TOGGLE_TOP_PANEL = "ui.toggle_top_panel"
+
+
+def hide_badges(viewer) -> bool:
+    """Hide the viewer's top panel, where it has the command (False: left as it is)."""
+    try:
+        if not any(c.id == TOGGLE_TOP_PANEL for c in viewer.list_commands([TOGGLE_TOP_PANEL])):
+            return False
+        viewer.run_command(TOGGLE_TOP_PANEL)
+    except Exception:  # an older viewer without commands: the badges stay
+        return False
+    time.sleep(1.5)  # the layout settles over a few frames
+    return True
+
+
 def render(rrd: Path, png: Path, size: str = "1400x800", timeout_s: float = 120.0, frame: int | None = None,
-           settle_s: float = 3.0, port: int = 9877) -> Path:
+           settle_s: float = 3.0, port: int = 9877, hide_top_panel: bool = True) -> Path:
     """Render ``rrd`` to ``png`` (written atomically) at source frame ``frame`` (default: first scenario's t0).
 
     Starts ``rerun --headless --renderer vulkan --window-size WxH --port P`` and drives it over gRPC
     (``rerun.experimental.ViewerClient``): open the file, wait ``settle_s`` for it to load, move the time
-    cursor, save the screenshot. Why not ``rerun X.rrd --screenshot-to``: in rerun 0.41 that one-shot mode
+    cursor, save the screenshot; with ``hide_top_panel`` the menu bar and its badges are hidden first
+    (:func:`hide_badges`). Why not ``rerun X.rrd --screenshot-to``: in rerun 0.41 that one-shot mode
     shoots before a recording of more than a few hundred chunks has loaded ("Data source finished without
     loading a recording"), and it leaves the cursor at the end, where every overlay is cleared.
     """
@@ -139,6 +157,8 @@ def render(rrd: Path, png: Path, size: str = "1400x800", timeout_s: float = 120.
                 time.sleep(0.5)
         viewer.open(str(rrd))
         time.sleep(settle_s)  # open() returns before the data has loaded and painted
+        if hide_top_panel:
+            hide_badges(viewer)
         if frame is not None:
             viewer.set_time("frame", sequence=int(frame), play_state="paused")
             time.sleep(1.0)
@@ -166,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frame", type=int, default=None, help="source frame to show (default: first scenario t0)")
     ap.add_argument("--settle", type=float, default=3.0, help="seconds to let the recording load")
     ap.add_argument("--port", type=int, default=9877, help="gRPC port of the headless viewer")
+    ap.add_argument("--keep-top-panel", action="store_true",
+                    help="keep the viewer's menu bar (and its 'Software rasterizer' badge) in the picture")
     a = ap.parse_args(argv)
     if not a.rrd.is_file():
         print(f"error: {a.rrd}: file not found", file=sys.stderr)
@@ -176,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
               f"install them (as root) with: {INSTALL_HINT}", file=sys.stderr)
         return 2
     try:
-        render(a.rrd, a.out, a.size, a.timeout, a.frame, a.settle, a.port)
+        render(a.rrd, a.out, a.size, a.timeout, a.frame, a.settle, a.port, hide_top_panel=not a.keep_top_panel)
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

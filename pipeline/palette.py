@@ -6,8 +6,8 @@ demo's recording, its report and the docs figures; any other model (ablations, r
 slot, in sorted order of the names, so a set of up to ``len(PALETTE)`` models never shares a colour.
 
 The palette was chosen for distinctness as people see it, measured by the CIEDE2000 colour difference
-(``ciede2000``): every pair of its 16 colours differs by more than 20 (15 is a clearly visible difference),
-each differs by more than 20 from the viewer's ground-truth white, its dark background, the road and
+(``ciede2000``): every pair of its 16 colours differs by at least 18 (15 is a clearly visible difference),
+each differs by at least 20 from the viewer's ground-truth white, its dark background, the road and
 vehicle greys and the attention magenta, and lightness stays within L* 48-80, readable on the viewer's
 near-black background and on a white page alike. ``tests/test_palette.py`` checks all of that.
 """
@@ -35,7 +35,7 @@ PALETTE: tuple[RGB, ...] = (
     (105, 210, 180),  # aquamarine
     (0, 225, 0),      # green
     (225, 180, 255),  # lilac
-    (225, 0, 120),    # crimson
+    (135, 180, 255),  # periwinkle
     (180, 105, 0),    # ochre
     (15, 150, 45),    # forest
 )

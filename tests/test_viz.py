@@ -32,8 +32,9 @@ from xtrack.pipeline.train import TrainConfig, train
 from xtrack.pipeline.window import window
 from xtrack.pipeline.windows import load_windows
 from xtrack.viz.blueprint import build_blueprint
-from xtrack.viz.geometry import box_outlines, show_schedule, view_box
-from xtrack.viz.kinematics import implied_rollout
+from xtrack.viz.geometry import attention_colors, box_outlines, fit_box, show_schedule
+from xtrack.viz.kinematics import BOUNDS, implied_rollout, plot_range
+from xtrack.viz.scene import VizConfig, load_scene, spread_rows
 
 RATE = 10.0
 ROT = 0.3
@@ -83,11 +84,47 @@ def test_implied_rollout_is_exact_for_constant_acceleration_and_turn():
     np.testing.assert_allclose(k[:, 3], w * t[1:], atol=1e-4)
 
 
-def test_view_box_is_ahead_of_the_vehicle_in_displayed_axes():
-    (x0, x1), (y0, y1) = view_box(0.0, False)
-    assert (x0, x1, y0, y1) == (-35.0, 45.0, -18.0, 18.0)
-    (_, _), (y0, y1) = view_box(math.pi / 2, True)  # driving along +y of a y-up source: up on screen = -y
-    assert (y0 + y1) / 2 == pytest.approx(-5.0)
+def test_fit_box_frames_history_and_horizon_and_limits_a_runaway_prediction():
+    # 75 m of history behind, 125 m of true future ahead, 3.7 m to the left
+    core = np.array([[-75.0, 0.0], [0.0, 0.0], [125.0, -3.7]])
+    (x0, x1), (y0, y1) = fit_box(core, margin_m=5.0, min_half_m=9.0)
+    assert (x0, x1) == (-80.0, 130.0)
+    assert (y0, y1) == pytest.approx((-1.85 - 9.0, -1.85 + 9.0))  # at least 9 m either side of the middle
+    # a prediction 1 km ahead widens the box by a quarter of its length, not to 1 km
+    (x0, x1), _ = fit_box(core, np.array([[1000.0, 0.0], [np.nan, np.nan]]), margin_m=5.0)
+    assert x0 == -80.0 and x1 == pytest.approx(130.0 + 0.25 * 210.0)
+    (_, x1), _ = fit_box(core, np.array([[128.0, 0.0]]), margin_m=5.0)  # one just ahead: its margin
+    assert x1 == 133.0
+
+
+def test_plot_range_ignores_a_spike_and_stays_within_physical_bounds():
+    t = np.linspace(0.0, 1.0, 25)
+    truth = 0.5 + t  # a_lon 0.5 .. 1.5 m/s^2
+    models = np.stack([truth + 0.1, truth - 0.1, np.r_[-41.0, 19.0, truth[2:]]])  # x-traj's spike
+    lo, hi = plot_range(models, truth, 0)
+    assert -1.0 < lo < 0.5 and 1.5 < hi < 3.0  # the truth and the models' bulk, not -41 .. 19
+    # a model wholly beyond the physical bound: the axis stops at (the padded) bound
+    lo, hi = plot_range(np.full((1, 25), -30.0), truth, 0)
+    assert lo == pytest.approx(-9.0 - 0.1 * (1.5 + 9.0)) and hi > 1.5
+    assert BOUNDS[0] == (-9.0, 9.0)
+    lo, hi = plot_range(np.zeros((1, 25)), np.zeros(25), 2)  # flat speed: a readable span
+    assert hi - lo == pytest.approx(1.2 * 2.0)
+
+
+def test_attention_colour_is_one_hue_with_opacity_by_weight():
+    c = attention_colors(np.array([0.0, 1.0, np.nan]))
+    assert c.shape == (3, 4) and (c[:, :3] == c[0, :3]).all()
+    assert c[:, 3].tolist() == [round(255 * 0.25), round(255 * 0.85), round(255 * 0.25)]
+
+
+def test_spread_rows_one_per_vehicle_every_maneuver_class():
+    tracks = np.array([91] * 7 + [5, 6, 7, 8])
+    man = np.array(["keep_lane"] * 7 + ["lane_change_left", "keep_lane", "lane_change_right", "keep_lane"])
+    pick = spread_rows(tracks, man, 4, 1)
+    assert pick.tolist() == [0, 7, 8, 9]  # track 91 once; keep, left, right, then keep (track 6)
+    assert set(man[pick]) == {"keep_lane", "lane_change_left", "lane_change_right"}
+    assert len(set(tracks[spread_rows(tracks, man, 12, 1)])) == 5  # never two windows of a vehicle
+    assert spread_rows(tracks, man, 12, 2).tolist() == [0, 1, 7, 8, 9, 10]
 
 
 def test_overlay_schedule_keeps_a_track_until_its_next_window():
@@ -198,9 +235,9 @@ def full(data) -> dict:
     return {"out": out, "chunks": chunks, "entities": {c.entity_path for c in chunks}}
 
 
-def _selected(data, n: int = 4) -> pl.DataFrame:
-    _, idx, _ = load_windows(data["windows"])
-    return idx.head(n)  # every window has predictions (split all) and there is one recording
+def _selected(data, n: int = 4, per_vehicle: int = 1) -> pl.DataFrame:
+    """The windows ``xtrack viz --scenarios n`` shows (every window has predictions: split all)."""
+    return load_scene(data["windows"], data["preds"], cfg=VizConfig(scenarios=n, per_vehicle=per_vehicle)).index
 
 
 def test_entities_vehicles_predictions(data, full):
@@ -302,8 +339,7 @@ def test_cv_rollout_has_zero_acceleration_and_constant_speed(data, full):
 def test_vehicles_from_windows_without_tracks(data):
     out = _viz(data, data["dir"] / "windows_only.rrd", "--no-sidecars")
     ents = {c.entity_path for c in _chunks(out)}
-    _, idx, _ = load_windows(data["windows"])
-    slot_ids = pl.read_parquet(data["windows"], columns=[schema.SLOT_TRACK_ID])[schema.SLOT_TRACK_ID].head(4)
+    slot_ids = _selected(data)[schema.SLOT_TRACK_ID]
     expect = {str(int(i)) for ids in slot_ids.to_list() for i in ids if i >= 0}
     assert _children(ents, "/world/vehicles/") == expect
     assert not any(e.startswith("/world/attention/") for e in ents)  # sidecars switched off
@@ -424,8 +460,10 @@ def test_stale_sidecar_and_foreign_windows_exit_2(data, tmp_path):
 
 
 def test_blueprint_builds_for_many_targets_with_and_without_attention():
-    bounds = {t: view_box(0.2, True) for t in range(30)}
-    assert build_blueprint(list(range(30)), "xt", bounds) is not None
+    bounds = {t: fit_box(np.array([[-75.0, 0.0], [125.0, 3.7]])) for t in range(30)}
+    ranges = {t: [(-1.0, 1.0)] * 4 for t in range(30)}
+    spans = {t: (10 * t, 10 * t + 125) for t in range(30)}
+    assert build_blueprint(list(range(30)), "xt", bounds, ranges, spans) is not None
     assert build_blueprint([3], None, None) is not None
 
 
@@ -483,31 +521,33 @@ def test_mode_lines_carry_their_probability(data, modes_rec):
     pred = modes_rec["pred"].filter((pl.col(schema.TRACK_ID) == tid) & (pl.col(schema.T0_FRAME) == t0)
                                     & (pl.col(schema.STEP) == 1))
     probs = dict(zip(pred[schema.MODE].to_list(), pred[schema.MODE_PROB].to_list()))
-    alphas, radii = [], []
+    alphas, radii, colors = [], [], []
     for k, path in enumerate([f"/world/predictions/{tid}/mm"] + [f"/world/predictions/{tid}/mm/mode{j}"
                                                                   for j in (1, 2)]):
         (r,) = [r for r in _strip_rows(modes_rec["chunks"], path) if r["frame"] == t0]
         assert r["labels"] == [("mm" if k == 0 else f"mm mode {k}") + f": p={probs[k]:.2f}"]
         alphas.append(r["colors"][0] & 0xFF)  # RGBA packed as 0xRRGGBBAA
         radii.append(r["radii"][0])
-        assert alphas[-1] == round(255 * (0.25 + 0.75 * probs[k]))
-        assert radii[-1] == pytest.approx(0.03 + 0.12 * probs[k], rel=1e-6)
+        assert alphas[-1] == round(255 * (0.35 + 0.65 * probs[k]))
+        assert radii[-1] == pytest.approx(-(0.75 + 2.25 * probs[k]), rel=1e-6)  # UI points
+        colors.append(r["colors"][0] >> 8)  # RGB
     # most likely first: opacity and width never grow with the mode number
-    assert alphas == sorted(alphas, reverse=True) and radii == sorted(radii, reverse=True)
+    assert alphas == sorted(alphas, reverse=True) and radii == sorted(radii)
+    assert len(set(colors)) == 3  # each mode its own shade of the model's colour
 
 
 def test_mode_lines_end_at_each_modes_predicted_position(data, modes_rec):
     """Every selected window (several per target, several targets): a mode's line ends at that mode's last
     predicted source-frame position (the local -> source transform is the window's own)."""
     out = data["dir"] / "modes12.rrd"
-    args = ["viz", "--windows", data["windows"], "--out", out, "--scenarios", 12,
+    args = ["viz", "--windows", data["windows"], "--out", out, "--scenarios", 12, "--per-vehicle", 3,
             "--predictions", data["dir"] / "mm.parquet", "--no-sidecars"]
     r = runner.invoke(app, [str(a) for a in args])
     assert r.exit_code == 0, r.output
     chunks = _chunks(out)
     pred = modes_rec["pred"]
     t_fut = int(pred[schema.STEP].max())
-    sel = _selected(data, 12)
+    sel = _selected(data, 12, per_vehicle=3)
     assert sel[schema.TRACK_ID].n_unique() < sel.height  # some target has several windows
     for row in sel.iter_rows(named=True):
         tid, t0 = row[schema.TRACK_ID], row[schema.T0_FRAME]
@@ -518,3 +558,78 @@ def test_mode_lines_end_at_each_modes_predicted_position(data, modes_rec):
             (r,) = [r for r in _strip_rows(chunks, path) if r["frame"] == t0]
             end = r["strips"][0][-1]
             assert end == pytest.approx([last[schema.X_M][k], last[schema.Y_M][k]], abs=1e-3)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Colours, plot ranges, framing, target choice.
+def _static_color(chunks, path: str, component: str) -> int | None:
+    for c in chunks:
+        if c.entity_path == path:
+            rb = c.to_record_batch()
+            if component in rb.schema.names:
+                v = rb.column(component).to_pylist()
+                if v and v[0]:
+                    return v[0][0]
+    return None
+
+
+def test_a_model_has_its_palette_colour_in_the_scene_and_every_plot(data, full):
+    from xtrack.pipeline.palette import model_colors
+
+    packed = {m: (r << 24) | (g << 16) | (b << 8) | 0xFF for m, (r, g, b) in model_colors(["cv", "xt"]).items()}
+    for t in set(_selected(data)[schema.TRACK_ID].to_list()):
+        for m in ("cv", "xt"):
+            assert _static_color(full["chunks"], f"/world/predictions/{t}/{m}", "LineStrips2D:colors") == packed[m]
+            for q in ("a_lon", "yaw_rate", "speed", "heading"):
+                assert _static_color(full["chunks"], f"/plots/{t}/{q}/{m}", "SeriesLines:colors") == packed[m], q
+    assert packed["cv"] != packed["xt"]
+
+
+def test_plot_values_beyond_the_axis_are_drawn_on_its_edge_and_marked(data, tmp_path):
+    """A prediction with a jump at its first step (an implied a_lon far beyond the physical bound) sets no
+    axis: its a_lon is clipped to the plot range and the clipped points are marked; the truth is not."""
+    from xtrack.viz.kinematics import plot_ranges
+
+    df, meta = io.read_parquet(data["preds"][0])
+    jump = pl.when(pl.col(schema.STEP) == 1).then(3.0).otherwise(0.0)
+    spiky = tmp_path / "spiky.parquet"
+    io.write_parquet(df.with_columns((pl.col(schema.X_LOCAL_M) + jump).alias(schema.X_LOCAL_M),
+                                     pl.lit("spiky").alias(schema.MODEL)), spiky, dict(meta, model="spiky"))
+    out = tmp_path / "spiky.rrd"
+    r = runner.invoke(app, [str(a) for a in ["viz", "--windows", data["windows"], "--predictions", data["preds"][0],
+                                             "--predictions", spiky, "--scenarios", 2, "--out", out]])
+    assert r.exit_code == 0, r.output
+    scene = load_scene(data["windows"], [data["preds"][0], spiky], cfg=VizConfig(scenarios=2))
+    ranges = plot_ranges(scene)
+    chunks = _chunks(out)
+    for t in set(scene.track_ids.tolist()):
+        lo, hi = ranges[t][0]
+        assert -3.0 < lo < 0.0 < hi < 3.0  # the axis of constant-speed traffic, not the spike's +-150 m/s^2
+        _, a = _series(chunks, f"/plots/{t}/a_lon/spiky")
+        assert a.min() >= lo and a.max() <= hi and np.isclose(a, hi).any()
+        f_mark, marks = _series(chunks, f"/plots/{t}/a_lon/spiky/beyond")
+        assert marks.size >= 1 and np.allclose(np.abs(marks), np.maximum(abs(lo), abs(hi)))
+        assert not _series(chunks, f"/plots/{t}/a_lon/cv/beyond")[1].size
+        assert not _series(chunks, f"/plots/{t}/a_lon/ground_truth/beyond")[1].size
+
+
+def test_scene_view_frames_the_history_and_the_whole_horizon(data):
+    from xtrack.viz.recording import _follow_bounds
+
+    scene = load_scene(data["windows"], data["preds"], cfg=VizConfig(scenarios=4))
+    tids = [int(t) for t in np.unique(scene.track_ids)]
+    bounds = _follow_bounds(scene, tids)
+    for i, t in enumerate(scene.track_ids.tolist()):
+        (x0, x1), (y0, y1) = bounds[t]
+        t0 = scene.to_source(scene.batch.init_state[i:i + 1, None, :2].double().numpy())[0, 0]
+        first = scene.to_source(scene.batch.hist_traj[i:i + 1, 0, :1, :2].double().numpy())[0, 0]
+        last = scene.to_source(scene.batch.fut_xy[i:i + 1, -1:].double().numpy())[0, 0]
+        for p in (first, last):
+            d = (p - t0) * np.array([1.0, -1.0])  # displayed axes: the fixture is y-up
+            assert x0 < d[0] < x1 and y0 < d[1] < y1
+        assert x1 - x0 > 3.0 * 25.0 + 5.0 * 25.0  # 3 s of history + 5 s of horizon at 25 m/s
+
+
+def test_one_tab_per_vehicle(data, full):
+    sel = _selected(data)
+    assert sel[schema.TRACK_ID].n_unique() == sel.height == 4  # 4 windows: 4 vehicles

@@ -30,35 +30,60 @@ def _scene_contents(track_ids: list[int], attention_model: str | None) -> list[s
     return rules
 
 
+#: share of a plot's width left free right of the horizon, where its legend sits (outside the data)
+LEGEND_ROOM = 0.7
+
+
+def _time_axis(span: tuple[int, int] | None) -> rrb.TimeAxis | None:
+    """The x-axis (source frames) of a target's plots: its horizon plus ``LEGEND_ROOM`` of it to the right."""
+    if span is None:
+        return None
+    lo, hi = span
+    width = max(hi - lo, 1)
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seq=int(lo - 0.03 * width)),
+                                                 end=rrb.TimeRangeBoundary.absolute(seq=int(hi + LEGEND_ROOM * width))),
+                        zoom_lock=False)
+
+
 def build_blueprint(track_ids: list[int], attention_model: str | None = None,
-                    follow_bounds: dict[int, Bounds] | None = None) -> rrb.Blueprint:
+                    follow_bounds: dict[int, Bounds] | None = None,
+                    plot_ranges: dict[int, list[tuple[float, float]]] | None = None,
+                    horizons: dict[int, tuple[int, int]] | None = None) -> rrb.Blueprint:
     """Tabs ``track {id}`` for the first ``MAX_TABS`` targets, then ``overview``.
 
     attention_model: the model whose attention the default views show (None: no attention views).
     follow_bounds: per target ((x0, x1), (y0, y1)) in displayed axes relative to the target, the visible
-    part of its scene view (e.g. ``geometry.view_box``); absent targets get rerun's automatic bounds.
-    The plots of a target are tabs of one panel (a_lon, yaw rate, speed, heading, attention), so each gets
-    the panel's full height and its legend (top-right; top-left for attention) covers only a corner of it;
-    four or five stacked plots would each be shorter than their own legend.
+    part of its scene view (``geometry.fit_box``); absent targets get rerun's automatic bounds.
+    plot_ranges: per target the y-axis (lo, hi) of each quantity (``ent.QUANTITIES`` order;
+    ``kinematics.plot_ranges``). horizons: per target the (first, last) source frame of its plotted
+    horizons; the x-axis adds ``LEGEND_ROOM`` of free space on the right, where the legend sits, so it covers
+    no data. The plots of a target are tabs of one panel (a_lon, yaw rate, speed, heading, attention), so
+    each gets the panel's full height.
     """
-    follow_bounds = follow_bounds or {}
+    follow_bounds, plot_ranges, horizons = follow_bounds or {}, plot_ranges or {}, horizons or {}
     tabs = []
     for tid in track_ids[:MAX_TABS]:
-        plots = [rrb.TimeSeriesView(origin=f"/{ent.series_root(tid, q)}", name=label,
-                                    plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=True))
-                 for q, label in ent.QUANTITIES]
+        x_axis = _time_axis(horizons.get(tid))
+        ranges = plot_ranges.get(tid)
+        legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=True)
+        plots = [rrb.TimeSeriesView(origin=f"/{ent.series_root(tid, q)}", name=label, plot_legend=legend,
+                                    axis_x=x_axis,
+                                    axis_y=None if ranges is None else rrb.ScalarAxis(range=ranges[i], zoom_lock=False))
+                 for i, (q, label) in enumerate(ent.QUANTITIES)]
         if attention_model is not None:
             plots.append(rrb.TimeSeriesView(
                 origin=f"/{ent.attention_plot(tid, attention_model)}", name=f"attention ({attention_model})",
-                plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)))
+                plot_legend=legend, axis_x=x_axis, axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=False)))
         b = follow_bounds.get(tid)
         scene = rrb.Spatial2DView(
             origin=f"/{ent.follow(tid)}", contents=_scene_contents([tid], attention_model),
             name=f"scene (following {tid})",
             visual_bounds=None if b is None else rrb.VisualBounds2D(x_range=b[0], y_range=b[1]))
-        right = rrb.Vertical(rrb.Tabs(*plots), rrb.TextDocumentView(origin=f"/{ent.note(tid)}", name="notes"),
-                             row_shares=[3, 2])
-        tabs.append(rrb.Horizontal(scene, right, column_shares=[2, 1], name=f"track {tid}"))
+        # the scene across the whole width (its view is a long strip of road: 3 s of history and 5 s of
+        # horizon), the plots and notes side by side below it
+        below = rrb.Horizontal(rrb.Tabs(*plots), rrb.TextDocumentView(origin=f"/{ent.note(tid)}", name="notes"),
+                               column_shares=[3, 2])
+        tabs.append(rrb.Vertical(scene, below, row_shares=[2, 3], name=f"track {tid}"))
     overview = rrb.Spatial2DView(origin="/world", contents=_scene_contents(track_ids, attention_model),
                                  name="overview")
     return rrb.Blueprint(rrb.Tabs(*tabs, overview), collapse_panels=True)

@@ -15,6 +15,7 @@ Entity layout (positions in the recording's **source** frame, metres)::
     world/attention/{track_id}/{model}/layer{l}/head{h} the same per layer (1-based, as in the artifact) and head
     world/follow/{track_id}                             Transform3D: the target's position (display axes) over time
     plots/{track_id}/{a_lon|yaw_rate|speed|heading}/{model|ground_truth}   horizon time series
+    plots/{track_id}/{quantity}/{model}/beyond          its points beyond the plot's y-range (drawn on the edge)
     plots/{track_id}/attention/{model}/mean             the S slot weights at t0 (Scalars, one series per slot)
     plots/{track_id}/attention/{model}/layer{l}/head{h}
     notes/{track_id}                                    markdown: maneuver, per-model ADE/FDE
@@ -38,6 +39,8 @@ QUANTITIES: tuple[tuple[str, str], ...] = (
 )
 SLOT_NAMES: tuple[str, ...] = ("self",) + tuple(c.removesuffix("_id") for c in schema.NEIGHBOUR_COLUMNS)
 MEAN = "mean"
+#: child of a horizon series: the points beyond its plot's y-range, marked (``log.log_rollouts``)
+BEYOND = "beyond"
 #: world subtrees drawn in source coordinates (mirrored together for y-up sources, see ``log.log_frame``)
 WORLD_ROOTS: tuple[str, ...] = ("world/road", "world/vehicles", "world/predictions", "world/attention")
 ROAD = "world/road"

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from xtrack.pipeline.palette import ATTENTION, GROUND_TRUTH, REFERENCES
+
+#: vehicles (and their trails) in greys, lighter for the smaller classes: every hue belongs to a model
+#: (``pipeline.palette``), so a trail is never taken for a prediction or an attention line
 CLASS_COLORS: dict[str, tuple[int, int, int]] = {
-    "car": (66, 135, 245),
-    "truck": (245, 150, 40),
-    "motorcycle": (60, 200, 90),
-    "other": (170, 170, 170),
+    "car": REFERENCES["vehicles"],
+    "truck": (135, 135, 135),
+    "motorcycle": (200, 200, 200),
+    "other": (155, 155, 155),
 }
-GT_COLOR = (235, 235, 235)
-MODEL_PALETTE: tuple[tuple[int, int, int], ...] = (
-    (230, 60, 60), (250, 200, 40), (170, 90, 230), (40, 200, 200), (240, 110, 180), (130, 210, 60),
-)
-ROAD_COLOR = (120, 120, 120)
+GT_COLOR = GROUND_TRUTH
+ROAD_COLOR = REFERENCES["road"]
 
 
 def box_outlines(xy: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray) -> np.ndarray:
@@ -31,15 +32,11 @@ def box_outlines(xy: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, 
 
 
 def attention_colors(w: np.ndarray) -> np.ndarray:
-    """RGB uint8 (N, 3) for weights in [0, 1]: blue (0) -> yellow (1), monotone in brightness; the blue end
-    stays bright enough to see on the viewer's dark background."""
-    w = np.clip(np.nan_to_num(np.asarray(w, dtype=np.float64)), 0.0, 1.0)[:, None]
-    lo, hi = np.array([60.0, 100.0, 220.0]), np.array([255.0, 230.0, 30.0])
-    return (lo + (hi - lo) * w).round().astype(np.uint8)
-
-
-def model_color(m: int) -> tuple[int, int, int]:
-    return MODEL_PALETTE[m % len(MODEL_PALETTE)]
+    """RGBA uint8 (N, 4) for weights in [0, 1]: the attention magenta (a hue no model has), opacity
+    0.25 + 0.6 w, so a strong link stands out and a weak one stays visible without hiding the predictions."""
+    w = np.clip(np.nan_to_num(np.asarray(w, dtype=np.float64)), 0.0, 1.0)
+    rgb = np.broadcast_to(np.asarray(ATTENTION, np.uint8), (len(w), 3))
+    return np.concatenate([rgb, np.round(255 * (0.25 + 0.6 * w)).astype(np.uint8)[:, None]], 1)
 
 
 def show_schedule(track_ids: np.ndarray, t0: np.ndarray, end: np.ndarray) -> np.ndarray:
@@ -62,12 +59,23 @@ def runs(track: np.ndarray, frame: np.ndarray, stride: int) -> tuple[np.ndarray,
     return ends, frame + stride
 
 
-def view_box(rot_rad: float, flip_y: bool, ahead_m: float = 45.0, behind_m: float = 35.0,
-             side_m: float = 18.0) -> tuple[tuple[float, float], tuple[float, float]]:
-    """((x0, x1), (y0, y1)) in displayed axes relative to a vehicle driving along ``rot_rad`` (source frame;
-    ``flip_y`` for y-up sources, whose display is mirrored): ``ahead_m`` in front of it, ``behind_m``
-    behind, ``side_m`` to each side, so the view shows its neighbours at a readable scale."""
-    mid = (ahead_m - behind_m) / 2
-    cx, cy = np.cos(rot_rad) * mid, np.sin(rot_rad) * mid * (-1.0 if flip_y else 1.0)
-    half = (ahead_m + behind_m) / 2
-    return (float(cx - half), float(cx + half)), (float(cy - side_m), float(cy + side_m))
+def fit_box(core: np.ndarray, extra: np.ndarray | None = None, margin_m: float = 8.0, min_half_m: float = 9.0,
+            extra_frac: float = 0.25) -> tuple[tuple[float, float], tuple[float, float]]:
+    """((x0, x1), (y0, y1)) framing the points ``core`` (N, 2) (e.g. a target's history and true future,
+    relative to its position at t0, in displayed axes) with ``margin_m`` around them and at least
+    ``min_half_m`` to either side of the centre line (so the neighbouring lanes show); ``extra`` (M, 2)
+    points (predictions; NaN ignored) widen the box by at most ``extra_frac`` of its size per side, so one
+    model running away cannot zoom the view out to nothing."""
+    core = np.asarray(core, np.float64).reshape(-1, 2)
+    core = core[np.isfinite(core).all(1)]
+    lo, hi = core.min(0) - margin_m, core.max(0) + margin_m
+    if extra is not None:
+        e = np.asarray(extra, np.float64).reshape(-1, 2)
+        e = e[np.isfinite(e).all(1)]
+        if len(e):
+            size = hi - lo
+            lo = np.minimum(lo, np.maximum(e.min(0) - margin_m, lo - extra_frac * size))
+            hi = np.maximum(hi, np.minimum(e.max(0) + margin_m, hi + extra_frac * size))
+    mid = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2, min_half_m)
+    return (float(mid[0] - half[0]), float(mid[0] + half[0])), (float(mid[1] - half[1]), float(mid[1] + half[1]))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from xtrack.model.constants import A_LON_MAX_MPS2, YAW_RATE_MAX_RPS
 from xtrack.model.metrics import implied_kinematics
 from xtrack.viz.scene import Scene
 
@@ -52,3 +53,46 @@ def rollouts(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         if implied.any():
             pred[m][implied] = implied_rollout(scene.pred_xy[m][implied], init[implied], scene.dt_s)
     return gt, pred
+
+
+#: physical bounds of the plotted quantities (``viz.entities.QUANTITIES`` order): |a_lon| and |yaw rate| as
+#: the feasibility table judges them, speed >= 0, the local heading within 90 degrees of the road
+BOUNDS: tuple[tuple[float, float], ...] = ((-A_LON_MAX_MPS2, A_LON_MAX_MPS2), (-YAW_RATE_MAX_RPS, YAW_RATE_MAX_RPS),
+                                           (0.0, np.inf), (-np.pi / 2, np.pi / 2))
+#: the smallest y span of each plot (a flat series still gets a readable axis), same order and units
+MIN_SPAN: tuple[float, ...] = (1.0, 0.05, 2.0, 0.05)
+#: Tukey's far-out fence: values beyond this many interquartile ranges outside the quartiles set no axis
+FENCE_IQR = 3.0
+
+
+def plot_range(values: np.ndarray, truth: np.ndarray, q: int) -> tuple[float, float]:
+    """y-axis (lo, hi) of quantity ``q`` for one target: the extent of every model's values ``values`` (any
+    shape, NaN ignored) within Tukey's far-out fences of the pooled values and truth (``FENCE_IQR``
+    interquartile ranges beyond the quartiles), together with the whole ground truth ``truth``, cut to the
+    physical ``BOUNDS[q]``, at least ``MIN_SPAN[q]`` wide, plus 10 % either side. A spike of one model (a
+    position model's implied a_lon at the junction with t0, say) then sets no axis: its points beyond are
+    drawn on the edge and marked (``log.log_rollouts``)."""
+    v = np.asarray(values, np.float64).ravel()
+    t = np.asarray(truth, np.float64).ravel()
+    v, t = v[np.isfinite(v)], t[np.isfinite(t)]
+    lo_b, hi_b = BOUNDS[q]
+    pooled = np.concatenate([v, t])
+    if pooled.size == 0:
+        return (max(lo_b, -MIN_SPAN[q]), min(hi_b, MIN_SPAN[q]))
+    q1, q3 = np.percentile(pooled, [25, 75])
+    inside = pooled[(pooled >= q1 - FENCE_IQR * (q3 - q1)) & (pooled <= q3 + FENCE_IQR * (q3 - q1))]
+    lo, hi = float(inside.min()), float(inside.max())
+    if t.size:
+        lo, hi = min(lo, float(t.min())), max(hi, float(t.max()))
+    lo, hi = max(lo, lo_b), min(hi, hi_b)
+    span = max(hi - lo, MIN_SPAN[q])
+    mid = (lo + hi) / 2
+    return float(mid - 0.6 * span), float(mid + 0.6 * span)
+
+
+def plot_ranges(scene: Scene) -> dict[int, list[tuple[float, float]]]:
+    """Per target the y-axis of each plotted quantity (:func:`plot_range` over all its windows)."""
+    gt, pred = rollouts(scene)
+    tids = scene.track_ids
+    return {int(t): [plot_range(pred[:, tids == t, :, q], gt[tids == t, :, q], q) for q in range(gt.shape[-1])]
+            for t in np.unique(tids)}

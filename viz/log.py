@@ -14,6 +14,7 @@ import polars as pl
 import rerun as rr
 
 from xtrack.pipeline import schema
+from xtrack.pipeline.palette import model_colors
 from xtrack.viz import entities as ent
 from xtrack.viz.geometry import (
     CLASS_COLORS,
@@ -21,12 +22,17 @@ from xtrack.viz.geometry import (
     ROAD_COLOR,
     attention_colors,
     box_outlines,
-    model_color,
     runs,
     show_schedule,
 )
-from xtrack.viz.kinematics import rollouts
+from xtrack.viz.kinematics import plot_ranges, rollouts
 from xtrack.viz.scene import Scene
+
+# Line widths in UI points (Rerun reads a negative radius as points, not metres): the per-target views
+# frame 150-250 m of road, where any width in metres would be either invisible or a smear.
+ROAD_PT = -0.75
+VEHICLE_PT, TARGET_PT, TRAIL_PT = -1.0, -2.0, -0.75
+PREDICTION_PT, GROUND_TRUTH_PT = -1.5, -2.0
 
 
 def _time_columns(frames: np.ndarray, rate_hz: float) -> list:
@@ -51,7 +57,7 @@ def log_road(rec: rr.RecordingStream, polylines: list) -> int:
     """Static lane polylines (source frame) at ``world/road``; returns how many were drawn."""
     strips = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polylines if len(p) >= 2]
     if strips:
-        rec.log(ent.ROAD, rr.LineStrips2D(strips, colors=[ROAD_COLOR], radii=0.08, draw_order=0.0), static=True)
+        rec.log(ent.ROAD, rr.LineStrips2D(strips, colors=[ROAD_COLOR], radii=ROAD_PT, draw_order=0.0), static=True)
     return len(strips)
 
 
@@ -94,10 +100,10 @@ def log_vehicles(rec: rr.RecordingStream, vehicles: pl.DataFrame, rate_hz: float
         ra, rb = row_bounds[i], row_bounds[i + 1]
         path = ent.vehicle(tid)
         color = CLASS_COLORS.get(cls.get(tid, "other"), CLASS_COLORS["other"])
-        radius = 0.12 if tid in targets else 0.06
+        radius = TARGET_PT if tid in targets else VEHICLE_PT
         rec.log(path, rr.LineStrips2D.from_fields(labels=[str(tid)], colors=[color], radii=[radius],
                                                   show_labels=True, draw_order=[3.0]), static=True)
-        rec.log(f"{path}/trail", rr.LineStrips2D.from_fields(colors=[color], radii=[0.04], draw_order=[2.0]),
+        rec.log(f"{path}/trail", rr.LineStrips2D.from_fields(colors=[color], radii=[TRAIL_PT], draw_order=[2.0]),
                 static=True)
         tcols = _time_columns(row_frames[ra:rb], rate_hz)
         rec.send_columns(path, indexes=tcols,
@@ -159,13 +165,17 @@ def _clear_frames(scene: Scene) -> np.ndarray:
     return show_schedule(scene.track_ids, scene.t0_frames, scene.fut_frames[:, -1] + scene.stride_frames)
 
 
-def mode_style(color: tuple[int, int, int], prob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(RGBA (n, 4) uint8, radius (n,) m) of mode lines of probabilities prob (n,): opacity 0.25 + 0.75 p and
-    width 0.03 + 0.12 m x p, so the likely modes stand out and the unlikely ones stay visible."""
+def mode_style(color: tuple[int, int, int], prob: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(RGBA (n, 4) uint8, radius (n,) UI points, negative) of mode ``k``'s lines of probabilities prob (n,):
+    the model's colour lightened by 0.12 k towards white (so the modes of one model can be told apart
+    where they cross), opacity 0.35 + 0.65 p and width 0.75 + 2.25 p points (the likely modes stand out,
+    the unlikely ones stay visible)."""
     p = np.clip(np.nan_to_num(prob), 0.0, 1.0)
-    rgba = np.concatenate([np.broadcast_to(np.asarray(color, np.uint8), (len(p), 3)),
-                           np.round(255 * (0.25 + 0.75 * p)).astype(np.uint8)[:, None]], 1)
-    return rgba, 0.03 + 0.12 * p
+    f = min(0.12 * k, 0.6)
+    rgb = np.round((1 - f) * np.asarray(color, np.float64) + f * 255.0).astype(np.uint8)
+    rgba = np.concatenate([np.broadcast_to(rgb, (len(p), 3)),
+                           np.round(255 * (0.35 + 0.65 * p)).astype(np.uint8)[:, None]], 1)
+    return rgba, -(0.75 + 2.25 * p)
 
 
 def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
@@ -175,6 +185,7 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
     ``.../{model}/mode{k}``; each line's opacity and width follow its probability (``mode_style``), its
     label gives the probability."""
     rate = scene.recording.frame_rate_hz
+    colors = model_colors(scene.models)
     tids, t0, clear = scene.track_ids, scene.t0_frames, _clear_frames(scene)
     start = scene.to_source(scene.batch.init_state[:, None, :2].double().numpy())  # (B, 1, 2)
     gt = np.concatenate([start, scene.to_source(scene.batch.fut_xy.double().numpy())], axis=1)  # (B, T_f+1, 2)
@@ -185,7 +196,8 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
         rows = np.flatnonzero(tids == tid)
         path = ent.prediction(tid, ent.GROUND_TRUTH)
         _send_overlay(rec, path, rows, [[gt[r]] for r in rows], t0, clear, rate)
-        rec.log(path, rr.LineStrips2D.from_fields(colors=[GT_COLOR], radii=[0.1], draw_order=[4.0]), static=True)
+        rec.log(path, rr.LineStrips2D.from_fields(colors=[GT_COLOR], radii=[GROUND_TRUTH_PT], draw_order=[4.0]),
+                static=True)
         n += 1
         for m, name in enumerate(scene.models):
             if n_modes[m] > 1:
@@ -196,7 +208,7 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
                 continue
             path = ent.prediction(tid, name)
             _send_overlay(rec, path, ok, [[pred[m][r]] for r in ok], t0, clear, rate)
-            rec.log(path, rr.LineStrips2D.from_fields(colors=[model_color(m)], radii=[0.1], draw_order=[5.0],
+            rec.log(path, rr.LineStrips2D.from_fields(colors=[colors[name]], radii=[PREDICTION_PT], draw_order=[5.0],
                                                       labels=[name], show_labels=False), static=True)
             n += 1
     return n
@@ -219,14 +231,16 @@ def _log_modes(rec: rr.RecordingStream, scene: Scene, m: int, tid: int, rows: np
         if len(ok) == 0:
             continue
         p = scene.mode_prob[m, ok, k]
-        rgba, radius = mode_style(model_color(m), p)
+        rgba, radius = mode_style(model_colors(scene.models)[name], p, k)
         line = np.concatenate([start[ok], scene.to_source(xy)[ok]], axis=1)  # (n, T_f + 1, 2); to_source: all B
         what = name if k == 0 else f"{name} mode {k}"
         path = ent.prediction(tid, name) if k == 0 else ent.prediction_mode(tid, name, k)
         _send_overlay(rec, path, ok, [[line[j]] for j in range(len(ok))], t0, clear, rate,
                       colors=[rgba[j:j + 1] for j in range(len(ok))], radii=[radius[j:j + 1] for j in range(len(ok))],
                       labels=[[f"{what}: p={p[j]:.2f}"] for j in range(len(ok))])
-        rec.log(path, rr.LineStrips2D.from_fields(draw_order=[5.0 - 0.01 * k], show_labels=True), static=True)
+        # labels (mode and probability) stay in the data, shown on hover: six of them on top of each other
+        # at the lines' middle would hide the lines they name (the notes list the probabilities)
+        rec.log(path, rr.LineStrips2D.from_fields(draw_order=[5.0 - 0.01 * k], show_labels=False), static=True)
         n += 1
     return n
 
@@ -247,8 +261,9 @@ def log_attention(rec: rr.RecordingStream, scene: Scene) -> int:
     returns the number of (target, model) pairs drawn.
 
     Weights are the artifact's (they sum to 1 over the valid slots per layer and head). "mean" is the mean
-    over the heads of the last layer, the one whose output feeds the decoder. Line width 0.05 + 0.6 * w m,
-    colour from :func:`geometry.attention_colors`; the self loop and ghost / empty slots get no line.
+    over the heads of the last layer, the one whose output feeds the decoder. Line width 0.5 + 2 w UI
+    points, colour :func:`geometry.attention_colors` (magenta, opacity by weight); the self loop and ghost /
+    empty slots get no line.
     """
     if not scene.attention:
         return 0
@@ -273,8 +288,9 @@ def log_attention(rec: rr.RecordingStream, scene: Scene) -> int:
                 path = ent.attention_lines(tid, model, part)
                 _send_overlay(rec, path, rows, [[np.stack([pos[r, s], pos[r, 0]]) for s in i] for r, i in zip(rows, idx)],
                               t0, clear, rate, colors=[attention_colors(w[r, i]) for r, i in zip(rows, idx)],
-                              radii=[0.05 + 0.6 * np.clip(w[r, i], 0, 1) for r, i in zip(rows, idx)])
-                rec.log(path, rr.LineStrips2D.from_fields(draw_order=[6.0]), static=True)
+                              radii=[-(0.5 + 2.0 * np.clip(w[r, i], 0, 1)) for r, i in zip(rows, idx)])
+                # under the predictions: the attention explains them, it must not hide them
+                rec.log(path, rr.LineStrips2D.from_fields(draw_order=[3.5]), static=True)
                 plot = ent.attention_plot(tid, model, part)
                 rec.send_columns(plot, indexes=_time_columns(t0[rows], rate),
                                  columns=rr.Scalars.columns(scalars=w[rows]).partition(np.full(len(rows), w.shape[1])))
@@ -286,12 +302,16 @@ def log_attention(rec: rr.RecordingStream, scene: Scene) -> int:
 def log_rollouts(rec: rr.RecordingStream, scene: Scene) -> int:
     """Horizon time series per target under ``plots/{track_id}/{quantity}/{model}``; returns #series.
 
-    Series are named by model only (the view's title names the quantity), colours as in the scene."""
+    Series are named by model only (the view's title names the quantity), colours as in the scene. Values
+    beyond the target's plot range (``kinematics.plot_ranges``, which the blueprint gives its y-axis) are
+    drawn on the range's edge and marked with a cross at ``.../{model}/beyond`` ("MODEL off-axis"),
+    so an outlier shows without setting the axis."""
     rate = scene.recording.frame_rate_hz
     gt, pred = rollouts(scene)
+    ranges = plot_ranges(scene)
     tids = scene.track_ids
     names = [ent.GROUND_TRUTH] + list(scene.models)
-    colors = [GT_COLOR] + [model_color(m) for m in range(len(scene.models))]
+    colors = [GT_COLOR] + list(model_colors(scene.models).values())
     values = np.concatenate([gt[None], pred], axis=0)  # (1+M, B, T_f, 4)
     n = 0
     for tid in np.unique(tids):
@@ -299,15 +319,24 @@ def log_rollouts(rec: rr.RecordingStream, scene: Scene) -> int:
         frames = scene.fut_frames[rows].reshape(-1)
         order = np.argsort(frames, kind="stable")
         for q, (qname, _) in enumerate(ent.QUANTITIES):
+            lo, hi = ranges[int(tid)][q]
             for k, name in enumerate(names):
                 y = values[k, rows, :, q].reshape(-1)[order]
                 ok = np.isfinite(y)
                 if not ok.any():
                     continue
                 path = ent.series(tid, qname, name)
-                rec.send_columns(path, indexes=_time_columns(frames[order][ok], rate),
-                                 columns=rr.Scalars.columns(scalars=y[ok]))
+                f = frames[order][ok]
+                shown = np.clip(y[ok], lo, hi)
+                rec.send_columns(path, indexes=_time_columns(f, rate), columns=rr.Scalars.columns(scalars=shown))
                 rec.log(path, rr.SeriesLines(colors=[colors[k]], names=[name]), static=True)
+                out = shown != y[ok]
+                if out.any():
+                    rec.send_columns(f"{path}/{ent.BEYOND}", indexes=_time_columns(f[out], rate),
+                                     columns=rr.Scalars.columns(scalars=shown[out]))
+                    rec.log(f"{path}/{ent.BEYOND}", rr.SeriesPoints(colors=[colors[k]], markers=["cross"],
+                                                                    marker_sizes=[4.0],
+                                                                    names=[f"{name} off-axis"]), static=True)
                 n += 1
     return n
 

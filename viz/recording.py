@@ -8,20 +8,37 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from xtrack.pipeline import io, schema
+from xtrack.pipeline import io
+from xtrack.pipeline.palette import FIXED
 from xtrack.pipeline.errors import InputError
 from xtrack.viz import log
 from xtrack.viz.blueprint import build_blueprint
-from xtrack.viz.geometry import view_box
+from xtrack.viz.geometry import fit_box
+from xtrack.viz.kinematics import plot_ranges
 from xtrack.viz.scene import Scene, VizConfig
 
 
 def _follow_bounds(scene: Scene, tids: list[int]) -> dict:
-    """Per target the view box around it (``geometry.view_box`` along its first window's road direction)."""
-    rot: dict[int, float] = {}
-    for t, r in zip(scene.track_ids.tolist(), scene.index[schema.ROT_RAD].to_list()):
-        rot.setdefault(int(t), float(r))
-    return {t: view_box(rot[t], scene.recording.y_axis_up) for t in tids}
+    """Per target the visible part of its scene view (``geometry.fit_box``) around it at its first window's
+    t0: its whole history and true 5 s future, widened for the predictions, in displayed axes relative to
+    the target (the origin of its view, ``log.log_follow``)."""
+    flip = np.array([1.0, -1.0 if scene.recording.y_axis_up else 1.0])
+    b = scene.batch
+    t0 = scene.to_source(b.init_state[:, None, :2].double().numpy())  # (B, 1, 2)
+    hist = scene.to_source(b.hist_traj[:, 0, :, :2].double().numpy())  # (B, T_h, 2) the target's history
+    hist[~b.hist_mask[:, 0].numpy()] = np.nan
+    fut = scene.to_source(b.fut_xy.double().numpy())  # (B, T_f, 2)
+    preds = np.stack([scene.to_source(scene.pred_xy[m]) for m in range(len(scene.models))], 1) if scene.models \
+        else np.full((len(t0), 0, 1, 2), np.nan)  # (B, M, T_f, 2)
+    first: dict[int, int] = {}
+    for i, t in enumerate(scene.track_ids.tolist()):
+        first.setdefault(int(t), i)
+    out = {}
+    for t in tids:
+        i = first[t]
+        core = (np.concatenate([hist[i], fut[i]]) - t0[i]) * flip
+        out[t] = fit_box(core, (preds[i].reshape(-1, 2) - t0[i]) * flip)
+    return out
 
 
 def written_by_xtrack(path: Path, application_id: str = VizConfig.application_id) -> bool:
@@ -48,9 +65,13 @@ def write_recording(scene: Scene, out: Path, recording_id: str | None = None) ->
     out = Path(out)
     check_out(out)
     tids = [int(t) for t in np.unique(scene.track_ids)]
-    # The attention the default views show: the first model (sorted) that has some.
-    shown_att = next(iter(sorted(scene.attention)), None)
-    bp = build_blueprint(tids, attention_model=shown_att, follow_bounds=_follow_bounds(scene, tids))
+    # The attention the default views show: the first of the README's models that has some (the recommended
+    # one leads that list), else the first by name.
+    shown_att = next((m for m in FIXED if m in scene.attention), next(iter(sorted(scene.attention)), None))
+    horizons = {t: (int(scene.t0_frames[scene.track_ids == t].min()), int(scene.fut_frames[scene.track_ids == t].max()))
+                for t in tids}
+    bp = build_blueprint(tids, attention_model=shown_att, follow_bounds=_follow_bounds(scene, tids),
+                         plot_ranges=plot_ranges(scene), horizons=horizons)
     rid = recording_id or f"xtrack-{scene.recording.recording_id}-{int(scene.t0_frames[0])}"
     with io.atomic_path(out) as tmp:
         rec = rr.RecordingStream(scene.config.application_id, recording_id=rid)

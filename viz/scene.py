@@ -30,9 +30,12 @@ _IS_TARGET = "_is_target"
 @dataclass(frozen=True)
 class VizConfig:
     """Options of ``xtrack viz``. Sizes in metres; ``trail_steps`` in samples of the windows' rate.
-    ``sidecars``: also read the attention artifact beside each predictions file when there is one."""
+    ``sidecars``: also read the attention artifact beside each predictions file when there is one.
+    ``scenarios`` windows are shown, at most ``per_vehicle`` of each vehicle, taken in turn from each
+    maneuver class (:func:`spread_rows`), so the first dozen span vehicles and maneuvers."""
 
-    scenarios: int = 20
+    scenarios: int = 12
+    per_vehicle: int = 1
     recording: str | None = None
     default_length_m: float = 4.5
     default_width_m: float = 1.8
@@ -220,9 +223,33 @@ def scatter_attention(index: pl.DataFrame, df: pl.DataFrame, meta: dict) -> dict
     return out
 
 
+def spread_rows(tracks: np.ndarray, maneuvers: np.ndarray, n: int, per_vehicle: int) -> np.ndarray:
+    """Positions of ``n`` windows (of candidates in file order: track ids and maneuver labels (N,)) taken in
+    turn from each maneuver class present (in ``schema.MANEUVERS`` order, then any other label), each
+    class's windows in file order, skipping a vehicle once it has ``per_vehicle`` windows; returned in file
+    order. Deterministic: the same windows give the same choice."""
+    classes = [m for m in schema.MANEUVERS if m in set(maneuvers.tolist())]
+    classes += sorted(set(maneuvers.tolist()) - set(classes))
+    queues = [list(np.flatnonzero(maneuvers == c)) for c in classes]
+    per: dict[int, int] = {}
+    picked: list[int] = []
+    while len(picked) < n and any(queues):
+        for q in queues:
+            while q:
+                i = q.pop(0)
+                if per.get(int(tracks[i]), 0) < per_vehicle:
+                    per[int(tracks[i])] = per.get(int(tracks[i]), 0) + 1
+                    picked.append(i)
+                    break
+            if len(picked) == n:
+                break
+    return np.sort(np.asarray(picked, dtype=np.int64))
+
+
 def _select_windows(index: pl.DataFrame, shown: pl.DataFrame, cfg: VizConfig, path: Path) -> np.ndarray:
-    """Row numbers of the windows to show: first N of the recording, preferring windows with predictions
-    or attention (``shown``: their keys)."""
+    """Row numbers of the windows to show: ``cfg.scenarios`` of one recording spread over its vehicles and
+    maneuvers (:func:`spread_rows`), preferring windows with predictions or attention (``shown``: their
+    keys)."""
     if index.height == 0:
         raise InputError(path, "windows file holds no windows")
     rec = cfg.recording
@@ -238,7 +265,9 @@ def _select_windows(index: pl.DataFrame, shown: pl.DataFrame, cfg: VizConfig, pa
     if shown.height:
         with_pred = rows.join(shown.unique(), on=KEYS, how="semi")
         rows = with_pred if with_pred.height else rows
-    return rows["_row"].to_numpy()[: max(cfg.scenarios, 1)]
+    pick = spread_rows(rows[schema.TRACK_ID].to_numpy(), rows[schema.MANEUVER].to_numpy(), max(cfg.scenarios, 1),
+                       max(cfg.per_vehicle, 1))
+    return rows["_row"].to_numpy()[pick]
 
 
 # ----------------------------------------------------------------------------------------------------
