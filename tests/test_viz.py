@@ -30,7 +30,6 @@ from xtrack.pipeline.predict import PredictConfig, predict
 from xtrack.pipeline.schema import RecordingMeta
 from xtrack.pipeline.train import TrainConfig, train
 from xtrack.pipeline.window import window
-from xtrack.pipeline.windows import load_windows
 from xtrack.viz.blueprint import build_blueprint
 from xtrack.viz.geometry import attention_colors, box_outlines, fit_box, show_schedule
 from xtrack.viz.kinematics import BOUNDS, implied_rollout, plot_range

@@ -9,8 +9,8 @@ import numpy as np
 import rerun as rr
 
 from xtrack.pipeline import io
-from xtrack.pipeline.palette import FIXED
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.palette import FIXED
 from xtrack.viz import log
 from xtrack.viz.blueprint import build_blueprint
 from xtrack.viz.geometry import fit_box
