@@ -1,6 +1,6 @@
 """Render an ``xtrack viz`` recording (.rrd) to a PNG headlessly, for the docs.
 
-    python docs/render_screenshot.py viz.rrd [--out docs/img/demo.png] [--size 1400x800] [--timeout 120]
+    python docs/render_screenshot.py viz.rrd [--out docs/img/demo.png] [--size 1400x800] [--track ID]
 
 It starts ``rerun --headless --renderer vulkan --window-size WxH`` (the ``rerun`` executable of this
 Python environment, rerun-sdk 0.41), opens the file in it over gRPC, puts the time cursor on the first
@@ -56,13 +56,15 @@ def rerun_executable() -> str | None:
     return str(here) if here.is_file() else shutil.which("rerun")
 
 
-def first_scenario_frame(rrd: Path) -> int | None:
-    """The first t0 frame of the recording (the first ``/notes/...`` row), to put the time cursor on."""
+def first_scenario_frame(rrd: Path, track: int | None = None) -> int | None:
+    """The first t0 frame of the recording (the first ``/notes/...`` row; of ``/notes/{track}`` when a track
+    is given), to put the time cursor on."""
     from rerun.chunk import RrdReader
 
     frames = []
+    prefix = "/notes/" if track is None else f"/notes/{track}"
     for c in RrdReader(str(rrd)).stream().collect().stream():
-        if c.entity_path.startswith("/notes/"):
+        if c.entity_path == prefix or (track is None and c.entity_path.startswith(prefix)):
             rb = c.to_record_batch()
             if "frame" in rb.schema.names:
                 frames += [int(f) for f in rb.column("frame").to_pylist()]
@@ -105,14 +107,30 @@ def hide_badges(viewer) -> bool:
     return True
 
 
+def select_tab(viewer, name: str) -> bool:
+    """Make the top-level tab named ``name`` (e.g. "track 6") the active one: the recording's blueprint as
+    the viewer holds it, with the root container's ``active_tab`` changed. False when there is no such tab."""
+    bp = viewer.get_blueprint()
+    parts = bp.blueprint
+    root = f"/container/{parts['/viewport']['ViewportBlueprint']['root_container']}"
+    tabs = parts[root]["ContainerBlueprint"]
+    for child in tabs.get("contents", []):
+        if parts.get(child, {}).get("ContainerBlueprint", {}).get("display_name") == name:
+            tabs["active_tab"] = child
+            viewer.set_blueprint(parts, store_id=bp.store_id)
+            time.sleep(1.0)
+            return True
+    return False
+
+
 def render(rrd: Path, png: Path, size: str = "1400x800", timeout_s: float = 120.0, frame: int | None = None,
-           settle_s: float = 3.0, port: int = 9877, hide_top_panel: bool = True) -> Path:
+           settle_s: float = 3.0, port: int = 9877, hide_top_panel: bool = True, track: int | None = None) -> Path:
     """Render ``rrd`` to ``png`` (written atomically) at source frame ``frame`` (default: first scenario's t0).
 
     Starts ``rerun --headless --renderer vulkan --window-size WxH --port P`` and drives it over gRPC
     (``rerun.experimental.ViewerClient``): open the file, wait ``settle_s`` for it to load, move the time
     cursor, save the screenshot; with ``hide_top_panel`` the menu bar and its badges are hidden first
-    (:func:`hide_badges`). Why not ``rerun X.rrd --screenshot-to``: in rerun 0.41 that one-shot mode
+    (:func:`hide_badges`); with ``track`` its tab is shown (:func:`select_tab`), at its first t0. Why not ``rerun X.rrd --screenshot-to``: in rerun 0.41 that one-shot mode
     shoots before a recording of more than a few hundred chunks has loaded ("Data source finished without
     loading a recording"), and it leaves the cursor at the end, where every overlay is cleared.
     """
@@ -127,7 +145,7 @@ def render(rrd: Path, png: Path, size: str = "1400x800", timeout_s: float = 120.
     os.close(fd)
     tmp = Path(tmp_name)
     tmp.unlink()  # the viewer creates the file itself; an existing empty file must not pass as success
-    frame = first_scenario_frame(rrd) if frame is None else frame
+    frame = first_scenario_frame(rrd, track) if frame is None else frame
     if not _port_free(port):
         # Connecting to some other viewer would screenshot *its* state: refuse instead.
         raise RuntimeError(f"port {port} is already in use (another viewer?); pass --port")
@@ -159,6 +177,8 @@ def render(rrd: Path, png: Path, size: str = "1400x800", timeout_s: float = 120.
         time.sleep(settle_s)  # open() returns before the data has loaded and painted
         if hide_top_panel:
             hide_badges(viewer)
+        if track is not None and not select_tab(viewer, f"track {track}"):
+            raise RuntimeError(f"the recording has no tab 'track {track}'")
         if frame is not None:
             viewer.set_time("frame", sequence=int(frame), play_state="paused")
             time.sleep(1.0)
@@ -186,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frame", type=int, default=None, help="source frame to show (default: first scenario t0)")
     ap.add_argument("--settle", type=float, default=3.0, help="seconds to let the recording load")
     ap.add_argument("--port", type=int, default=9877, help="gRPC port of the headless viewer")
+    ap.add_argument("--track", type=int, default=None, help="show this target's tab (default: the first tab)")
     ap.add_argument("--keep-top-panel", action="store_true",
                     help="keep the viewer's menu bar (and its 'Software rasterizer' badge) in the picture")
     a = ap.parse_args(argv)
@@ -198,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
               f"install them (as root) with: {INSTALL_HINT}", file=sys.stderr)
         return 2
     try:
-        render(a.rrd, a.out, a.size, a.timeout, a.frame, a.settle, a.port, hide_top_panel=not a.keep_top_panel)
+        render(a.rrd, a.out, a.size, a.timeout, a.frame, a.settle, a.port, hide_top_panel=not a.keep_top_panel,
+               track=a.track)
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -61,6 +61,8 @@ PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MOD
 PROB_SUM_TOL = 1e-6
 #: the model every other is compared with (paired bootstrap differences)
 BASELINE_REFERENCE = "cv"
+#: below this many scored windows evaluate warns that its figures are mostly noise
+FEW_WINDOWS = 100
 #: seed of the bootstrap resampling (fixed: the same predictions give the same intervals)
 BOOTSTRAP_SEED = 0
 
@@ -556,6 +558,11 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path)
     io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
                     inputs=[*map(Path, pred_paths), Path(windows)])
     report = _round(compute(pred_paths, windows))
+    n = max((m["n_windows"] for m in report["models"]), default=0)
+    if n < FEW_WINDOWS:
+        print(f"warning: {windows}: the report scores {n} window(s); with fewer than {FEW_WINDOWS} its figures "
+              "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
+              file=sys.stderr)
     md = render_markdown(report)
     out.mkdir(parents=True, exist_ok=True)
     io.write_manifest(out, STAGE, REPORT_FILES)

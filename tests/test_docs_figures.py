@@ -82,3 +82,28 @@ def test_figures_of_a_real_report(stage_artifacts, tmp_path):
     assert drawn[tmp_path / "rmse_ablations.png"]["colors"] == model_colors(["cv", "run"])
     # evaluate's own figure: every model, the same colours
     assert plot_rmse(report, tmp_path / "all.png")["colors"] == model_colors(["cv", "run"])
+
+
+# ----------------------------------------------------------------------------------------------------
+# docs/render_screenshot.py: the Rerun screenshots (demo.png, modes.png), headless.
+def test_render_screenshot_of_a_small_recording(stage_artifacts, tmp_path):
+    shot = _script("render_screenshot")
+    if shot.missing_packages() or shot.rerun_executable() is None:
+        pytest.skip("headless rendering needs Debian's mesa-vulkan-drivers and libvulkan1 and the rerun viewer")
+    from typer.testing import CliRunner
+
+    from xtrack.cli.main import app
+    from xtrack.viz.scene import load_scene
+
+    a = stage_artifacts
+    rrd = tmp_path / "v.rrd"
+    r = CliRunner().invoke(app, ["viz", "--windows", str(a["windows"]), "--predictions", str(a["cv"]),
+                                 "--predictions", str(a["pred"]), "--out", str(rrd)])
+    assert r.exit_code == 0, r.output
+    track = int(load_scene(a["windows"], [a["cv"], a["pred"]]).track_ids.max())  # not the first tab
+    png = tmp_path / "shot.png"
+    assert shot.main([str(rrd), "--out", str(png), "--size", "640x400", "--track", str(track), "--port", "9893"]) == 0
+    img = matplotlib.image.imread(png)
+    assert img.shape[:2] == (400, 640) and img.std() > 0.02
+    assert shot.main([str(rrd), "--out", str(tmp_path / "x.png"), "--track", "999999", "--port", "9893"]) == 1
+    assert shot.main([str(tmp_path / "missing.rrd"), "--out", str(png)]) == 2
