@@ -51,7 +51,9 @@ def train_cmd(
         help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
     device: Annotated[str | None, typer.Option(help=f"auto | cpu | cuda (default {TrainConfig.device})")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="stop cleanly after this many minutes")] = None,
+    max_minutes: Annotated[float | None, typer.Option(
+        help="wall-clock safety net: stop cleanly at a mini-batch boundary after this many minutes, say so and "
+             "record it in train_config.json (the result then depends on the machine's speed; --epochs does not)")] = None,
     precision: Annotated[str, typer.Option(
         help=f"{' | '.join(PRECISIONS)}: bf16 runs the forward pass under bfloat16 autocast")] = TrainRuntime.precision,
     nproc: Annotated[int, typer.Option(

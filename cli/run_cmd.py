@@ -19,6 +19,9 @@ _MODELS_HELP = ("comma-separated presets and baselines (`xtrack models` lists th
 _INIT_HELP = ("start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
               "'none' (random start) (default: each preset's recipe, see `xtrack models`)")
 _B, _T, _D = BalanceConfig(), TrainConfig(), DemoConfig()
+_CAP_HELP = ("wall-clock safety net per learned model{}: a training it ends stops at a mini-batch boundary, says so "
+             "and is marked in the report, and its result then depends on the machine's speed (budget training "
+             "with --epochs instead)")
 
 
 def _models(s: str) -> tuple[str, ...]:
@@ -48,7 +51,7 @@ def run_cmd(
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every artifact")],
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEFAULT_MODELS),
     epochs: Annotated[int | None, typer.Option(help="training epochs per learned model (default: its recipe)")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="training wall-clock budget per model")] = None,
+    max_minutes: Annotated[float | None, typer.Option(help=_CAP_HELP.format(" (default: none)"))] = None,
     seed: Annotated[int, typer.Option(help="seed of splits, balancing and training")] = _T.seed,
     workers: Annotated[int, typer.Option(min=1, help="processes for per-recording stages")] = 1,
     device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
@@ -75,14 +78,14 @@ def demo_cmd(
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every artifact")] = Path("xtrack-demo"),
     minutes: Annotated[float, typer.Option(help="simulated recording length")] = _D.minutes,
     epochs: Annotated[int, typer.Option(help="training epochs per learned model")] = _D.epochs,
-    max_minutes: Annotated[float, typer.Option(help="training wall-clock budget per model (a safety net; "
-                                                    "the epoch limit normally ends training first)")] = _D.max_minutes,
+    max_minutes: Annotated[float, typer.Option(help=_CAP_HELP.format(""))] = _D.max_minutes,
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEMO_MODELS),
     seed: Annotated[int, typer.Option(help="seed of the simulation, splits and training")] = _T.seed,
 ) -> None:
     """The built-in default: simulate a SUMO highway (highD format) and run every stage on it.
 
-    Finishes in under 10 minutes on a 2-core CPU; a second call reuses every unchanged artifact.
+    Training is budgeted in epochs, so the table is the same on any machine: about a minute and a half on 2
+    idle cores, longer when other jobs share them. A second call reuses every unchanged artifact.
     """
     from xtrack.orchestrate.run import demo
 
@@ -91,10 +94,13 @@ def demo_cmd(
 
 
 def _summary(workdir: Path) -> None:
+    """The result on stdout, once: the report's tables, where the report and the recording are."""
     md = workdir / "report" / "metrics.md"
     if md.exists():
         print(md.read_text())
     print(f"report: {workdir / 'report'}")
+    if (workdir / "report_val").is_dir():
+        print(f"validation report (to choose settings on): {workdir / 'report_val'}")
     rrd = workdir / "viz.rrd"
     if rrd.exists():
         print(f"rerun recording: {rrd}  (open with: rerun {rrd})")
@@ -111,7 +117,7 @@ def crossval_cmd(
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="balance the train folds too, or keep every train candidate")] = _B.balance_train,
     epochs: Annotated[int | None, typer.Option(help="training epochs per model and fold (default: its recipe)")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="training wall-clock budget per model and fold")] = None,
+    max_minutes: Annotated[float | None, typer.Option(help=_CAP_HELP.format(" and fold (default: none)"))] = None,
     seed: Annotated[int, typer.Option(help="seed of fold assignment, balancing and training")] = _T.seed,
     seeds: Annotated[str | None, typer.Option(
         help="training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as "
