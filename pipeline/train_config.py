@@ -18,8 +18,9 @@ RECIPE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrainRecipe))
 @dataclass(frozen=True)
 class TrainConfig:
     """model: registry preset name. seed: seeds init, shuffling, augmentation. device: auto | cpu | cuda.
-    max_minutes: wall-clock budget of one invocation (None: none); the run stops cleanly at a mini-batch
-    boundary and keeps best/last. init: run directory, .pt file or "pretrained" to start from (fine-tune), or
+    max_minutes: wall-clock safety net of one invocation (None: none); a run it ends before its last epoch
+    stops cleanly at a mini-batch boundary, keeps best/last, says so on stderr and records ``time_cap``
+    (:func:`time_cap`) in train_config.json: its result depends on the machine's speed, unlike ``epochs``. init: run directory, .pt file or "pretrained" to start from (fine-tune), or
     "none" (random initialisation); None takes the preset's recipe (``TrainRecipe.init``; "none" whenever
     ``modes`` / ``mode_kind`` change the preset's head, which no shipped weights fit).
     modes / mode_kind: train a multi-modal variant of the preset (``model.modes``: K modes of kind "free" |
