@@ -26,6 +26,7 @@ import os
 import re
 import shutil
 import stat
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -391,18 +392,21 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
                 found = "a file" if stat.S_ISREG(st.st_mode) else _node_kind(st.st_mode)
                 raise InputError(path, f"is {found}, expected the {what} (a directory)")
             if kind == "dir" and any(path.iterdir()):
-                man = read_manifest(path)
-                if man is None or man.get("stage") != stage:
-                    why = "no " + MANIFEST if man is None else f"its {MANIFEST} is of stage {man.get('stage')!r}"
+                man_stage, own_names, refused = manifest_entries(path)
+                if man_stage != stage:
+                    why = ("no " + MANIFEST if man_stage is None and not refused
+                           else f"its {MANIFEST} is of stage {man_stage!r}")
                     raise InputError(path, f"exists, is not empty and was not written by xtrack {stage} ({why}); "
                                            f"refusing to write the {what} into it")
-                own = set(man.get("files", []))
+                if refused:  # a manifest is input: one that names what the stage never wrote is not trusted
+                    raise InputError(path / MANIFEST, f"lists {refused[0]}: not a file xtrack {stage} wrote "
+                                     f"into this directory; refusing to write the {what} here (remove that "
+                                     "entry or the manifest)")
+                own = set(own_names)
                 for f in files:
                     if os.path.lexists(path / f) and f not in own:
                         raise InputError(path / f, f"exists and was not written by xtrack {stage}; refusing "
                                                    "to replace it")
-                    if os.path.lexists(path / f) and not (path / f).is_file():
-                        raise InputError(path / f, "is not a regular file; refusing to replace it")
     for t in targets:
         remove_stale_temps(t)
     return path
@@ -440,41 +444,238 @@ def parquet_stage(path: str | Path) -> str | None:
 
 
 def read_manifest(folder: str | Path) -> dict | None:
-    """The :data:`MANIFEST` of a directory output ({"stage", "files"}), None when absent or unreadable."""
+    """The :data:`MANIFEST` of a directory output ({"stage", "files"}), None when absent or unreadable.
+
+    A manifest is *input* (anyone can edit it): use :func:`manifest_entries` for the names it may be trusted
+    with; this returns the raw object only."""
     p = Path(folder) / MANIFEST
     try:
-        man = json.loads(p.read_text()) if p.is_file() else None
+        if not p.is_file() or p.is_symlink() or p.stat().st_size > _MANIFEST_MAX_BYTES:
+            return None
+        man = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
     return man if isinstance(man, dict) else None
 
 
+_MANIFEST_MAX_BYTES = 1 << 20  # a manifest lists a few file names; anything larger is not one of ours
+_HEAD_BYTES = 4096  # bytes of a file read to recognise it
+
+
+def _head(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(_HEAD_BYTES)
+
+
+def _starts(*prefixes: bytes, contains: bytes = b""):
+    def check(path: Path) -> bool:
+        head = _head(path)
+        return head.startswith(prefixes) and contains in head
+    return check
+
+
+def _json_with(key: str):
+    def check(path: Path) -> bool:
+        if path.stat().st_size > 64 << 20:
+            return False
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(d, dict) and (key in d if key else all(isinstance(v, dict) for v in d.values()))
+    return check
+
+
+def _torch_zip(path: Path) -> bool:
+    """A zip archive as ``torch.save`` writes it (one folder holding ``data.pkl``)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
+    return any(n.count("/") == 1 and n.endswith("/data.pkl") for n in names)
+
+
+def _parquet_of(stage: str):
+    return lambda path: parquet_stage(path) == stage
+
+
+_PNG = b"\x89PNG\r\n\x1a\n"
+_NN = r"\d{2,3}_"  # simulate's recording prefix (highD's two digits, three beyond 99 recordings)
+#: what each directory-writing stage may list in its manifest: (file-name pattern, check that the file's
+#: content is what that stage writes). ``tests/test_manifests.py`` checks that every name the stages write
+#: (train's RUN_FILES, evaluate's REPORT_FILES, simulate's output_paths) matches its stage's rules.
+MANIFEST_RULES: dict[str, tuple[tuple[str, object], ...]] = {
+    "train": ((r"(best|last)\.pt", _torch_zip), (r"metrics\.parquet", _parquet_of("train")),
+              (r"train_config\.json", _json_with("train"))),
+    "evaluate": ((r"metrics\.json", _json_with("models")), (r"metrics\.md", _starts(b"# Evaluation on ")),
+                 (r"(rmse_vs_horizon|reliability)\.png", _starts(_PNG))),
+    "simulate": ((_NN + r"tracks\.csv", _starts(b"frame,id,")), (_NN + r"tracksMeta\.csv", _starts(b"id,")),
+                 (_NN + r"recordingMeta\.csv", _starts(b"id,frameRate,")),
+                 (_NN + r"simulation\.json", _json_with("format")), (_NN + r"vtypes\.json", _json_with("")),
+                 (_NN + r"fcd\.xml", _starts(b"<?xml", contains=b"<fcd-export")),
+                 (_NN + r"road\.net\.xml", _starts(b"<?xml", contains=b"<net"))),
+}
+
+
+def name_problem(name) -> str | None:
+    """Why ``name`` (an entry of a manifest) is not a plain file name inside its directory; None if it is."""
+    if not isinstance(name, str):
+        return "not a string"
+    if name in ("", ".", "..", MANIFEST):
+        return "not a file name of an output"
+    if "\0" in name:
+        return "holds a NUL byte"
+    if "/" in name or os.sep in name or (os.altsep and os.altsep in name):
+        return "not a plain file name inside the directory"
+    try:
+        if len(name.encode()) > 255:
+            return "longer than 255 bytes"
+    except UnicodeEncodeError:
+        return "not a valid file name (undecodable characters)"
+    return None
+
+
+def _rule(stage: str, name: str):
+    for pattern, check in MANIFEST_RULES.get(stage, ()):
+        if re.fullmatch(pattern, name):
+            return check
+    return None
+
+
+def own_file_problem(folder: str | Path, stage: str, name) -> str | None:
+    """Why ``folder/name`` is not a file ``stage`` may replace or delete; None when it may: a plain name
+    (:func:`name_problem`) of the stage's own files (:data:`MANIFEST_RULES`), and, when something is there,
+    a regular file (not a symbolic link) whose content is what the stage writes."""
+    why = name_problem(name)
+    if why is not None:
+        return why
+    check = _rule(stage, name)
+    if check is None:
+        return f"not a file xtrack {stage} writes"
+    p = Path(folder) / name
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        return f"cannot be inspected ({e.strerror})"
+    if not stat.S_ISREG(st.st_mode):
+        return f"is {_node_kind(st.st_mode)}, which xtrack never writes"
+    try:
+        ok = bool(check(p))
+    except OSError:
+        ok = False
+    return None if ok else f"its content is not what xtrack {stage} writes"
+
+
+def manifest_entries(folder: str | Path) -> tuple[str | None, list[str], list[str]]:
+    """The manifest of ``folder`` as (stage, names it may be trusted with, refusals "'name' (why)").
+
+    Every entry is checked with :func:`own_file_problem`; a manifest whose ``files`` is not a list of
+    names is refused whole. (stage None: no readable manifest.)"""
+    man = read_manifest(folder)
+    if man is None:
+        return None, [], []
+    stage = man.get("stage")
+    files = man.get("files", [])
+    if not isinstance(stage, str):
+        return None, [], [f"stage {stage!r} (not a stage name)"]
+    if not isinstance(files, list):
+        return stage, [], [f"files {str(files)[:60]!r} (not a list of file names)"]
+    own, refused = [], []
+    for f in dict.fromkeys(x if isinstance(x, str) else repr(x) for x in files):
+        why = own_file_problem(folder, stage, f)
+        if why is None:
+            own.append(f)
+        else:
+            refused.append(f"{f[:80]!r} ({why})")
+    return stage, own, refused
+
+
+def _refusal_line(where: Path, refused: list[str], action: str) -> str:
+    more = f" and {len(refused) - 3} more" if len(refused) > 3 else ""
+    return f"{where}: {action} {', '.join(refused[:3])}{more}"
+
+
 def write_manifest(folder: str | Path, stage: str, files) -> None:
     """Record (atomically) that ``stage`` wrote ``files`` (names inside ``folder``), keeping the names an
-    earlier run of the same stage listed. Write it *before* the files, so a kill midway leaves files the
-    next run may still replace."""
+    earlier run of the same stage listed that still pass :func:`manifest_entries` (others are dropped, with
+    one line on stderr). Write it *before* the files, so a kill midway leaves files the next run may still
+    replace."""
     folder = Path(folder)
-    old = read_manifest(folder) or {}
-    names = set(files) | (set(old.get("files", [])) if old.get("stage") == stage else set())
+    bad = [f for f in files if name_problem(f) is not None or _rule(stage, f) is None]
+    if bad:  # a stage must only ever list its own names
+        raise ValueError(f"xtrack {stage} may not list {bad[0]!r} in a manifest (io.MANIFEST_RULES)")
+    old_stage, old, refused = manifest_entries(folder)
+    if refused and old_stage == stage:
+        print("warning: " + _refusal_line(folder / MANIFEST, refused, "dropped entries"), file=sys.stderr)
+    names = set(files) | (set(old) if old_stage == stage else set())
     with atomic_path(folder / MANIFEST) as tmp:
         tmp.write_text(json.dumps({"stage": stage, "files": sorted(names)}, indent=1) + "\n")
 
 
-def remove_written(path: str | Path) -> None:
-    """Delete an output xtrack wrote: a file, or of a directory only the files its manifest lists (then the
-    manifest, then the directory if that left it empty). Never a directory tree with content of others."""
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RRD_MAGIC = b"RRF2"
+
+
+def written_file_problem(path: str | Path) -> str | None:
+    """Why the file output ``path`` is not something xtrack wrote (None when it is): a regular file that is an
+    xtrack Parquet artifact (its metadata), an xtrack mcap (its header) or a Rerun recording."""
     path = Path(path)
-    if path.is_symlink() or path.is_file():
-        path.unlink()
+    try:
+        st = os.lstat(path)
+    except OSError as e:
+        return f"cannot be inspected ({e.strerror})"
+    if not stat.S_ISREG(st.st_mode):
+        return f"is {_node_kind(st.st_mode)}, which xtrack never writes"
+    try:
+        head = _head(path)
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    if head.startswith(b"PAR1"):
+        return None if parquet_stage(path) is not None else "a Parquet file without xtrack metadata"
+    if head.startswith(_MCAP_MAGIC):
+        try:
+            from mcap.reader import make_reader
+
+            with open(path, "rb") as f:
+                ok = make_reader(f).get_header().library == "xtrack"
+        except Exception:  # the mcap library raises many types for damaged files
+            ok = False
+        return None if ok else "an mcap file xtrack did not write"
+    if head.startswith(_RRD_MAGIC):
+        return None
+    return "not a file xtrack writes"
+
+
+def remove_written(path: str | Path) -> None:
+    """Delete an output xtrack wrote: a file it can show it wrote (:func:`written_file_problem`), or of a
+    directory only the files its manifest may be trusted with (:func:`manifest_entries`), then the manifest,
+    then the directory if that left it empty. Never a directory tree, never a symbolic link, nothing
+    outside ``path``; what is refused stays, named in one line on stderr."""
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
         return
-    if not path.is_dir():
+    if not stat.S_ISDIR(st.st_mode):
+        why = written_file_problem(path)
+        if why is None:
+            path.unlink()
+        else:
+            print(f"warning: {path}: not removed: {why}", file=sys.stderr)
         return
-    man = read_manifest(path)
-    for f in (man or {}).get("files", []):
-        p = path / f
-        if p.is_file() or p.is_symlink():
-            p.unlink()
-    (path / MANIFEST).unlink(missing_ok=True)
+    stage, own, refused = manifest_entries(path)
+    if refused:
+        print("warning: " + _refusal_line(path / MANIFEST, refused, "not removed: the manifest lists"),
+              file=sys.stderr)
+    for f in own:
+        (path / f).unlink(missing_ok=True)
+    if stage is not None:
+        (path / MANIFEST).unlink(missing_ok=True)
     with contextlib.suppress(OSError):
         path.rmdir()  # only when empty
 

@@ -134,8 +134,8 @@ def check_outputs(paths: list[Path]) -> None:
         if p.is_dir() or p.is_symlink() or (p.exists() and not p.is_file()):
             raise InputError(p, "exists and is not a regular file; choose another --out folder")
         if p.exists():
-            man = io.read_manifest(p.parent) or {}
-            if man.get("stage") != MANIFEST_STAGE or p.name not in man.get("files", []):
+            stage, own, _ = io.manifest_entries(p.parent)
+            if stage != MANIFEST_STAGE or p.name not in own:
                 raise InputError(p, "already exists and was not written by xtrack simulate; choose another "
                                     "--out folder or remove it")
 
