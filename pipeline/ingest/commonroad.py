@@ -53,6 +53,7 @@ import polars as pl
 
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.ingest.validate import parse_xml
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
 from xtrack.pipeline.schema import RecordingMeta
 
@@ -402,12 +403,7 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
 def parse_scenario(path: Path) -> tuple[pl.DataFrame, RecordingMeta]:
     """Everything but the neighbour columns: TRACKS columns (without neighbours) + lon_m, lane_rank, carriageway."""
     path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise InputError(path, f"not a well-formed XML file ({e})") from None
-    except OSError as e:
-        raise InputError(path, f"cannot read ({e.strerror})") from None
+    root = parse_xml(path, "XML file")
     if root.tag != "commonRoad":
         raise InputError(path, f"not a CommonRoad scenario (root element <{root.tag}>)")
     rec_id = root.get("benchmarkID")

@@ -3,8 +3,8 @@
 Inputs:
 
 * FCD XML: ``<fcd-export><timestep time=".."><vehicle id x y angle type speed pos lane slope
-  [acceleration] .../></timestep>...``. SUMO writes one element per line, so the file is read as lines
-  with polars and the attributes are taken with vectorised regex extraction (no per-element Python).
+  [acceleration] .../></timestep>...``, parsed as XML by a streaming expat parser (any line layout;
+  comments ignored; entity declarations refused; a cut file is not well-formed and is refused).
 * FCD Parquet as sumo 1.28 writes it (``timestep_time, vehicle_id, vehicle_x, vehicle_y, vehicle_angle,
   vehicle_type, vehicle_speed, vehicle_pos, vehicle_lane, vehicle_edge, vehicle_slope,
   vehicle_acceleration``), or the same with plain names (``time, id, x, y, angle, type, speed, lane, ...``).
@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import json
 import math
-import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -49,7 +48,14 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.ingest.validate import check_columns, check_file, check_values, read_lines
+from xtrack.pipeline.ingest.validate import (
+    check_columns,
+    check_file,
+    check_values,
+    parse_xml,
+    parse_xml_stream,
+    xml_parser,
+)
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
 from xtrack.pipeline.schema import (
     AX_MPS2,
@@ -144,33 +150,45 @@ def read_fcd(path: Path) -> pl.DataFrame:
     return _read_parquet(path) if path.suffix.lower() == ".parquet" else _read_xml(path)
 
 
+#: vehicle rows collected before they become a column chunk (bounds the Python objects held at a time)
+_XML_ROWS = 200_000
+
+
 def _read_xml(path: Path) -> pl.DataFrame:
-    lines = read_lines(path, "l")
-    head = (
-        lines.head(200)["l"].str.contains("<fcd-export").any() or lines["l"].str.contains("<fcd-export").any()
-    )
-    if not head:
-        raise InputError(path, "not a SUMO FCD file (no <fcd-export> element)")
-    stripped = lines["l"].str.strip_chars()
-    tail = stripped.filter(stripped != "").tail(1).to_list()
-    if not tail or "</fcd-export>" not in tail[0]:
-        # SUMO closes the root element last: without it the file was cut (at a line boundary or inside one)
-        raise InputError(path, "SUMO FCD file ends without </fcd-export>: the file is cut short")
-    attr = {c: pl.col("l").str.extract(rf'\s{c}="([^"]*)"', 1) for c in RAW_DTYPES if c != FCD_T}
-    df = (
-        lines.with_columns(
-            is_step=pl.col("l").str.contains("<timestep"),
-            is_veh=pl.col("l").str.contains(r"<vehicle\s"),
-        )
-        .with_columns(
-            pl.when(pl.col("is_step"))
-            .then(pl.col("l").str.extract(r'\stime="([^"]*)"', 1))
-            .forward_fill()
-            .alias(FCD_T)
-        )
-        .filter(pl.col("is_veh"))
-        .select(FCD_T, **attr)
-    )
+    """A streaming parse (expat, entity declarations refused): the layout of the lines does not matter (one
+    line, several elements per line), comments are no data, and a cut file is not well-formed XML."""
+    names = [c for c in RAW_DTYPES if c != FCD_T]
+    state: dict = {"root": None, "time": None}
+    rows: list[tuple] = []
+    chunks: list[pl.DataFrame] = []
+
+    def flush() -> None:
+        if rows:
+            cols = {FCD_T: [r[0] for r in rows], **{c: [r[1].get(c) for r in rows] for c in names}}
+            chunks.append(pl.DataFrame(cols, schema={c: pl.String for c in RAW_DTYPES}))
+            rows.clear()
+
+    def start(name: str, attrs: dict) -> None:
+        if state["root"] is None:
+            state["root"] = name
+            if name != "fcd-export":
+                raise InputError(path, f"not a SUMO FCD file (root element <{name}>, expected <fcd-export>)")
+        elif name == "timestep":
+            state["time"] = attrs.get(FCD_T)
+        elif name == "vehicle":
+            rows.append((state["time"], attrs))
+            if len(rows) >= _XML_ROWS:
+                flush()
+
+    def end(name: str) -> None:
+        if name == "timestep":
+            state["time"] = None
+
+    p = xml_parser(path)
+    p.StartElementHandler, p.EndElementHandler = start, end
+    parse_xml_stream(p, path, "SUMO FCD XML file")
+    flush()
+    df = pl.concat(chunks) if chunks else pl.DataFrame(schema={c: pl.String for c in RAW_DTYPES})
     return _cast(df, path)
 
 
@@ -226,10 +244,7 @@ def load_vtypes(path: Path | None) -> dict[str, tuple[str, float, float]]:
             raise InputError(
                 path, f"not a vtypes JSON {{type: {{length, width, class}}}}: {type(e).__name__} {e}"
             ) from None
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise InputError(path, f"not readable XML: {e}") from None
+    root = parse_xml(path, "SUMO vType XML file")
     out = {}
     for vt in root.iter("vType"):
         tid = vt.get("id")
@@ -267,11 +282,7 @@ def load_net(path: Path | None) -> tuple[dict[str, float], list[list[list[float]
     """``({lane id: direction rad}, polylines of the non-internal lanes)`` from a ``.net.xml``."""
     if path is None:
         return {}, []
-    path = check_file(path)
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise InputError(path, f"not readable XML: {e}") from None
+    root = parse_xml(path, "SUMO net XML file")
     dirs: dict[str, float] = {}
     lines: list[list[list[float]]] = []
     for edge in root.iter("edge"):

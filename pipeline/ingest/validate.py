@@ -15,14 +15,75 @@ Two kinds of check:
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable, Sequence
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from xml.parsers import expat
 
 import polars as pl
 
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io import check_file  # noqa: F401  (re-exported for the adapters)
 from xtrack.pipeline.schema import FRAME, RECORDING_ID, TRACK_ID, TRACKS, X_M, Y_M, names, polars_schema
+
+# ----------------------------------------------------------------------------------------------------
+# XML: every XML source (SUMO FCD / net / vType files, CommonRoad) is read by expat with entity
+# declarations refused outright: no source format declares entities, and a declared one is how a small file
+# expands to gigabytes (expat would stop a "billion laughs" only after seconds of work) or names another file.
+_XML_CHUNK = 1 << 16
+
+
+class _Stop(Exception):
+    """Raised by a handler to end an expat parse early (the prolog was read)."""
+
+
+def _refuse_entities(path: Path) -> Callable[..., None]:
+    def handler(name, *_) -> None:
+        raise InputError(path, f"XML declares an entity ({name!r}): xtrack does not expand entities; "
+                               "refusing the file")
+    return handler
+
+
+def xml_parser(path: str | Path) -> expat.XMLParserType:
+    """An expat parser for ``path`` that refuses entity declarations (set its element handlers and call
+    :func:`parse_xml_stream`). External entities are never resolved."""
+    p = expat.ParserCreate()
+    p.EntityDeclHandler = _refuse_entities(Path(path))
+    p.SetParamEntityParsing(expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    return p
+
+
+def parse_xml_stream(parser: expat.XMLParserType, path: str | Path, what: str) -> None:
+    """Feed the file to ``parser`` in chunks (bounded memory); InputError naming the file when it is not
+    well-formed XML (a cut file never is)."""
+    path = check_file(path)
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(_XML_CHUNK):
+                parser.Parse(chunk, False)
+            parser.Parse(b"", True)
+    except expat.ExpatError as e:
+        raise InputError(path, f"not a well-formed {what} ({expat.ErrorString(e.code)} at line {e.lineno}, column "
+                               f"{e.offset}): the file is cut short or damaged") from None
+
+
+def parse_xml(path: str | Path, what: str) -> ET.Element:
+    """The root element of an XML file, its prolog first checked by :func:`xml_parser` (no entities)."""
+    path = check_file(path)
+    p = xml_parser(path)
+
+    def root(*_) -> None:
+        raise _Stop
+
+    p.StartElementHandler = root
+    try:
+        parse_xml_stream(p, path, what)
+    except _Stop:
+        pass  # the root element started: no declaration can follow
+    try:
+        return ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise InputError(path, f"not a well-formed {what} ({e})") from None
 
 
 def read_lines(path: str | Path, column: str = "line") -> pl.DataFrame:
