@@ -96,6 +96,7 @@ def vtypes(tmp_path) -> Path:
 
 
 def _check(df: pl.DataFrame, rec: str, tol: float = 1e-9) -> None:
+    df = df.sort("track_id", "frame")  # the adapter yields file order (time-major); ingest sorts
     assert df.schema == pl.Schema(polars_schema(TRACKS))
     assert df["recording_id"].unique().to_list() == [rec]
     assert df.select("track_id", "frame").rows() == sorted(EXPECTED)

@@ -90,10 +90,10 @@ def test_round_trip_is_identical(tmp_path: Path, tracks):
     }
     assert _bits(back.fill_null(0.0)) == _bits(df.fill_null(0.0))
     assert {k: m.to_json() for k, m in back_metas.items()} == {k: m.to_json() for k, m in metas.items()}
-    # the ingest adapter yields one frame per recording
+    # the ingest adapter yields one frame per recording, in message order (the dispatcher sorts)
     parts = list(ml.read(out))
     assert [m.recording_id for _, m in parts] == ["rec_a", "rec_b"]
-    assert pl.concat([p for p, _ in parts]).equals(df, null_equal=True)
+    assert pl.concat([p for p, _ in parts]).sort("recording_id", "track_id", "frame").equals(df, null_equal=True)
 
 
 def test_deterministic_bytes(tmp_path: Path, tracks):

@@ -101,3 +101,119 @@ def test_fcd_cut_anywhere_is_refused(tmp_path):
         assert res.exit_code == 2, (cut, res.output)
         assert "cut short" in _one_line(res.stderr)
         assert not (tmp_path / f"t{cut}.parquet").exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 8. Frames that go backwards within a track are refused for every reader (one check on the rows in the
+# order the source lists them; the dispatcher sorts after it)
+DATA = Path(__file__).parent / "data"
+
+
+def _swap_lines(text: str, a: int, b: int) -> str:
+    lines = text.splitlines(keepends=True)
+    lines[a], lines[b] = lines[b], lines[a]
+    return "".join(lines)
+
+
+def _backwards_highd(tmp: Path) -> Path:
+    for f in (DATA / "highd").glob("07_*"):
+        (tmp / f.name).write_text(f.read_text())
+    (tmp / "07_tracks.csv").write_text(_swap_lines((tmp / "07_tracks.csv").read_text(), 1, 3))
+    return tmp / "07_tracks.csv"
+
+
+def _backwards_ngsim(tmp: Path, csv: bool) -> Path:
+    from test_ingest_ngsim import VEHICLES, write_csv, write_text
+
+    rows = list(VEHICLES)
+    rows[7], rows[8] = rows[8], rows[7]  # vehicle 3: frames 100, 102, 101
+    return write_csv(tmp / "ng.csv", rows, other_location=False) if csv else write_text(tmp / "ng.txt", rows)
+
+
+def _backwards_sumo(tmp: Path, parquet: bool) -> Path:
+    from test_ingest_sumo import write_parquet
+
+    later = [(0.08, *r[1:]) for r in FCD_ROWS if r[0] == 0.04]
+    rows = [r for r in FCD_ROWS if r[0] == 0.0] + later + [r for r in FCD_ROWS if r[0] == 0.04]
+    if not parquet:  # timesteps 0.00, 0.08, 0.04 in the file: written in that order
+        text = write_xml(tmp / "ok.xml", FCD_ROWS + later).read_text()
+        a, b = text.index('<timestep time="0.04">'), text.index('<timestep time="0.08">')
+        end = text.index("</timestep>", b) + len("</timestep>")
+        text = text[:a] + text[b:end] + text[a:b] + text[end:]
+        (tmp / "fcd.xml").write_text(text)
+        return tmp / "fcd.xml"
+    import test_ingest_sumo as t
+
+    saved = t.FCD_ROWS
+    t.FCD_ROWS = rows
+    try:
+        return write_parquet(tmp / "fcd.parquet")
+    finally:
+        t.FCD_ROWS = saved
+
+
+def _backwards_commonroad(tmp: Path) -> Path:
+    text = (DATA / "commonroad" / "USA_US101-8_2_T-1.xml").read_text()
+    i = text.index("<trajectory>")
+    j = text.index("<exact>2</exact>", i)
+    k = text.index("<exact>3</exact>", j)
+    text = text[:j] + "<exact>3</exact>" + text[j + 16:k] + "<exact>2</exact>" + text[k + 16:]
+    p = tmp / "USA_US101-8_2_T-1.xml"
+    p.write_text(text)
+    return p
+
+
+def _backwards_mcap(tmp: Path) -> Path:
+    """An xtrack mcap whose /tracks messages of two frames are swapped in the file."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from xtrack.pipeline.export.mcap import write_mcap
+    from xtrack.pipeline.io import read_parquet, recordings
+
+    src = tmp / "src.parquet"
+    ingest([DATA / "highd" / "07_tracks.csv"], "highd", src)
+    df, meta = read_parquet(src)
+    good = write_mcap(df, recordings(meta), tmp / "good.mcap")
+    with open(good, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        msgs = list(r.iter_messages(log_time_order=False))
+        metas = list(r.iter_metadata())
+    tracks = [i for i, (_, c, _) in enumerate(msgs) if c.topic.startswith("/tracks")]
+    msgs[tracks[0]], msgs[tracks[1]] = msgs[tracks[1]], msgs[tracks[0]]
+    out = tmp / "back.mcap"
+    with open(out, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="xtrack")
+        sids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in summary.schemas.values()}
+        cids = {c.id: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], c.metadata)
+                for c in summary.channels.values()}
+        for _, c, m in msgs:
+            w.add_message(cids[c.id], log_time=m.log_time, data=m.data, publish_time=m.publish_time)
+        for m in metas:
+            w.add_metadata(m.name, m.metadata)
+        w.finish()
+    return out
+
+
+@pytest.mark.parametrize("fmt,make", [
+    ("highd", _backwards_highd), ("ngsim", lambda t: _backwards_ngsim(t, False)),
+    ("ngsim", lambda t: _backwards_ngsim(t, True)), ("sumo", lambda t: _backwards_sumo(t, False)),
+    ("sumo", lambda t: _backwards_sumo(t, True)), ("commonroad", _backwards_commonroad), ("mcap", _backwards_mcap),
+], ids=["highd", "ngsim_text", "ngsim_csv", "sumo_xml", "sumo_parquet", "commonroad", "mcap"])
+def test_frames_that_go_backwards_are_refused_by_every_reader(fmt, make, tmp_path):
+    src = make(tmp_path)
+    out = tmp_path / "tracks.parquet"
+    res = runner.invoke(app, ["ingest", str(src), "--format", fmt, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "backwards" in _one_line(res.stderr)
+    assert not out.exists()
+
+
+def test_time_major_sources_still_ingest_sorted(tmp_path):
+    """SUMO lists vehicles per timestep; the tracks table is sorted by (recording, track, frame)."""
+    out = tmp_path / "t.parquet"
+    ingest([write_xml(tmp_path / "fcd.xml")], "sumo", out)
+    df = pl.read_parquet(out)
+    assert df.select("track_id", "frame").rows() == sorted(df.select("track_id", "frame").rows())

@@ -237,11 +237,12 @@ def _parse_obstacles(root: ET.Element, path: Path) -> pl.DataFrame:
     obs = pl.DataFrame(meta, schema={"tid": pl.Int64, "len": pl.Float64, "wid": pl.Float64, "cls": pl.String})
     if obs["tid"].is_duplicated().any():
         raise InputError(path, "duplicate obstacle id")
-    states = states.with_columns(pl.col("step").cast(pl.Int64)).join(obs, on="tid", how="left")
+    states = states.with_columns(pl.col("step").cast(pl.Int64)).join(obs, on="tid", how="left",
+                                                                     maintain_order="left")
     dup = states.select(pl.struct("tid", "step").is_duplicated().any()).item()
     if dup:
         raise InputError(path, "an obstacle has two states at the same time step")
-    return states.sort("tid", "step")
+    return states  # in file order: the dispatcher checks the frame order, then sorts
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -397,13 +398,13 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
     unit = Path(unit)
     df, meta = parse_scenario(unit)
     df = find_neighbours(df).drop(_LON, _RANK, _CW)
-    yield S.conform(df, S.TRACKS).sort(S.RECORDING_ID, S.TRACK_ID, S.FRAME), meta
+    yield S.conform(df, S.TRACKS), meta
 
 
 def parse_scenario(path: Path) -> tuple[pl.DataFrame, RecordingMeta]:
     """Everything but the neighbour columns: TRACKS columns (without neighbours) + lon_m, lane_rank, carriageway."""
     path = Path(path)
-    root = parse_xml(path, "XML file")
+    root = parse_xml(path, "CommonRoad scenario")
     if root.tag != "commonRoad":
         raise InputError(path, f"not a CommonRoad scenario (root element <{root.tag}>)")
     rec_id = root.get("benchmarkID")

@@ -79,8 +79,9 @@ def _decode(path: Path, blobs: list[bytes], schema: dict, what: str) -> pl.DataF
         raise InputError(path, f"corrupt {what} message in mcap: {type(e).__name__}") from None
 
 
-def read_tracks(path: str | Path) -> tuple[pl.DataFrame, dict[str, RecordingMeta]]:
-    """The whole canonical TRACKS table of an xtrack mcap, sorted (recording_id, track_id, frame), and its metas."""
+def read_tracks(path: str | Path, sort: bool = True) -> tuple[pl.DataFrame, dict[str, RecordingMeta]]:
+    """The whole canonical TRACKS table of an xtrack mcap, sorted (recording_id, track_id, frame) (``sort``
+    False: in message order, as ``read`` yields it for the dispatcher's frame-order check), and its metas."""
     path = Path(path)
     log = _load(path, want_tracks=True, want_predictions=False)
     if not log.tracks:
@@ -89,7 +90,9 @@ def read_tracks(path: str | Path) -> tuple[pl.DataFrame, dict[str, RecordingMeta
     schema = {**{c.name: c.dtype for c in S.TRACKS if c.name in TRACK_KEYS}, "objects": pl.List(obj)}
     frames = _decode(path, log.tracks, schema, TRACKS_TOPIC)
     df = frames.explode("objects").filter(pl.col("objects").is_not_null()).unnest("objects")
-    df = S.conform(df, S.TRACKS).sort(S.RECORDING_ID, S.TRACK_ID, S.FRAME)
+    df = S.conform(df, S.TRACKS)
+    if sort:
+        df = df.sort(S.RECORDING_ID, S.TRACK_ID, S.FRAME)
     missing = sorted(set(df[S.RECORDING_ID].unique().to_list()) - set(log.recordings))
     if missing:
         raise InputError(path, f"no {META_RECORDING} metadata for recording(s) {', '.join(missing[:3])}")
@@ -130,6 +133,6 @@ def discover(source: Path) -> list[Path]:
 
 def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
     """Yield each recording of an xtrack mcap log as a canonical TRACKS frame with its RecordingMeta."""
-    df, metas = read_tracks(unit)
+    df, metas = read_tracks(unit, sort=False)
     for (rec_id,), part in df.partition_by(S.RECORDING_ID, maintain_order=True, as_dict=True).items():
         yield part, metas[rec_id]

@@ -245,7 +245,7 @@ def read(unit: Path, location: str | None = None, **opts) -> Iterator[tuple[pl.D
         .alias(VEHICLE_CLASS),
         pl.col("Lane_ID").alias(LANE_ID),
         pl.lit(math.pi / 2).alias(DRIVING_DIR_RAD),
-    ).sort(TRACK_ID, FRAME)
+    )  # in file order: the dispatcher checks the frame order, then sorts
     df = find_neighbours(
         df.with_columns(
             pl.col(Y_M).alias(LON_M), pl.col(LANE_ID).alias(LANE_RANK), pl.lit(0).alias(CARRIAGEWAY)

@@ -186,7 +186,7 @@ def _read_xml(path: Path) -> pl.DataFrame:
 
     p = xml_parser(path)
     p.StartElementHandler, p.EndElementHandler = start, end
-    parse_xml_stream(p, path, "SUMO FCD XML file")
+    parse_xml_stream(p, path, "SUMO FCD file")
     flush()
     df = pl.concat(chunks) if chunks else pl.DataFrame(schema={c: pl.String for c in RAW_DTYPES})
     return _cast(df, path)
@@ -244,7 +244,7 @@ def load_vtypes(path: Path | None) -> dict[str, tuple[str, float, float]]:
             raise InputError(
                 path, f"not a vtypes JSON {{type: {{length, width, class}}}}: {type(e).__name__} {e}"
             ) from None
-    root = parse_xml(path, "SUMO vType XML file")
+    root = parse_xml(path, "SUMO vType file")
     out = {}
     for vt in root.iter("vType"):
         tid = vt.get("id")
@@ -282,7 +282,7 @@ def load_net(path: Path | None) -> tuple[dict[str, float], list[list[list[float]
     """``({lane id: direction rad}, polylines of the non-internal lanes)`` from a ``.net.xml``."""
     if path is None:
         return {}, []
-    root = parse_xml(path, "SUMO net XML file")
+    root = parse_xml(path, "SUMO net file")
     dirs: dict[str, float] = {}
     lines: list[list[list[float]]] = []
     for edge in root.iter("edge"):
@@ -400,7 +400,7 @@ def read(
         pl.col(LANE_ID),
         pl.col(DRIVING_DIR_RAD),
         pl.col(CARRIAGEWAY),
-    ).sort(TRACK_ID, FRAME)
+    )  # in file order (time-major): the dispatcher checks the frame order, then sorts
     dup = df.filter(pl.struct(TRACK_ID, FRAME).is_duplicated())
     if dup.height:
         r = dup.row(0, named=True)

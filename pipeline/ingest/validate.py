@@ -24,6 +24,7 @@ import polars as pl
 
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io import check_file  # noqa: F401  (re-exported for the adapters)
+from xtrack.pipeline.io import sort_tracks as io_sort_tracks
 from xtrack.pipeline.schema import FRAME, RECORDING_ID, TRACK_ID, TRACKS, X_M, Y_M, names, polars_schema
 
 # ----------------------------------------------------------------------------------------------------
@@ -63,8 +64,10 @@ def parse_xml_stream(parser: expat.XMLParserType, path: str | Path, what: str) -
                 parser.Parse(chunk, False)
             parser.Parse(b"", True)
     except expat.ExpatError as e:
-        raise InputError(path, f"not a well-formed {what} ({expat.ErrorString(e.code)} at line {e.lineno}, column "
-                               f"{e.offset}): the file is cut short or damaged") from None
+        where = f"{expat.ErrorString(e.code)} at line {e.lineno}, column {e.offset}"
+        if (e.lineno, e.offset) == (1, 0):
+            raise InputError(path, f"not a {what} (not a well-formed XML file: {where})") from None
+        raise InputError(path, f"not a well-formed XML file ({where}): the {what} is cut short or damaged") from None
 
 
 def parse_xml(path: str | Path, what: str) -> ET.Element:
@@ -195,9 +198,9 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
 def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
     """Check a canonical TRACKS frame (one recording or several); InputError(path, problem) on the first fault.
 
-    Requires exactly ``schema.TRACKS`` columns and dtypes, no NaN/null centre positions, rows sorted by
-    (recording_id, track_id) with strictly increasing frames within each track (a repeated frame is a
-    duplicate (track, frame) row; a smaller one is a non-monotonic frame sequence).
+    Requires exactly ``schema.TRACKS`` columns and dtypes, no NaN/null centre positions, and, with the rows
+    in the order the source lists them (any grouping), strictly increasing frames within each track (a
+    repeated frame is a duplicate (track, frame) row; a smaller one is a frame that goes backwards).
     """
     want = polars_schema(TRACKS)
     if list(df.columns) != names(TRACKS):
@@ -232,35 +235,32 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
                 raise InputError(path, f"{bad.height} row(s) with a non-finite {c.name} ({r[c.name]}), first: "
                                        f"track {r[TRACK_ID]} frame {r[FRAME]}")
 
-    same = (pl.col(RECORDING_ID) == pl.col(RECORDING_ID).shift(1)) & (
-        pl.col(TRACK_ID) == pl.col(TRACK_ID).shift(1)
-    )
+    # Frames in source order: the adapters yield their rows as the source lists them (the dispatcher sorts
+    # after this check), so a frame smaller than the one before it *in the file*, within one track, is seen
+    # here whatever the layout (track-major like highD / NGSIM, time-major like SUMO FCD and mcap) and
+    # whatever the adapter (a new one gets the check for free).
     step = df.select(
-        same.alias("same"),
-        (pl.col(FRAME) - pl.col(FRAME).shift(1)).alias("d"),
-        (pl.col(RECORDING_ID) < pl.col(RECORDING_ID).shift(1)).alias("rec_back"),
-        (
-            (pl.col(RECORDING_ID) == pl.col(RECORDING_ID).shift(1))
-            & (pl.col(TRACK_ID) < pl.col(TRACK_ID).shift(1))
-        ).alias("track_back"),
-        pl.col(TRACK_ID),
-        pl.col(FRAME),
+        (pl.col(FRAME) - pl.col(FRAME).shift(1)).over(RECORDING_ID, TRACK_ID).alias("d"),
+        pl.col(TRACK_ID), pl.col(FRAME),
     )
-    dup = step.filter(pl.col("same") & (pl.col("d") == 0))
+    dup = step.filter(pl.col("d") == 0)
     if dup.height:
         r = dup.row(0, named=True)
         raise InputError(
             path, f"{dup.height} duplicate (track, frame) row(s), first: track {r[TRACK_ID]} frame {r[FRAME]}"
         )
-    back = step.filter(pl.col("same") & (pl.col("d") < 0))
+    back = step.filter(pl.col("d") < 0)
     if back.height:
         r = back.row(0, named=True)
         raise InputError(
-            path, f"non-monotonic frames within track {r[TRACK_ID]}: frame {r[FRAME]} follows a later frame"
+            path, f"non-monotonic frames within track {r[TRACK_ID]}: frame {r[FRAME]} follows a later frame "
+                  "(frames that go backwards are refused)"
         )
-    unsorted = step.filter(pl.col("rec_back") | pl.col("track_back"))
-    if unsorted.height:
-        r = unsorted.row(0, named=True)
-        raise InputError(
-            path, f"rows not grouped by track: track {r[TRACK_ID]} appears again after other tracks"
-        )
+
+
+def sort_tracks(df: pl.DataFrame) -> pl.DataFrame:
+    """A validated frame sorted by (recording_id, track_id, frame), the order every artifact stores (no
+    work when it already is)."""
+    if df.height and df[RECORDING_ID].n_unique() == 1:
+        return io_sort_tracks(df)
+    return df.sort(RECORDING_ID, TRACK_ID, FRAME)
