@@ -304,7 +304,32 @@ def read_meta(path: str | Path) -> dict:
     except Exception as e:  # pyarrow raises several types for non-Parquet input
         raise InputError(path, f"not a readable Parquet file ({type(e).__name__})") from None
     raw = md.get(META_KEY)
-    return json.loads(raw) if raw else {}
+    if not raw:
+        return {}
+    return _checked_meta(path, raw)
+
+
+def _checked_meta(path: Path, raw: bytes) -> dict:
+    """The metadata JSON of an artifact, its structure checked: a file made or edited elsewhere may hold
+    anything under the ``xtrack`` key (InputError naming the file, never a traceback later)."""
+    try:
+        meta = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise InputError(path, "its xtrack metadata is not valid JSON (damaged, or not written by xtrack)") from None
+    if not isinstance(meta, dict):
+        raise InputError(path, f"its xtrack metadata is a JSON {type(meta).__name__}, not an object (damaged, or "
+                               "not written by xtrack)")
+    for key, types in (("stage", str), ("config", dict), ("inputs", dict), ("recordings", dict)):
+        if key in meta and not isinstance(meta[key], types):
+            raise InputError(path, f"its xtrack metadata {key!r} is a {type(meta[key]).__name__}, expected a "
+                                   f"{types.__name__} (damaged, or not written by xtrack)")
+    for rec_id, rec in (meta.get("recordings") or {}).items():
+        why = schema.recording_meta_problem(rec)
+        if why is None and rec["recording_id"] != rec_id:
+            why = f"recording {rec_id!r} is described as {rec['recording_id']!r}"
+        if why is not None:
+            raise InputError(path, f"invalid xtrack metadata: {why}")
+    return meta
 
 
 def read_parquet(

@@ -26,7 +26,8 @@ Coordinate conventions
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import polars as pl
@@ -372,4 +373,51 @@ class RecordingMeta:
 
     @classmethod
     def from_json(cls, d: dict) -> RecordingMeta:
+        """The meta of a JSON object; ValueError naming the problem for anything else (crafted metadata)."""
+        why = recording_meta_problem(d)
+        if why is not None:
+            raise ValueError(why)
         return cls(**d)
+
+    def problem(self) -> str | None:
+        """What is wrong with this meta (:func:`recording_meta_problem`), None when nothing is."""
+        return recording_meta_problem(self.to_json())
+
+
+#: frame rates (Hz) a recording may have: every source xtrack reads records at 10-30 Hz; outside this range
+#: a rate is a typo or a crafted file (1e-300 Hz makes times overflow, 0 divides by zero)
+FRAME_RATE_RANGE_HZ = (1.0, 1000.0)
+
+
+def frame_rate_problem(rate) -> str | None:
+    """Why ``rate`` is not a usable frame rate (a finite number in :data:`FRAME_RATE_RANGE_HZ`), or None."""
+    lo, hi = FRAME_RATE_RANGE_HZ
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)):
+        return f"frame rate {rate!r} is not a number"
+    if not (math.isfinite(rate) and lo <= rate <= hi):
+        return f"frame rate {rate:g} Hz is outside {lo:g}..{hi:g} Hz"
+    return None
+
+
+_META_TYPES = {"recording_id": (str,), "y_axis_up": (bool,), "source_format": (str,), "lane_geometry": (dict,),
+               "split_group": (str, type(None)), "source_path": (str,), "attributes": (dict,)}
+
+
+def recording_meta_problem(d) -> str | None:
+    """Why ``d`` is not the JSON of a :class:`RecordingMeta` (keys, types, a usable frame rate), or None."""
+    if not isinstance(d, dict):
+        return "recording metadata is not a JSON object"
+    known = {f.name for f in fields(RecordingMeta)}
+    extra = sorted(set(d) - known, key=str)
+    if extra:
+        return f"recording metadata has an unknown key {extra[0]!r}"
+    for k in ("recording_id", "frame_rate_hz", "y_axis_up", "source_format"):
+        if k not in d:
+            return f"recording metadata lacks {k!r}"
+    for k, types in _META_TYPES.items():
+        if k in d and not isinstance(d[k], types):
+            return f"recording metadata {k!r} is {type(d[k]).__name__}, expected {types[0].__name__}"
+    if not d["recording_id"]:
+        return "recording metadata has an empty recording_id"
+    why = frame_rate_problem(d["frame_rate_hz"])
+    return None if why is None else f"recording {d['recording_id']!r}: {why}"

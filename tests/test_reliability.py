@@ -217,3 +217,55 @@ def test_time_major_sources_still_ingest_sorted(tmp_path):
     ingest([write_xml(tmp_path / "fcd.xml")], "sumo", out)
     df = pl.read_parquet(out)
     assert df.select("track_id", "frame").rows() == sorted(df.select("track_id", "frame").rows())
+
+
+# ----------------------------------------------------------------------------------------------------
+# 9. Frame rates are validated once, for every source: a finite number of 1..1000 Hz
+def _ingest_refused(src: Path, fmt: str, tmp: Path, *needles: str) -> None:
+    out = tmp / f"t_{src.stem}.parquet"
+    res = runner.invoke(app, ["ingest", str(src), "--format", fmt, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    line = _one_line(res.stderr)
+    for n in needles:
+        assert n in line, line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("rate", [float("nan"), "fast", 0.0, -10.0, 1e-300, 1e300, 5000.0])
+def test_mcap_frame_rate_refused(rate, tmp_path):
+    from xtrack.pipeline.export.mcap import write_mcap
+    from xtrack.pipeline.io import read_parquet, recordings
+
+    src = tmp_path / "src.parquet"
+    ingest([DATA / "highd" / "07_tracks.csv"], "highd", src)
+    df, meta = read_parquet(src)
+    recs = recordings(meta)
+    recs["07"].frame_rate_hz = rate
+    _ingest_refused(write_mcap(df, recs, tmp_path / "r.mcap"), "mcap", tmp_path, "frame rate")
+
+
+@pytest.mark.parametrize("step", ["1e-300", "1e300", "0.0000001", "5"])
+def test_commonroad_time_step_size_refused(step, tmp_path):
+    text = (DATA / "commonroad" / "USA_US101-8_2_T-1.xml").read_text().replace('timeStepSize="0.1"',
+                                                                            f'timeStepSize="{step}"')
+    p = tmp_path / "USA_US101-8_2_T-1.xml"
+    p.write_text(text)
+    _ingest_refused(p, "commonroad", tmp_path, "frame rate")
+
+
+@pytest.mark.parametrize("rate", ["1e-300", "0.5", "5000", "1e-320"])
+def test_highd_frame_rate_refused(rate, tmp_path):
+    for f in (DATA / "highd").glob("07_*"):
+        (tmp_path / f.name).write_text(f.read_text())
+    rm = tmp_path / "07_recordingMeta.csv"
+    head, row = rm.read_text().splitlines()[:2]
+    cols = head.split(",")
+    vals = row.split(",")
+    vals[cols.index("frameRate")] = rate
+    rm.write_text(head + "\n" + ",".join(vals) + "\n")
+    _ingest_refused(tmp_path / "07_tracks.csv", "highd", tmp_path, "frame rate")
+
+
+def test_sumo_time_step_of_two_seconds_refused(tmp_path):
+    rows = [(t * 50, *r[1:]) for r in FCD_ROWS for t in [r[0]]]  # timesteps 0 and 2 s: 0.5 Hz
+    _ingest_refused(write_xml(tmp_path / "slow.xml", rows), "sumo", tmp_path, "frame rate 0.5 Hz")

@@ -25,7 +25,17 @@ import polars as pl
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io import check_file  # noqa: F401  (re-exported for the adapters)
 from xtrack.pipeline.io import sort_tracks as io_sort_tracks
-from xtrack.pipeline.schema import FRAME, RECORDING_ID, TRACK_ID, TRACKS, X_M, Y_M, names, polars_schema
+from xtrack.pipeline.schema import (
+    FRAME,
+    RECORDING_ID,
+    TRACK_ID,
+    TRACKS,
+    X_M,
+    Y_M,
+    RecordingMeta,
+    names,
+    polars_schema,
+)
 
 # ----------------------------------------------------------------------------------------------------
 # XML: every XML source (SUMO FCD / net / vType files, CommonRoad) is read by expat with entity
@@ -193,6 +203,15 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
             bad = rows.filter(bad_expr)
             raise InputError(path, f"{bad.height} row(s) where {c} is {bad[c][0]} (NaN or infinite: positions, "
                                    f"speeds and sizes must be finite numbers), {where(bad)}")
+
+
+def validate_meta(meta: RecordingMeta, path: str | Path) -> None:
+    """Every adapter's RecordingMeta: the types of its fields and a frame rate that is a finite number of
+    ``schema.FRAME_RATE_RANGE_HZ`` (checked once here, whatever the source says: a CSV column, an XML
+    attribute, an mcap metadata record, a time step)."""
+    why = meta.problem()
+    if why is not None:
+        raise InputError(path, why)
 
 
 def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
