@@ -6,6 +6,7 @@ import functools
 import os
 import sys
 import time
+from pathlib import Path
 
 import typer
 
@@ -28,7 +29,11 @@ def fail(message: str, code: int = 2) -> None:
 
 
 def guarded(fn):
-    """Turn InputError (and a few well-known user mistakes) into one line on stderr and exit code 2."""
+    """Turn InputError (and a few well-known user mistakes) into one line on stderr and exit code 2.
+
+    Also one line, exit 2: an OSError about one of the command's own paths (an argument or option, or a
+    path inside or beside one: an input deleted or unreadable mid-run, an output folder that cannot be
+    created) and running out of memory. An OSError about any other path is a bug and keeps its traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -41,8 +46,37 @@ def guarded(fn):
             fail(str(e))
         except KeyboardInterrupt:
             fail("interrupted", code=130)
+        except MemoryError:
+            fail("out of memory: the input is too large for the memory available to this process")
+        except OSError as e:
+            if not _own_path(e, [*args, *kwargs.values()]):
+                raise
+            problem = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
+            fail(problem if e.filename is None else f"{os.fsdecode(e.filename)}: {problem}")
 
     return wrapper
+
+
+def _paths(values) -> list[Path]:
+    out = []
+    for v in values:
+        if isinstance(v, (list, tuple)):
+            out += _paths(v)
+        elif isinstance(v, Path) or (isinstance(v, str) and os.sep in v):
+            out.append(Path(os.path.abspath(v)))
+    return out
+
+
+def _own_path(e: OSError, values) -> bool:
+    """Whether ``e`` concerns one of the command's paths: no file name at all (a library's I/O error), or a
+    name equal to, inside, or beside (a temporary, a sidecar) one of them."""
+    if e.filename is None:
+        return True
+    f = Path(os.path.abspath(os.fsdecode(e.filename)))
+    for p in _paths(values):
+        if f == p or p in f.parents or f.parent == p.parent:
+            return True
+    return False
 
 
 @app.callback()

@@ -43,7 +43,7 @@ from rich.table import Table
 
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import STDERR, map_ordered
@@ -51,6 +51,8 @@ from xtrack.pipeline.runner import STDERR, map_ordered
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
 _X0, _Y0 = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
+#: the most cross-validation folds (each needs a split group of its own; see :func:`fold_problem`)
+MAX_FOLDS = 1000
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
 
@@ -78,8 +80,8 @@ class BalanceConfig:
             raise InputError(None, f"--folds must be 0 (no cross-validation) or >= 3, got {self.folds}")
         if self.folds and not 0 <= self.fold < self.folds:
             raise InputError(None, f"--fold must be in 0..{self.folds - 1}, got {self.fold}")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise InputError(None, f"--seed must be an integer >= 0, got {self.seed}")
+        check_int(self.seed, "--seed", 0, SEED_MAX)
+        check_int(self.folds, "--folds", 0, MAX_FOLDS)
         for name in ("stride_s", "history_s", "future_s", "segment_s"):
             if not 0 < getattr(self, name) < math.inf:
                 raise InputError(None, f"--{name.replace('_', '-')} must be a finite number > 0, got "

@@ -19,6 +19,26 @@ class InputError(Exception):
 
 
 
+#: the largest seed any xtrack command takes: SUMO's --seed is a C int, and one seed drives the simulation,
+#: the splits and the training alike (``xtrack demo --seed``)
+SEED_MAX = 2**31 - 1
+#: the largest count (epochs, batch size, windows, steps, folds) an option may give: more than any run needs,
+#: small enough for every library the value reaches (numpy, torch, SUMO take 32-bit or 64-bit ints)
+COUNT_MAX = 2**31 - 1
+
+
+def check_int(value, option: str, lo: int, hi: int, path: str | Path | None = None) -> int:
+    """``value`` if it is an integer (not a bool) in ``lo..hi``; else InputError naming ``option`` (and
+    ``path``, e.g. the config file it came from). The one bounded-integer check of every option."""
+    where = f"{path}: {option}" if path is not None else option
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputError(None, f"{where} must be an integer in {lo}..{hi}, got {value!r}")
+    if not lo <= value <= hi:
+        bound = f">= {lo}" if value < lo else f"<= {hi}"
+        raise InputError(None, f"{where} must be an integer {bound}, got {value}")
+    return value
+
+
 #: seconds a process of a torchrun job that failed waits before reporting: long enough for rank 0 to report
 #: the same input error, or for torchrun's agent (polling every 0.1 s) to stop it after another one died
 REPORT_GRACE_S = 10.0

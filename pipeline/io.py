@@ -75,14 +75,30 @@ def _remove_path(p: Path) -> None:
         p.unlink(missing_ok=True)
 
 
+_NAME_MAX = 255  # bytes of a file name (every Linux file system xtrack writes to)
+_TEMP_EXTRA = 30  # bytes a temporary adds to its target's name: "." + "." + pid + "." + 8 random + ".tmp"
+
+
+def temp_stem(name: str) -> str:
+    """What a temporary of target ``name`` is called after its leading dot: the name itself, or, when
+    ``.<name>.<pid>.<random>.tmp`` would pass the 255-byte limit of a file name, a prefix of the name
+    and 8 hex digits of its hash (still one stem per target, so stale temporaries are still found)."""
+    b = name.encode("utf-8", "surrogateescape")
+    if len(b) + _TEMP_EXTRA <= _NAME_MAX:
+        return name
+    head = b[: _NAME_MAX - _TEMP_EXTRA - 9].decode("utf-8", "ignore")
+    return f"{head}~{hashlib.blake2b(b, digest_size=4).hexdigest()}"
+
+
 def remove_stale_temps(out: str | Path) -> list[Path]:
     """Remove the temporary files / folders of ``out`` (beside it) and the spool folders tagged with ``out``
     whose owner process is dead; return what was removed. Temporaries of live processes are kept."""
     out = Path(out)
     removed = []
-    pat = re.compile(rf"^\.{re.escape(out.name)}\.(\d+)\.{_RAND}\.tmp$")
+    stem = temp_stem(out.name)
+    pat = re.compile(rf"^\.{re.escape(stem)}\.(\d+)\.{_RAND}\.tmp$")
     if out.parent.is_dir():
-        for p in out.parent.glob(f".{glob.escape(out.name)}.*.tmp"):
+        for p in out.parent.glob(f".{glob.escape(stem)}.*.tmp"):
             m = pat.match(p.name)
             if m and not pid_alive(int(m.group(1))):
                 _remove_path(p)
@@ -105,11 +121,14 @@ def atomic_path(out: str | Path, is_dir: bool = False) -> Iterator[Path]:
     replaces a directory with content, a special file or a symbolic link (InputError, nothing written).
     Stale temporaries of ``out`` left by killed processes are removed first (:func:`remove_stale_temps`).
     """
-    out = Path(out)
+    out = check_name_length(out)
     _check_replaceable_node(out, is_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out.parent, f"cannot create the folder ({e.strerror})") from None
     remove_stale_temps(out)
-    prefix = f".{out.name}.{os.getpid()}."
+    prefix = f".{temp_stem(out.name)}.{os.getpid()}."
     if is_dir:
         tmp = Path(tempfile.mkdtemp(prefix=prefix, suffix=".tmp", dir=out.parent))
     else:
@@ -124,9 +143,52 @@ def atomic_path(out: str | Path, is_dir: bool = False) -> Iterator[Path]:
         os.chmod(tmp, (0o777 if tmp.is_dir() else 0o666) & ~umask)
         _check_replaceable_node(out, is_dir)  # again: the path may have changed while the block ran
         os.replace(tmp, out)  # onto an empty directory too; never onto one with content (ENOTEMPTY)
-    except BaseException:
+    except BaseException as e:
+        why = _space_problem(e, tmp)
         _remove_path(tmp)
+        if why is not None:
+            raise InputError(out, f"cannot be written: {why}; nothing was written") from None
         raise
+
+
+def check_name_length(path: str | Path) -> Path:
+    """``path``; InputError when its file name is longer than a file name may be (255 bytes)."""
+    path = Path(path)
+    if len(path.name.encode("utf-8", "surrogateescape")) > _NAME_MAX:
+        raise InputError(path, f"file name is longer than {_NAME_MAX} bytes, the limit of a file name")
+    return path
+
+
+def _space_problem(e: BaseException, tmp: Path) -> str | None:
+    """Why a write of ``tmp`` failed when the cause is the disk, not xtrack: no space left, a quota, the
+    file-size limit (``ulimit -f``), a read-only file system. Libraries report these in their own ways
+    (OSError with or without errno, torch's RuntimeError, polars' ComputeError), so the errno and message
+    are read first, then the free space and the size limit are looked at. None for any other failure."""
+    import errno
+    import resource
+
+    if isinstance(e, (InputError, KeyboardInterrupt, SystemExit, GeneratorExit)):
+        return None
+    code = getattr(e, "errno", None)
+    text = str(e).lower()
+    named = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "the disk quota is exceeded",
+             errno.EFBIG: "the file-size limit is reached (ulimit -f)", errno.EROFS: "the file system is read-only"}
+    if code in named:
+        return named[code]
+    for needle, why in (("no space left", named[errno.ENOSPC]), ("quota exceeded", named[errno.EDQUOT]),
+                        ("file too large", named[errno.EFBIG]), ("read-only file system", named[errno.EROFS])):
+        if needle in text:
+            return why
+    try:
+        size = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file()) if tmp.is_dir() else tmp.stat().st_size
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY and size >= limit - (64 << 10):
+            return named[errno.EFBIG]
+        if shutil.disk_usage(tmp.parent).free < (1 << 20):
+            return named[errno.ENOSPC]
+    except OSError:
+        pass
+    return None
 
 
 def _check_replaceable_node(out: Path, is_dir: bool) -> None:
@@ -398,6 +460,10 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
     try:
         st = os.lstat(path)
     except FileNotFoundError:
+        st = None
+    except OSError as e:  # e.g. a name longer than the file system allows: nothing can be there
+        if kind != "file" or len(path.name.encode("utf-8", "surrogateescape")) <= _NAME_MAX:
+            raise InputError(path, f"cannot be inspected ({e.strerror})") from None
         st = None
     if st is not None:
         if kind == "file":

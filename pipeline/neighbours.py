@@ -84,7 +84,9 @@ def find_neighbours(df: pl.DataFrame) -> pl.DataFrame:
     hi = codes.select(pl.all().max()).row(0, named=True)
     n_c, n_f, n_l = hi["c"] + 1, hi["f"] - lo["f"] + 1, hi["l"] - lo["l"] + 3
     if (hi["r"] + 1) * n_c * n_f * n_l >= 2**62:
-        raise ValueError("find_neighbours: recording x carriageway x frame x lane key does not fit in int64")
+        # a property of the input (frame or lane numbers spanning ~1e18), not a bug: readers report it
+        raise OverflowError(f"frames {lo['f']}..{hi['f']} and lanes {lo['l']}..{hi['l']} span too wide a range "
+                            "(the neighbour search key does not fit in 64 bits)")
     r, c, f, ln = (codes[k].to_numpy() for k in ("r", "c", "f", "l"))
     key = ((r * n_c + c) * n_f + (f - lo["f"])) * n_l + (ln - lo["l"] + 1)
 

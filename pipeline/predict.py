@@ -22,6 +22,7 @@ predictions just replaced).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -219,10 +220,11 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
         att = [a.double().numpy() for a in out_t.attention]
         if not all(np.isfinite(a).all() for a in att):
             raise InputError(cfg.source, "model produced NaN or inf attention weights")
+        io.check_name_length(att_out)  # before the predictions are written: both or neither
     io.write_parquet(df, out, pmeta)
     if att is not None:
         table = attn.attention_frame(index, att, batch.slot_valid.numpy(), name)
         attn.write_attention(table, att_out, name, windows_hash, io.hash_file(out), len(att), att[0].shape[-1])
-    elif att_out.exists():
+    elif os.path.lexists(att_out):  # (lexists: False, not an error, for a name too long to exist)
         att_out.unlink()  # checked above: our own sidecar, of the predictions just replaced
     return df

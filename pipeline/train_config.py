@@ -7,12 +7,14 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from xtrack.model.recipe import NO_INIT, OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_int
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
 #: X-TRACK this project recommends (the paper's presets stay available by name)
 DEFAULT_MODEL = "x-track-ctx"
 RECIPE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrainRecipe))
+#: the most modes a multi-modal head may have (each is a full kinematic rollout)
+MAX_MODES = 64
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,11 @@ class TrainConfig:
         over = {f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None}
         if self.init is None and (self.modes, self.mode_kind) != (None, None):
             over["init"] = NO_INIT  # the preset's starting weights are for its own (single-mode) head
-        return replace(base, **over)
+        try:
+            return replace(base, **over)
+        except ValueError as e:  # TrainRecipe names the field first: "optimizer 'sgd': expected one of ..."
+            field = str(e).split(" ", 1)[0]
+            raise InputError(f"--{field.replace('_', '-')}", str(e)) from None
 
     def model_config(self):
         """The preset's model config with ``modes`` / ``mode_kind`` applied (InputError for an unknown
@@ -112,6 +118,12 @@ class TrainConfig:
         for opt, ok, val in checks:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
+        check_int(c.seed, "--seed", 0, SEED_MAX)
+        for opt, val in (("--epochs", c.epochs), ("--batch-size", c.batch_size), ("--patience", c.patience),
+                         ("--min-val-windows", c.min_val_windows), ("--min-epoch-steps", c.min_epoch_steps)):
+            check_int(val, opt, 0, COUNT_MAX)
+        if c.modes is not None:
+            check_int(c.modes, "--modes", 1, MAX_MODES)
         if (c.modes, c.mode_kind) != (None, None) and c.init == NO_INIT:
             c.model_config()  # a preset without a multi-modal head, or an invalid kind / count
         for opt, val, allowed in (("--optimizer", c.optimizer, OPTIMIZERS), ("--schedule", c.schedule, SCHEDULES),

@@ -269,3 +269,134 @@ def test_highd_frame_rate_refused(rate, tmp_path):
 def test_sumo_time_step_of_two_seconds_refused(tmp_path):
     rows = [(t * 50, *r[1:]) for r in FCD_ROWS for t in [r[0]]]  # timesteps 0 and 2 s: 0.5 Hz
     _ingest_refused(write_xml(tmp_path / "slow.xml", rows), "sumo", tmp_path, "frame rate 0.5 Hz")
+
+
+# ----------------------------------------------------------------------------------------------------
+# 11. No traceback for bad input: integer overflows in every reader, crafted metadata, huge seeds, a bad
+# optimiser, 255-byte names, a full disk / file-size limit
+def _overflow_ngsim(tmp: Path) -> Path:
+    from test_ingest_ngsim import VEHICLES, write_text
+
+    rows = [list(r) for r in VEHICLES]
+    rows[4][10] = 99999999999  # Lane_ID
+    return write_text(tmp / "ng.txt", [tuple(r) for r in rows])
+
+
+def _overflow_sumo(tmp: Path, what: str) -> Path:
+    rows = [list(r) for r in FCD_ROWS]
+    if what == "time":
+        rows += [[1e300, *r[1:]] for r in rows[:3]]
+    else:
+        rows[2][8] = "upper_4294967296"
+    return write_xml(tmp / f"fcd_{what}.xml", [tuple(r) for r in rows])
+
+
+def _overflow_commonroad(tmp: Path, step: str) -> Path:
+    text = (DATA / "commonroad" / "USA_US101-8_2_T-1.xml").read_text()
+    i = text.index("<exact>2</exact>", text.index("<trajectory>"))
+    p = tmp / "USA_US101-8_2_T-1.xml"
+    p.write_text(text[:i] + f"<exact>{step}</exact>" + text[i + 16:])
+    return p
+
+
+@pytest.mark.parametrize("fmt,make", [
+    ("ngsim", _overflow_ngsim), ("sumo", lambda t: _overflow_sumo(t, "time")),
+    ("sumo", lambda t: _overflow_sumo(t, "lane")), ("commonroad", lambda t: _overflow_commonroad(t, "1e19")),
+    ("commonroad", lambda t: _overflow_commonroad(t, "9e18")),
+], ids=["ngsim_lane", "sumo_time", "sumo_lane", "commonroad_1e19", "commonroad_9e18"])
+def test_integer_overflows_are_one_line(fmt, make, tmp_path):
+    _ingest_refused(make(tmp_path), fmt, tmp_path)
+
+
+@pytest.mark.parametrize("raw", [b"not json {", b"[1, 2, 3]", b'"a string"', b'{"stage": 3}',
+                                 b'{"stage": "ingest", "recordings": []}',
+                                 b'{"stage": "ingest", "recordings": {"07": {"recording_id": "07", '
+                                 b'"frame_rate_hz": "fast", "y_axis_up": false, "source_format": "highd"}}}',
+                                 b'{"stage": "ingest", "recordings": {"07": {"recording_id": "07", '
+                                 b'"frame_rate_hz": 25, "y_axis_up": false, "source_format": "highd", "evil": 1}}}'])
+def test_crafted_parquet_metadata_is_one_line(raw, tmp_path):
+    import pyarrow.parquet as pq
+
+    src = tmp_path / "good.parquet"
+    ingest([DATA / "highd" / "07_tracks.csv"], "highd", src)
+    t = pq.read_table(src)
+    bad = tmp_path / "tracks.parquet"
+    pq.write_table(t.replace_schema_metadata({b"xtrack": raw}), bad)
+    res = runner.invoke(app, ["derive", str(bad), "--out", str(tmp_path / "d.parquet")])
+    assert res.exit_code == 2, res.output
+    assert "metadata" in _one_line(res.stderr)
+    assert not (tmp_path / "d.parquet").exists()
+
+
+HUGE = str(2**70)
+
+
+def test_huge_seeds_and_unknown_optimiser_are_one_line(stage_artifacts, tmp_path):
+    a = {k: str(v) for k, v in stage_artifacts.items()}
+    cases = [
+        (["train", a["windows"], "--seed", HUGE, "--out", str(tmp_path / "r1")], "--seed"),
+        (["train", a["windows"], "--optimizer", "sgd", "--out", str(tmp_path / "r2")], "--optimizer"),
+        (["train", a["windows"], "--epochs", HUGE, "--out", str(tmp_path / "r3")], "--epochs"),
+        (["balance", a["derived"], "--seed", HUGE, "--out", str(tmp_path / "s.parquet")], "--seed"),
+        (["balance", a["derived"], "--folds", HUGE, "--out", str(tmp_path / "s.parquet")], "--folds"),
+        (["simulate", "--seed", str(2**31), "--out", str(tmp_path / "sim")], "--seed"),
+        (["simulate", "--hours", "1", "--seed", str(2**31 - 2), "--out", str(tmp_path / "sim")], "--seed"),
+        (["run", "--source", str(DATA / "highd"), "--format", "highd", "--models", "cv", "--seed", HUGE,
+          "--workdir", str(tmp_path / "wd")], "--seed"),
+        (["crossval", a["derived"], "--models", "cv", "--seed", HUGE, "--workdir", str(tmp_path / "cv")], "--seed"),
+        (["demo", "--models", "cv", "--seed", HUGE, "--workdir", str(tmp_path / "demo")], "--seed"),
+    ]
+    for args, opt in cases:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert opt in _one_line(res.stderr), args
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing created
+
+
+def test_names_of_255_bytes_are_written_and_longer_ones_refused(stage_artifacts, tmp_path):
+    name = "é" * 60 + "x" * (255 - 120 - len(".parquet")) + ".parquet"
+    assert len(name.encode()) == 255
+    for args in (["derive", str(stage_artifacts["tracks"])], ["predict", "cv", str(stage_artifacts["windows"])]):
+        res = runner.invoke(app, [*args, "--out", str(tmp_path / name)])
+        assert res.exit_code == 0, res.output
+        assert pl.read_parquet(tmp_path / name).height
+        res = runner.invoke(app, [*args, "--out", str(tmp_path / name)])  # replaced, temp name found
+        assert res.exit_code == 0, res.output
+        (tmp_path / name).unlink()
+        res = runner.invoke(app, [*args, "--out", str(tmp_path / ("y" + name))])
+        assert res.exit_code == 2 and "255 bytes" in _one_line(res.stderr), res.output
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_file_size_limit_is_one_line_and_nothing_is_left(stage_artifacts, tmp_path):
+    """``ulimit -f``: the write fails (EFBIG); the output and its temporary are absent."""
+    import resource
+    import subprocess
+    import sys
+
+    out = tmp_path / "derived.parquet"
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096)); "
+            "from xtrack.cli.main import app; sys.argv = ['xtrack'] + sys.argv[1:]; app()")
+    r = subprocess.run([sys.executable, "-c", code, "derive", str(stage_artifacts["tracks"]), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    line = _one_line("\n".join(ln for ln in r.stderr.splitlines() if ln.startswith("error:")))
+    assert str(out) in line and "ulimit -f" in line
+    assert list(tmp_path.iterdir()) == []
+    assert resource.getrlimit(resource.RLIMIT_FSIZE)[0] == resource.RLIM_INFINITY  # (only the child had it)
+
+
+@pytest.mark.parametrize("exc", [OSError(28, "No space left on device"),
+                                 RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos "
+                                              "64 vs 0: file write failed, No space left on device"),
+                                 OSError("Error writing bytes to file. Detail: [errno 122] Disk quota exceeded")])
+def test_disk_full_in_any_library_is_an_input_error_naming_the_output(exc, tmp_path):
+    from xtrack.pipeline import io
+
+    out = tmp_path / "x.parquet"
+    with pytest.raises(InputError, match="nothing was written") as e:
+        with io.atomic_path(out) as tmp:
+            tmp.write_bytes(b"half")
+            raise exc
+    assert str(out) in str(e.value)
+    assert list(tmp_path.iterdir()) == []

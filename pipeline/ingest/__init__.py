@@ -35,7 +35,13 @@ import polars as pl
 import pyarrow as pa
 
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.ingest.validate import check_file, sort_tracks, validate_meta, validate_tracks
+from xtrack.pipeline.ingest.validate import (
+    check_file,
+    sort_tracks,
+    validate_meta,
+    validate_tracks,
+    values_in_range,
+)
 from xtrack.pipeline.io import ParquetStreamWriter, check_output, hash_file
 from xtrack.pipeline.runner import map_ordered
 from xtrack.pipeline.schema import RECORDING_ID, TRACK_ID, RecordingMeta
@@ -106,7 +112,7 @@ def _unit(fmt: str, unit: Path, opts: dict) -> tuple[dict[str, str], list[tuple[
     files = mod.input_files(unit, **opts) if hasattr(mod, "input_files") else [unit]
     hashes = {str(f): hash_file(check_file(f)) for f in files}
     out = []
-    for df, meta in mod.read(unit, **opts):
+    for df, meta in values_in_range(unit, mod.read(unit, **opts)):
         validate_meta(meta, unit)  # the frame rate, whatever the source
         validate_tracks(df, unit)  # in source order (frames that go backwards), then sorted
         df = sort_tracks(df)

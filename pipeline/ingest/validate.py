@@ -205,6 +205,18 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
                                    f"speeds and sizes must be finite numbers), {where(bad)}")
 
 
+def values_in_range(path: str | Path, frames: Iterable):
+    """``frames`` (an adapter's ``read``) with every value that does not fit its column reported as one
+    InputError naming the file: a strict cast that overflows (NGSIM Lane_ID 99999999999 into Int32, SUMO
+    time 1e300 / 0.04 s into an Int64 frame, a lane index above 2^31, CommonRoad step 1e19) or a range too
+    wide for the neighbour search. The one place that bounds the integers of every reader."""
+    try:
+        yield from frames
+    except (pl.exceptions.InvalidOperationError, OverflowError) as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(path, f"a value does not fit its column ({text})") from None
+
+
 def validate_meta(meta: RecordingMeta, path: str | Path) -> None:
     """Every adapter's RecordingMeta: the types of its fields and a frame rate that is a finite number of
     ``schema.FRAME_RATE_RANGE_HZ`` (checked once here, whatever the source says: a CSV column, an XML

@@ -7,10 +7,9 @@ became settings. The varied corpus (:mod:`xtrack.pipeline.sim.corpus`) draws the
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields
 
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
 
 
 @dataclass(frozen=True)
@@ -51,6 +50,27 @@ TRUCK_SPEED_GAIN_RATIO = 2.0 / 3.0
 TRUCK_KEEP_RIGHT_RATIO = 2.0
 #: the on-/off-ramp lanes' speed limit relative to the main road's
 RAMP_SPEED_RATIO = 0.7
+
+
+#: inclusive bounds of every numeric setting (ints: integer settings). Beyond them SUMO rejects the value
+#: (seed >= 2^31, a negative width) or the run never ends in practice (a warm-up of 1e12 s, 1e9 veh/h)
+BOUNDS: dict[str, tuple[float, float]] = {
+    "minutes": (1e-3, 180.0), "seed": (0, SEED_MAX), "lanes": (1, 6), "warmup_s": (0.0, 3600.0),
+    "road_length_m": (50.0, 20_000.0), "observed_start_m": (0.0, 20_000.0), "observed_length_m": (1.0, 20_000.0),
+    "lane_width_m": (2.0, 6.0), "median_m": (0.0, 100.0), "top_margin_m": (0.0, 100.0),
+    "speed_limit_mps": (1.0, 70.0), "flow_per_lane_veh_h": (1.0, 4000.0), "lateral_resolution_m": (0.05, 6.0),
+    "max_jump_m": (0.1, 100.0), "recording_id": (1, 999), "location_id": (0, 2**31 - 1),
+    "frame_rate_hz": (1, 100), "truck_share": (0.0, 1.0), "aux_start_m": (0.0, 20_000.0),
+    "aux_length_m": (0.0, 20_000.0), "ramp_length_m": (0.0, 20_000.0), "ramp_flow_veh_h": (0.0, 4000.0),
+    "exit_share": (0.0, 1.0), "drop_lanes": (0, 5), "drop_at_m": (0.0, 20_000.0), "sigma": (0.0, 1.0),
+    "tau_s": (0.05, 10.0), "min_gap_m": (0.0, 20.0), "accel_scale": (0.05, 10.0), "decel_scale": (0.05, 10.0),
+    "speed_factor_dev": (0.0, 1.0), "lc_assertive": (0.01, 10.0), "lc_speed_gain": (0.0, 100.0),
+    "lc_cooperative": (0.0, 1.0), "lc_keep_right": (0.0, 100.0),
+}
+#: command-line options of the settings ``xtrack simulate`` takes directly (the others come from --config)
+OPTIONS = {"minutes": "--minutes", "seed": "--seed", "lanes": "--lanes", "frame_rate_hz": "--frame-rate"}
+#: recorded frames per recording at most (3 hours at 25 Hz; SUMO steps at the frame rate)
+MAX_FRAMES = 270_000
 
 
 @dataclass(frozen=True)
@@ -124,40 +144,44 @@ class SimConfig:
             if f.type == "float" and isinstance(v, int) and not isinstance(v, bool):
                 object.__setattr__(self, f.name, float(v))
 
-    def validate(self) -> None:
-        if not (self.minutes > 0 and math.isfinite(self.minutes)):
-            raise InputError(None, f"--minutes must be > 0, got {self.minutes}")
-        if not 1 <= self.lanes <= 6:
-            raise InputError(None, f"--lanes must be 1..6, got {self.lanes}")
-        if self.seed < 0:
-            raise InputError(None, f"--seed must be >= 0, got {self.seed}")
-        if not 1 <= self.recording_id <= 999:
-            raise InputError(None, f"recording id must be 1..999, got {self.recording_id}")
-        if not 1 <= self.frame_rate_hz <= 100:
-            raise InputError(None, f"frame rate must be 1..100 Hz, got {self.frame_rate_hz}")
+    def validate(self, path=None) -> None:
+        """InputError (naming the option, or the setting and ``path`` of a ``--config`` file) unless every
+        setting is within :data:`BOUNDS` and the layout fits the road. Run before anything is created:
+        SUMO is never started with a setting it would reject or one that would make it run for days."""
+        for name, (lo, hi) in BOUNDS.items():
+            v = getattr(self, name)
+            opt = OPTIONS.get(name, name) if path is None else name
+            where = opt if path is None else f"{path}: {opt}"
+            if isinstance(lo, int) and isinstance(hi, int):
+                check_int(v, opt, lo, hi, path)
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise InputError(None, f"{where} must be a number in {lo:g}..{hi:g}, got {v!r}")
+        if self.num_frames > MAX_FRAMES:
+            raise InputError(path, f"--minutes {self.minutes:g} at --frame-rate {self.frame_rate_hz} is "
+                                   f"{self.num_frames} frames; at most {MAX_FRAMES} per recording")
+        if self.num_frames < 1:
+            raise InputError(path, f"--minutes {self.minutes:g} at --frame-rate {self.frame_rate_hz} records no frame")
+        if self.lateral_resolution_m > self.lane_width_m:
+            raise InputError(path, "lateral_resolution_m must not exceed lane_width_m")
         if (
             not 0
             <= self.observed_start_m
             < self.observed_start_m + self.observed_length_m
             <= self.road_length_m
         ):
-            raise InputError(None, "observed section must lie inside the road")
-        if not 0 <= self.truck_share <= 1:
-            raise InputError(None, f"truck share must be in [0, 1], got {self.truck_share}")
-        if not (0 <= self.sigma <= 1 and self.tau_s > 0 and self.accel_scale > 0 and self.decel_scale > 0):
-            raise InputError(None, "sigma must be in [0, 1]; tau, accel and decel scales > 0")
+            raise InputError(path, "observed section must lie inside the road")
         if self.has_aux:
             ramp0 = self.aux_start_m - (self.ramp_length_m if self.on_ramp else 0.0)
             if not (self.aux_length_m > 0 and 0 < ramp0 and self.aux_end_m < self.road_length_m):
-                raise InputError(None, "ramps and the auxiliary lane must lie inside the road")
+                raise InputError(path, "ramps and the auxiliary lane must lie inside the road")
         if self.drop_lanes:
             after = self.aux_end_m if self.has_aux else 0.0
             if not (0 < self.drop_lanes < self.lanes and after < self.drop_at_m < self.road_length_m):
                 raise InputError(
-                    None, "a lane drop must leave a lane and lie after the ramps, inside the road"
+                    path, "a lane drop must leave a lane and lie after the ramps, inside the road"
                 )
         if not 0 <= self.exit_share < 1:
-            raise InputError(None, f"exit share must be in [0, 1), got {self.exit_share}")
+            raise InputError(path, f"exit share must be in [0, 1), got {self.exit_share}")
 
     @property
     def segmented(self) -> bool:

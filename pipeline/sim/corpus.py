@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
 from xtrack.pipeline.runner import map_ordered
 from xtrack.pipeline.sim.config import SimConfig
 from xtrack.pipeline.sim.run import check_out_dir, check_outputs, output_paths, record_outputs, simulate
@@ -123,10 +123,8 @@ class CorpusConfig:
         if self.recordings > MAX_RECORDINGS:
             raise InputError(None, f"--hours {self.hours:g} at --minutes {self.minutes:g} is {self.recordings} "
                              f"recordings; at most {MAX_RECORDINGS} (use longer --minutes)")  # fmt: skip
-        if self.seed < 0:
-            raise InputError(None, f"--seed must be >= 0, got {self.seed}")
-        if self.workers < 1:
-            raise InputError(None, f"--workers must be >= 1, got {self.workers}")
+        check_int(self.seed, "--seed", 0, SEED_MAX - self.recordings + 1)
+        check_int(self.workers, "--workers", 1, 1024)
 
     def configs(self) -> list[SimConfig]:
         """The recordings' configs, recording ids 1..K."""

@@ -100,7 +100,7 @@ def read_simulation(path: Path) -> SimConfig:
     ):
         raise InputError(path, f"not an xtrack simulation record (no format {SIMULATION_FORMAT!r} + config)")
     cfg = SimConfig.from_json(d["config"], path)
-    cfg.validate()
+    cfg.validate(path)
     return cfg
 
 
