@@ -142,6 +142,7 @@ def atomic_path(out: str | Path, is_dir: bool = False) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp, (0o777 if tmp.is_dir() else 0o666) & ~umask)
         _check_replaceable_node(out, is_dir)  # again: the path may have changed while the block ran
+        check_inputs_unchanged(out)  # what was written came from the inputs that were checked
         os.replace(tmp, out)  # onto an empty directory too; never onto one with content (ENOTEMPTY)
     except BaseException as e:
         why = _space_problem(e, tmp)
@@ -189,6 +190,50 @@ def _space_problem(e: BaseException, tmp: Path) -> str | None:
     except OSError:
         pass
     return None
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inputs replaced while a stage runs. Every stage names its inputs to check_output before any work; their
+# identity (device, inode, size, modification and change times) is noted then and compared again just
+# before each of the stage's outputs is renamed into place. Every read and every content hash between the
+# two is therefore of one and the same file: a file replaced (a new inode), rewritten in place (mtime and
+# ctime move) or deleted meanwhile makes the stage fail with nothing written, instead of writing rows of
+# the new file under the old file's hash and metadata.
+_WATCHED: dict[str, list[tuple[Path, tuple[int, ...]]]] = {}
+
+
+def _identity(path: Path) -> tuple[int, ...]:
+    st = os.stat(path)  # the file read (through a link)
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def watch_inputs(out: str | Path, inputs) -> None:
+    """Note the identity of every regular-file input of the stage writing ``out`` (``check_output`` does
+    this for every stage; directories and names that are not files are skipped)."""
+    noted = []
+    for inp in inputs:
+        p = Path(inp)
+        with contextlib.suppress(OSError, ValueError):
+            if stat.S_ISREG(os.stat(p).st_mode):
+                noted.append((p, _identity(p)))
+    if noted:
+        _WATCHED[os.path.abspath(out)] = noted
+
+
+def check_inputs_unchanged(out: str | Path) -> None:
+    """InputError unless every input noted for ``out`` (or for the directory output holding it) is the
+    same file, unchanged, as when the stage started."""
+    out = Path(out)
+    for key in (os.path.abspath(out), os.path.abspath(out.parent)):
+        for p, ident in _WATCHED.get(key, ()):
+            try:
+                now = _identity(p)
+            except OSError:
+                raise InputError(p, "was deleted or became unreadable while xtrack read it; nothing was "
+                                    "written") from None
+            if now != ident:
+                raise InputError(p, "was replaced or changed while xtrack read it; nothing was written (run "
+                                    "the command again once the file is final)")
 
 
 def _check_replaceable_node(out: Path, is_dir: bool) -> None:
@@ -405,7 +450,10 @@ def read_parquet(
     missing = [c for c in need if c not in names]
     if missing:
         raise InputError(path, f"not a valid {what}: missing column(s) {', '.join(missing)}")
-    df = pl.read_parquet(path, columns=columns)
+    try:
+        df = pl.read_parquet(path, columns=columns)
+    except FileNotFoundError:
+        raise InputError(path, "file not found (deleted while xtrack read it?)") from None
     return df, meta
 
 
@@ -448,7 +496,9 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
       that manifest. Nothing else in the directory is ever touched.
     * ``kind="workdir"``: absent or a directory (each artifact inside is checked on its own).
 
-    Stale temporaries of ``path`` left by killed processes are removed (:func:`remove_stale_temps`).
+    Stale temporaries of ``path`` left by killed processes are removed (:func:`remove_stale_temps`), and
+    the identity of the regular-file ``inputs`` is noted: an input replaced, changed or deleted before an
+    output is renamed into place fails the stage with nothing written (:func:`watch_inputs`).
     """
     path = Path(path)
     targets = [path] + [path / f for f in files]
@@ -500,6 +550,7 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
                                                    "to replace it")
     for t in targets:
         remove_stale_temps(t)
+    watch_inputs(path, inputs)
     return path
 
 
@@ -816,7 +867,10 @@ def read_recording(path: str | Path, rec_id: str, columns: list[str] | None = No
     lf = pl.scan_parquet(path).filter(pl.col(schema.RECORDING_ID) == rec_id)
     if columns is not None:
         lf = lf.select(columns)
-    return sort_tracks(lf.collect())
+    try:
+        return sort_tracks(lf.collect())
+    except FileNotFoundError:
+        raise InputError(path, "file not found (deleted while xtrack read it?)") from None
 
 
 def sort_tracks(df: pl.DataFrame) -> pl.DataFrame:

@@ -27,6 +27,13 @@ def _one_line(err: str) -> str:
     return lines[0]
 
 
+def _error_line(err: str) -> str:
+    """The one ``error:`` line of a failed command (warnings before it are fine), no traceback."""
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
 # ----------------------------------------------------------------------------------------------------
 # 2. SUMO FCD is parsed as XML: line layout, several elements per line and comments do not matter
 def _fcd_text(tmp_path: Path) -> str:
@@ -400,3 +407,77 @@ def test_disk_full_in_any_library_is_an_input_error_naming_the_output(exc, tmp_p
             raise exc
     assert str(out) in str(e.value)
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# 7. An input replaced, rewritten or deleted while a stage reads it: the stage fails, nothing is written
+# (io.check_output notes each input's identity; atomic_path compares it before every rename)
+def _tamper(how: str):
+    import os
+    import shutil
+
+    def act(p: Path) -> None:
+        if how == "replace":  # a new file renamed over it (a new inode)
+            shutil.copy(p, p.with_name(p.name + ".new"))
+            os.replace(p.with_name(p.name + ".new"), p)
+        elif how == "rewrite":  # the same inode, new bytes
+            data = p.read_bytes()
+            time.sleep(0.01)
+            p.write_bytes(data)
+        else:
+            p.unlink()
+    return act
+
+
+@pytest.mark.parametrize("how", ["replace", "rewrite", "delete"])
+@pytest.mark.parametrize("stage", ["ingest", "derive", "balance", "window", "train", "predict", "evaluate"])
+def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artifacts, tmp_path, monkeypatch):
+    import shutil
+
+    import xtrack.pipeline.ingest as ingest_mod
+    from xtrack.pipeline import io
+    from test_train_predict_evaluate import MODEL
+
+    a = {k: tmp_path / v.name for k, v in stage_artifacts.items() if k not in ("dir", "run")}
+    for k, v in stage_artifacts.items():
+        if k not in ("dir", "run"):
+            shutil.copy(v, a[k])
+    src = tmp_path / "highd"
+    shutil.copytree(DATA / "highd", src)
+    out = tmp_path / ("out" if stage in ("train", "evaluate") else "out.parquet")
+    args, victim = {
+        "ingest": (["ingest", str(src / "07_tracks.csv"), "--format", "highd"], src / "07_tracks.csv"),
+        "derive": (["derive", str(a["tracks"])], a["tracks"]),
+        "balance": (["balance", str(a["derived"])], a["derived"]),
+        "window": (["window", str(a["derived"]), str(a["scenarios"])], a["scenarios"]),
+        "train": (["train", str(a["windows"]), "--model", MODEL, "--epochs", "1"], a["windows"]),
+        "predict": (["predict", "cv", str(a["windows"])], a["windows"]),
+        "evaluate": (["evaluate", str(a["cv"]), "--windows", str(a["windows"])], a["cv"]),
+    }[stage]
+    real, act = io.hash_file, _tamper(how)
+
+    def hash_then_tamper(p, *args, **kw):  # the stage has read (or is reading) its input: change it now
+        h = real(p, *args, **kw)
+        if Path(p) == victim and victim.exists():
+            act(victim)
+        return h
+
+    monkeypatch.setattr(io, "hash_file", hash_then_tamper)
+    monkeypatch.setattr(ingest_mod, "hash_file", hash_then_tamper)
+    if stage == "evaluate":  # evaluate hashes the windows, not the predictions: read them, then change them
+        from xtrack.pipeline import evaluate as ev
+        real_read = ev._read_predictions
+
+        def read_then_tamper(paths):
+            df = real_read(paths)
+            act(victim)
+            return df
+        monkeypatch.setattr(ev, "_read_predictions", read_then_tamper)
+    res = runner.invoke(app, [*args, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    line = _error_line(res.stderr)
+    problem = line.split(str(victim), 1)[-1]
+    assert str(victim) in line, line
+    assert ("deleted" in problem or "not found" in problem) if how == "delete" else "changed" in problem, line
+    written = [] if not out.exists() else [p.name for p in out.iterdir()] if out.is_dir() else [out.name]
+    assert not [w for w in written if w in ("out.parquet", "best.pt", "last.pt", "metrics.json", "metrics.md")]

@@ -71,6 +71,7 @@ class CrossvalConfig:
 
 def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
     """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings)."""
+    io.check_output(out, "window", "windows file", inputs=paths)
     frames, meta = [], None
     for p in paths:
         df, m = io.read_parquet(p, what="windows artifact")
@@ -98,6 +99,7 @@ def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> 
 
 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
+    io.check_output(out, "predict", "predictions file", inputs=paths)
     df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
     io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MODE, schema.STEP), out,
                      {"stage": "predict", "crossval": [os.path.relpath(p, out.parent) for p in paths]})  # workdir-relative
