@@ -11,6 +11,8 @@ A *run reference* names a checkpoint: a run directory (its ``best.pt``), a ``.pt
 
 from __future__ import annotations
 
+import zipfile
+from io import BytesIO
 from pathlib import Path
 
 import torch
@@ -49,12 +51,27 @@ def resolve_run(ref: str | Path) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """A checkpoint dict (weights_only load: no code runs from the file)."""
+    """A checkpoint dict (weights_only load: no code runs from the file).
+
+    The file is read once; its zip archive is checked member by member against the CRCs it records
+    before torch sees it (``torch.load`` does not check them: a flipped bit would load and predict
+    differently)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
+    io.check_file(path)
+    data = path.read_bytes()
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with zipfile.ZipFile(BytesIO(data)) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as e:
+        raise InputError(path, f"not a readable xtrack checkpoint (not a torch zip archive: {e})") from None
+    except Exception as e:  # zlib / struct errors of a damaged archive
+        raise InputError(path, f"not a readable xtrack checkpoint ({type(e).__name__}: {e})") from None
+    if bad is not None:
+        raise InputError(path, f"checkpoint is corrupt: member {bad} fails its CRC check")
+    try:
+        ck = torch.load(BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for a damaged or foreign file
         raise InputError(path, f"not a readable xtrack checkpoint ({type(e).__name__})") from None
     if not isinstance(ck, dict) or "state_dict" not in ck or "config" not in ck:

@@ -462,13 +462,20 @@ def recordings(meta: dict) -> dict[str, RecordingMeta]:
 
 
 def check_file(path: str | Path) -> Path:
-    """The path as a Path; InputError if it is missing, a directory or empty."""
+    """The path as a Path; InputError if it is missing, a directory, not a regular file (a FIFO or a device
+    would block or never end) or empty. Every reader calls it before opening an input."""
     path = Path(path)
-    if not path.exists():
-        raise InputError(path, "file not found")
-    if path.is_dir():
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except OSError as e:
+        raise InputError(path, f"cannot be read ({e.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
         raise InputError(path, "is a directory, expected a file")
-    if path.stat().st_size == 0:
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(path, f"is {_node_kind(st.st_mode)}, expected a regular file")
+    if st.st_size == 0:
         raise InputError(path, "file is empty")
     return path
 
@@ -822,6 +829,58 @@ def remove_written(path: str | Path) -> None:
         path.rmdir()  # only when empty
 
 
+# ----------------------------------------------------------------------------------------------------
+# Memory: a small input can stand for a huge table (a 3.7 MB Parquet of 40 M constant rows, a 26 MB mcap
+# that decompresses to 25 GB). Stages estimate what a unit of work needs before they allocate it and refuse
+# what cannot fit (exit 2) instead of being killed (SIGABRT, MemoryError, the OOM killer).
+def memory_available() -> int:
+    """Bytes this process may still allocate: the least of the system's available memory, the
+    address-space and data limits (``ulimit -v`` / ``-d``) minus what the process uses, and its cgroup's
+    limit minus the cgroup's usage."""
+    import resource
+
+    import psutil
+
+    proc = psutil.Process().memory_info()
+    avail = [psutil.virtual_memory().available]
+    for lim, used in ((resource.RLIMIT_AS, proc.vms), (resource.RLIMIT_DATA, proc.rss)):
+        soft = resource.getrlimit(lim)[0]
+        if soft != resource.RLIM_INFINITY:
+            avail.append(max(0, soft - used))
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        with contextlib.suppress(OSError, ValueError):
+            limit = Path(limit_file).read_text().strip()
+            if limit != "max" and int(limit) < 1 << 60:
+                avail.append(max(0, int(limit) - int(Path(usage_file).read_text())))
+                break
+    return int(min(avail))
+
+
+def check_memory(path: str | Path, need_bytes: float, what: str) -> None:
+    """InputError naming ``path`` when ``what`` needs more memory than :func:`memory_available`."""
+    avail = memory_available()
+    if need_bytes > avail:
+        raise InputError(path, f"{what} needs about {need_bytes / 2**30:.1f} GiB of memory and "
+                               f"{avail / 2**30:.1f} GiB is available: refusing it rather than running out "
+                               "of memory (split the input, or run where more memory is free)")
+
+
+def recording_rows(path: str | Path, rec_id: str) -> int:
+    """Rows of recording ``rec_id`` in an artifact, from its row groups' statistics (no data read): the
+    row groups whose recording_id range may hold it (an upper bound when a group spans several)."""
+    md = pq.ParquetFile(path).metadata
+    col = md.schema.names.index(schema.RECORDING_ID) if schema.RECORDING_ID in md.schema.names else None
+    n = 0
+    for i in range(md.num_row_groups):
+        rg = md.row_group(i)
+        st = rg.column(col).statistics if col is not None else None
+        if st is None or not st.has_min_max or st.min <= rec_id <= st.max:
+            n += rg.num_rows
+    return n
+
+
 def hash_file(path: str | Path, chunk: int = 1 << 20) -> str:
     """Content hash (blake2b, 16 bytes hex) of a file or, for a directory, of all files below it."""
     path = Path(path)
@@ -861,9 +920,24 @@ def recording_ids(path: Path, meta: dict, what: str) -> list[str]:
     return sorted(recs)
 
 
-def read_recording(path: str | Path, rec_id: str, columns: list[str] | None = None) -> pl.DataFrame:
+#: bytes of memory a stage needs per row of a recording it reads, on top of the row itself, by default
+#: (read, sort, numpy views); derive passes its own, measured figure
+WORK_BYTES_PER_ROW = 64
+
+
+def read_recording(path: str | Path, rec_id: str, columns: list[str] | None = None,
+                   bytes_per_row: float | None = None) -> pl.DataFrame:
     """Rows of one recording (predicate pushed down into the Parquet scan: only the row groups whose
-    recording_id statistics can match are read), sorted by (track, frame)."""
+    recording_id statistics can match are read), sorted by (track, frame).
+
+    Before anything is read, the memory the recording needs (its rows from the row-group statistics x
+    ``bytes_per_row``, default: 3 x the columns' width + :data:`WORK_BYTES_PER_ROW`) is compared with what
+    is available (:func:`check_memory`): a recording too large is refused, not a crash."""
+    if bytes_per_row is None:
+        n_cols = len(columns) if columns is not None else len(pq.read_schema(path).names)
+        bytes_per_row = 3 * 8 * n_cols + WORK_BYTES_PER_ROW
+    rows = recording_rows(path, rec_id)
+    check_memory(path, rows * bytes_per_row, f"recording {rec_id} ({rows} rows)")
     lf = pl.scan_parquet(path).filter(pl.col(schema.RECORDING_ID) == rec_id)
     if columns is not None:
         lf = lf.select(columns)

@@ -481,3 +481,106 @@ def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artif
     assert ("deleted" in problem or "not found" in problem) if how == "delete" else "changed" in problem, line
     written = [] if not out.exists() else [p.name for p in out.iterdir()] if out.is_dir() else [out.name]
     assert not [w for w in written if w in ("out.parquet", "best.pt", "last.pt", "metrics.json", "metrics.md")]
+
+
+# ----------------------------------------------------------------------------------------------------
+# 5. Corruption is refused: mcap chunks and data section CRC-checked, decompression bounded (3.);
+# a checkpoint whose zip CRC fails is refused before torch loads it
+def _good_mcap(tmp: Path) -> Path:
+    from xtrack.pipeline.export.mcap import write_mcap
+    from xtrack.pipeline.io import read_parquet, recordings
+
+    src = tmp / "src.parquet"
+    ingest([DATA / "highd" / "07_tracks.csv", DATA / "highd" / "08_tracks.csv"], "highd", src)
+    df, meta = read_parquet(src)
+    return write_mcap(df, recordings(meta), tmp / "good.mcap")
+
+
+def _data_section(path: Path) -> tuple[int, int]:
+    """(first, last) byte offsets of the records between the header and DataEnd."""
+    from mcap.records import DataEnd, Header
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        r = StreamReader(f, emit_chunks=True)
+        start = end = None
+        for rec in r.records:
+            if isinstance(rec, Header):
+                start = f.tell()
+            if isinstance(rec, DataEnd):
+                return start, f.tell() - 9 - 4 - 8  # the DataEnd record itself is not covered
+    raise AssertionError(end)
+
+
+def test_mcap_bit_flips_anywhere_in_the_data_are_refused(tmp_path):
+    good = _good_mcap(tmp_path)
+    data = bytearray(good.read_bytes())
+    lo, hi = _data_section(good)
+    rng = random.Random(5)
+    for k, pos in enumerate(rng.sample(range(lo, hi), 10)):
+        bad = bytearray(data)
+        bad[pos] ^= 1 << rng.randrange(8)
+        p = tmp_path / f"flip{k}.mcap"
+        p.write_bytes(bytes(bad))
+        res = runner.invoke(app, ["ingest", str(p), "--format", "mcap", "--out", str(tmp_path / f"t{k}.parquet")])
+        assert res.exit_code == 2, (pos, res.output)
+        _one_line(res.stderr)
+        assert not (tmp_path / f"t{k}.parquet").exists()
+
+
+@pytest.mark.parametrize("size,declared", [(300 << 20, None), (8 << 20, 1 << 40), (8 << 20, 1000)])
+def test_mcap_decompression_is_bounded(size, declared, tmp_path):
+    """A chunk that decompresses beyond the cap, or to another size than it declares, is refused before
+    (or while) decompressing, at once and without a memory error."""
+    import zlib
+    from dataclasses import replace
+
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.writer import Writer
+
+    p = tmp_path / "bomb.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="xtrack")
+        w.finish()
+    raw = p.read_bytes()
+    zeros = bytes(size)
+    chunk = Chunk(message_start_time=0, message_end_time=0, uncompressed_size=declared or size,
+                  uncompressed_crc=zlib.crc32(zeros), compression="zstd",
+                  data=zstandard.ZstdCompressor().compress(zeros))
+    from mcap.data_stream import RecordBuilder
+
+    b = RecordBuilder()
+    replace(chunk).write(b)
+    head_end = 8 + 1 + 8 + int.from_bytes(raw[9:17], "little")  # magic + the header record
+    p.write_bytes(raw[:head_end] + b.end() + raw[head_end:])
+    t = time.perf_counter()
+    res = runner.invoke(app, ["ingest", str(p), "--format", "mcap", "--out", str(tmp_path / "t.parquet")])
+    assert res.exit_code == 2, res.output
+    assert "chunk" in _one_line(res.stderr) and time.perf_counter() - t < 20
+
+
+def test_checkpoint_with_a_failing_crc_is_refused(stage_artifacts, tmp_path):
+    import zipfile
+
+    src = stage_artifacts["run"] / "best.pt"
+    with zipfile.ZipFile(src) as z:
+        info = next(i for i in z.infolist() if i.filename.endswith("/data/0"))
+    data = bytearray(src.read_bytes())
+    rng = random.Random(6)
+    for k in range(4):
+        bad = bytearray(data)
+        off = info.header_offset  # the local header: 30 bytes, then its own name and extra field
+        start = off + 30 + int.from_bytes(data[off + 26:off + 28], "little") + int.from_bytes(data[off + 28:off + 30],
+                                                                                             "little")
+        pos = start + rng.randrange(info.compress_size)
+        bad[pos] ^= 1 << rng.randrange(8)
+        run = tmp_path / f"run{k}"
+        run.mkdir()
+        (run / "best.pt").write_bytes(bytes(bad))
+        res = runner.invoke(app, ["predict", str(run), str(stage_artifacts["windows"]), "--out",
+                                  str(tmp_path / f"p{k}.parquet")])
+        assert res.exit_code == 2, res.output
+        assert "CRC" in _one_line(res.stderr)
+        assert not (tmp_path / f"p{k}.parquet").exists()

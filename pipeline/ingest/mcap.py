@@ -12,6 +12,7 @@ import polars as pl
 
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.io import check_file
 from xtrack.pipeline.mcap_layout import (
     META_RECORDING,
     OBJECT_COLUMNS,
@@ -35,37 +36,93 @@ class _Log:
 
 
 def _check(path: Path) -> None:
-    if not path.exists():
-        raise InputError(path, "file not found")
     if path.is_dir():
         raise InputError(path, "is a directory, expected an .mcap file")
-    if path.stat().st_size == 0:
-        raise InputError(path, "file is empty")
+    check_file(path)
+
+
+#: largest decompressed chunk accepted (xtrack writes 1 MiB chunks; the mcap default is 1 MiB too)
+MAX_CHUNK_BYTES = 256 << 20
+#: memory a kept message byte costs until the table is built (the bytes, the JSON parse, the frame)
+_KEPT_BYTES_FACTOR = 4
+
+
+def _chunk_records(chunk, path: Path) -> list:
+    """The records of one chunk, decompressed to at most its declared ``uncompressed_size`` (checked against
+    :data:`MAX_CHUNK_BYTES` first: a crafted size never allocates) and CRC-checked."""
+    import zlib
+    from dataclasses import replace
+
+    from mcap.stream_reader import breakup_chunk
+
+    n = chunk.uncompressed_size
+    if n > MAX_CHUNK_BYTES:
+        raise InputError(path, f"an mcap chunk declares {n} bytes uncompressed (more than {MAX_CHUNK_BYTES}); "
+                               "not an xtrack log, refusing to decompress it")
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)).read(n + 1)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=n + 1)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise InputError(path, f"mcap chunk compression {chunk.compression!r} is not supported")
+    if len(data) != n:
+        raise InputError(path, f"an mcap chunk decompresses to another size than it declares ({n} bytes): corrupt")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise InputError(path, "an mcap chunk fails its CRC check: the file is corrupt")
+    return breakup_chunk(replace(chunk, compression="", data=data), validate_crc=False)
 
 
 def _load(path: Path, want_tracks: bool, want_predictions: bool) -> _Log:
-    from mcap.reader import make_reader
+    """Stream the file once (record by record; CRCs of the chunks and of the data section checked),
+    keeping only the message bytes asked for; InputError for anything damaged, crafted or too large."""
+    from mcap.records import Channel, Chunk, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    from xtrack.pipeline.io import check_memory
 
     path = Path(path)
     _check(path)
     log = _Log()
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str, dict]] = {}
+    kept = 0
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f)
-            for rec in reader.iter_metadata():
-                if rec.name == META_RECORDING:
-                    m = RecordingMeta.from_json(json.loads(rec.metadata["meta"]))
-                    log.recordings[m.recording_id] = m
-            for schema, channel, msg in reader.iter_messages(log_time_order=False):
-                name = schema.name if schema is not None else ""
-                if want_tracks and name == TRACK_SCHEMA_NAME and channel.topic.startswith(TRACKS_TOPIC):
-                    log.tracks.append(msg.data)
-                elif want_predictions and name == PREDICTION_SCHEMA_NAME:
-                    cols = json.loads(channel.metadata.get("columns", "[]"))
-                    log.predictions.append((msg.data, cols))
+            reader = StreamReader(f, validate_crcs=True, emit_chunks=True,
+                                  record_size_limit=max(1 << 20, path.stat().st_size))
+            for rec in reader.records:
+                for r in _chunk_records(rec, path) if isinstance(rec, Chunk) else (rec,):
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r.name
+                    elif isinstance(r, Channel):
+                        channels[r.id] = (r.topic, schemas.get(r.schema_id, ""), r.metadata)
+                    elif isinstance(r, Message):
+                        topic, name, meta = channels.get(r.channel_id, ("", "", {}))
+                        if want_tracks and name == TRACK_SCHEMA_NAME and topic.startswith(TRACKS_TOPIC):
+                            log.tracks.append(r.data)
+                        elif want_predictions and name == PREDICTION_SCHEMA_NAME:
+                            log.predictions.append((r.data, json.loads(meta.get("columns", "[]"))))
+                        else:
+                            continue
+                        kept += len(r.data)
+                        if kept > (64 << 20) and kept % (64 << 20) < len(r.data):  # every 64 MiB kept
+                            check_memory(path, kept * _KEPT_BYTES_FACTOR, "the mcap log's messages")
+                    elif isinstance(r, Metadata) and r.name == META_RECORDING:
+                        try:
+                            m = RecordingMeta.from_json(json.loads(r.metadata["meta"]))
+                        except (KeyError, ValueError, TypeError) as e:
+                            raise InputError(path, f"{META_RECORDING} metadata: {e}") from None
+                        log.recordings[m.recording_id] = m
+        check_memory(path, kept * _KEPT_BYTES_FACTOR, "the mcap log's messages")
     except InputError:
         raise
-    except Exception as e:  # the mcap library raises many types (McapError, struct.error, EOFError, zstd ...)
+    except Exception as e:  # the mcap library raises many types (McapError, CRCValidationError, struct.error, ...)
         detail = f"{type(e).__name__}: {e}"[:200]
         raise InputError(path, f"truncated or corrupt mcap: {detail}") from None
     return log
