@@ -262,13 +262,18 @@ def derive_frame(df: pl.DataFrame, rec: RecordingMeta, cfg: DeriveConfig) -> tup
     return schema.conform(out, schema.DERIVED), counts
 
 
+#: peak memory of deriving one recording, bytes per row (the rows read, the smoothing's arrays, the output
+#: table): 507 measured on a 1 M-row recording (ru_maxrss over a fresh process's baseline), with a margin
+DERIVE_BYTES_PER_ROW = 600
+
+
 def _derive_job(path: str, rec_json: dict, cfg: DeriveConfig) -> tuple[pa.Table, dict]:
     """One recording: its derived rows as an Arrow table (what the writer takes; a pool worker's table
     travels through a spool file) and its counts."""
     rec = RecordingMeta.from_json(rec_json)
     # one chunk per column (a recording spans two row groups): the numpy views below are then zero-copy
     # and the table reaches the writer without another copy
-    df = read_recording(path, rec.recording_id).rechunk()
+    df = read_recording(path, rec.recording_id, bytes_per_row=DERIVE_BYTES_PER_ROW).rechunk()
     bad = df.filter(~(pl.col(schema.X_M).is_finite() & pl.col(schema.Y_M).is_finite()).fill_null(True))
     if bad.height:  # ingest refuses these; a tracks table made elsewhere may hold them
         r = bad.row(0, named=True)

@@ -584,3 +584,83 @@ def test_checkpoint_with_a_failing_crc_is_refused(stage_artifacts, tmp_path):
         assert res.exit_code == 2, res.output
         assert "CRC" in _one_line(res.stderr)
         assert not (tmp_path / f"p{k}.parquet").exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 3. Bounded work from small inputs: simulation settings bounded before anything runs; a recording too
+# large for the memory available is refused, not a crash (mcap decompression: class 5 above)
+def _sim_record(tmp: Path, **over) -> Path:
+    import json
+    from dataclasses import replace
+
+    from xtrack.pipeline.sim.config import SimConfig
+    from xtrack.pipeline.sim.run import SIMULATION_FORMAT
+
+    cfg = replace(SimConfig(minutes=0.1), **{k: v for k, v in over.items() if k in SimConfig.__dataclass_fields__})
+    d = {"format": SIMULATION_FORMAT, "sumo": "Eclipse SUMO sumo 1.28.0", "config": cfg.to_json()}
+    d["config"].update(over)  # (values a dataclass would not hold, e.g. NaN, go in as written)
+    p = tmp / "01_simulation.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+@pytest.mark.parametrize("setting,value", [
+    ("warmup_s", 1e12), ("flow_per_lane_veh_h", 1e9), ("minutes", 1e6), ("ramp_flow_veh_h", 1e9),
+    ("seed", 2**31), ("speed_limit_mps", float("nan")), ("lane_width_m", -3.5), ("warmup_s", -1.0),
+    ("tau_s", float("inf")), ("road_length_m", 1e9), ("frame_rate_hz", 1000), ("lc_cooperative", 5.0),
+])
+def test_simulation_settings_are_bounded_before_anything_runs(setting, value, tmp_path):
+    cfg = _sim_record(tmp_path, **{setting: value})
+    out = tmp_path / "sim"
+    t = time.perf_counter()
+    res = runner.invoke(app, ["simulate", "--config", str(cfg), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert setting in _one_line(res.stderr) and time.perf_counter() - t < 10
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args,opt", [(["--minutes", "1e9"], "--minutes"), (["--minutes", "nan"], "--minutes"),
+                                      (["--frame-rate", "0"], "--frame-rate"), (["--lanes", "99"], "--lanes"),
+                                      (["--hours", "1e9"], "--hours")])
+def test_simulate_options_are_bounded(args, opt, tmp_path):
+    res = runner.invoke(app, ["simulate", *args, "--out", str(tmp_path / "sim")])
+    assert res.exit_code == 2, res.output
+    assert opt in _one_line(res.stderr)
+    assert not (tmp_path / "sim").exists()
+
+
+def _constant_rows(path: Path, n: int) -> Path:
+    """A tracks artifact of ``n`` identical rows in one recording: a few MB on disk, n x 24 values in memory."""
+    from xtrack.pipeline import io, schema
+    from xtrack.pipeline.schema import RecordingMeta
+
+    one = {schema.RECORDING_ID: "r", schema.TRACK_ID: 1, schema.FRAME: 5, schema.T_S: 0.5, schema.X_M: 1.0,
+           schema.Y_M: 2.0, schema.LENGTH_M: 4.5, schema.WIDTH_M: 1.8, schema.VEHICLE_CLASS: "car",
+           schema.LANE_ID: 1, schema.DRIVING_DIR_RAD: 0.0}
+    part = 1_000_000
+    df = pl.select([pl.repeat(one.get(c.name), part, dtype=c.dtype).alias(c.name) for c in schema.TRACKS])
+    meta = {"stage": "ingest", "recordings": {"r": RecordingMeta("r", 10.0, True, "x").to_json()}}
+    with io.ParquetStreamWriter(path, meta, row_group_size=part) as w:
+        for _ in range(n // part):
+            w.write(df)
+    return path
+
+
+def test_derive_refuses_a_recording_too_large_for_the_memory_cap(stage_artifacts, tmp_path):
+    """Under a 3 GiB address-space cap (``ulimit -v``), a 6 M-row recording of constant rows (a few MB on
+    disk, ~3.6 GB to derive) is refused with exit 2 before it is read; a small one derives."""
+    import subprocess
+    import sys
+
+    big = _constant_rows(tmp_path / "const.parquet", 6_000_000)
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (3 << 30, resource.RLIM_INFINITY)); "
+            "from xtrack.cli.main import app; sys.argv = ['xtrack'] + sys.argv[1:]; app()")
+    for src, rc in ((big, 2), (stage_artifacts["tracks"], 0)):
+        out = tmp_path / f"d_{src.stem}.parquet"
+        r = subprocess.run([sys.executable, "-c", code, "derive", str(src), "--out", str(out)], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == rc, r.stderr
+        if rc == 2:
+            assert "needs about" in _error_line(r.stderr) and not out.exists()
+        else:
+            assert out.exists()

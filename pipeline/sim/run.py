@@ -86,7 +86,9 @@ def simulation_record(cfg: SimConfig, tools: SumoTools) -> dict:
 
 def read_simulation(path: Path) -> SimConfig:
     """The :class:`SimConfig` recorded in a ``NN_simulation.json`` (InputError naming the file otherwise)."""
-    path = Path(path)
+    path = io.check_file(path)  # (a FIFO or a device would block: refused)
+    if path.stat().st_size > 1 << 20:
+        raise InputError(path, "is larger than 1 MiB: not an xtrack simulation record")
     try:
         d = json.loads(path.read_text())
     except FileNotFoundError:
