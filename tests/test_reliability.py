@@ -434,9 +434,10 @@ def _tamper(how: str):
 def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artifacts, tmp_path, monkeypatch):
     import shutil
 
+    from test_train_predict_evaluate import MODEL
+
     import xtrack.pipeline.ingest as ingest_mod
     from xtrack.pipeline import io
-    from test_train_predict_evaluate import MODEL
 
     a = {k: tmp_path / v.name for k, v in stage_artifacts.items() if k not in ("dir", "run")}
     for k, v in stage_artifacts.items():
