@@ -28,9 +28,14 @@ PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 
 
 def save_checkpoint(obj: dict, path: Path) -> None:
-    """Write ``obj`` to ``path`` atomically (a crash never leaves a half-written checkpoint)."""
+    """Write ``obj`` to ``path`` atomically (a crash never leaves a half-written checkpoint).
+
+    Same object, same bytes: ``torch.save`` to a path names the zip's record folder after the file (here
+    the temporary's random name); saved to a buffer, the folder is always ``archive``."""
+    buf = BytesIO()
+    torch.save(obj, buf)
     with io.atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+        tmp.write_bytes(buf.getbuffer())
 
 
 def resolve_run(ref: str | Path) -> Path:
@@ -101,7 +106,47 @@ def model_from_checkpoint(ckpt: dict, path: str | Path = "checkpoint") -> Trajec
 #: what a shipped (inference / fine-tuning) checkpoint keeps of a run's best.pt: no optimiser, scheduler or
 #: RNG state (those only resume a run, and are two thirds of the file)
 SHIPPED_KEYS = ("state_dict", "config", "train_config", "epoch", "metrics", "best_val_ade", "best_epoch",
-                "stop_reason")
+                "stop_reason", "window")
+
+# ----------------------------------------------------------------------------------------------------
+# Window geometry: a checkpoint records the windows it was trained on ("window": rate, history and future
+# steps, slots); predict refuses windows of another geometry (a 5 Hz model on 10 Hz windows, or on 2 s of
+# history, predicts nonsense without any error).
+GEOMETRY_KEYS = ("rate_hz", "t_hist", "t_fut", "slots")
+#: the geometry of checkpoints written before they recorded one (the shipped model included; its
+#: train_config.json names none either): every run then used the window stage's defaults of the time,
+#: 5 Hz, 3 s of history (16 steps), 5 s ahead (25 steps), 9 slots
+LEGACY_WINDOW = {"rate_hz": 5.0, "t_hist": 16, "t_fut": 25, "slots": 9}
+
+
+def windows_geometry(meta: dict, path: str | Path | None = None) -> dict:
+    """{"rate_hz", "t_hist", "t_fut", "slots"} of a windows artifact's metadata (InputError without them)."""
+    try:
+        return {"rate_hz": float(meta["rate_hz"]), "t_hist": int(meta["t_hist"]), "t_fut": int(meta["t_fut"]),
+                "slots": int(meta["array_shapes"]["hist_traj"][0])}
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise InputError(path, "not a windows artifact (no rate_hz / t_hist / t_fut / array_shapes metadata)") from None
+
+
+def checkpoint_geometry(ck: dict) -> dict:
+    """The window geometry a checkpoint was trained on (:data:`LEGACY_WINDOW` for one that predates it)."""
+    g = ck.get("window")
+    return {k: g[k] for k in GEOMETRY_KEYS} if isinstance(g, dict) and set(GEOMETRY_KEYS) <= set(g) else dict(LEGACY_WINDOW)
+
+
+def _geometry_text(g: dict) -> str:
+    return f"{g['rate_hz']:g} Hz, {g['t_hist']} history / {g['t_fut']} future steps, {g['slots']} slots"
+
+
+def check_geometry(ck: dict, ck_path: str | Path, meta: dict, windows: str | Path) -> None:
+    """InputError unless the windows of ``meta`` have the geometry the checkpoint was trained on."""
+    want, have = checkpoint_geometry(ck), windows_geometry(meta, windows)
+    same = abs(want["rate_hz"] - have["rate_hz"]) <= 1e-9 * want["rate_hz"] and all(
+        want[k] == have[k] for k in GEOMETRY_KEYS[1:])
+    if not same:
+        raise InputError(windows, f"windows of {_geometry_text(have)} do not fit the model of {ck_path}, trained on "
+                                  f"{_geometry_text(want)}: cut windows like its training windows (window "
+                                  "--rate-hz, balance --history-s / --future-s) or train a model on these")
 
 
 def export_weights(src: str | Path, dst: str | Path) -> dict:

@@ -53,21 +53,22 @@ class PredictConfig:
     batch_size: int = INFERENCE_BATCH
 
 
-def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict]:
-    """(model, default name, provenance) for a physics baseline name or a run reference (a run directory,
-    a ``.pt`` checkpoint or ``pretrained``; ``pipeline.checkpoint.resolve_run``)."""
+def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict, tuple[dict, Path] | None]:
+    """(model, default name, provenance, (checkpoint, its path) or None) for a physics baseline name or a run
+    reference (a run directory, a ``.pt`` checkpoint or ``pretrained``; ``pipeline.checkpoint.resolve_run``)."""
     from xtrack.pipeline.checkpoint import PRETRAINED, load_checkpoint, model_from_checkpoint, resolve_run
 
     p = Path(source)
     if source in BASELINES and not p.exists():
-        return PhysicsBaseline(source), source, {"baseline": source}
+        return PhysicsBaseline(source), source, {"baseline": source}, None
     if not p.exists() and source != PRETRAINED:
         raise InputError(source, f"neither a run directory nor a physics baseline ({', '.join(BASELINES)})")
     ck_path = resolve_run(source)
     ck = load_checkpoint(ck_path)
     model = model_from_checkpoint(ck, ck_path)
     name = PRETRAINED if source == PRETRAINED else (p.resolve().name if p.is_dir() else p.stem)
-    return model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0))}
+    return (model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0))},
+            (ck, ck_path))
 
 
 def fut_frames_matrix(index: pl.DataFrame, t_fut: int) -> np.ndarray:
@@ -187,7 +188,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     inputs = [windows, src, *([src / BEST] if src.is_dir() else [])]
     io.check_output(out, "predict", "predictions file", inputs=inputs)
     io.check_output(att_out, attn.STAGE, "attention artifact", inputs=inputs)
-    model, default_name, provenance = resolve_model(cfg.source)
+    model, default_name, provenance, trained = resolve_model(cfg.source)
     if "run" in provenance and cfg.source != PRETRAINED:
         # the run's name, not its path: with the checkpoint's content hash beside it that identifies the
         # model, and the bytes do not depend on where the files lie (a copied or moved workdir keeps every
@@ -199,6 +200,10 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     except ValueError as e:
         raise InputError("--device", str(e)) from None
     batch, index, meta = load_windows(windows, None if cfg.split == "all" else cfg.split)
+    if trained is not None:  # a learned model: the windows must be cut like the ones it was trained on
+        from xtrack.pipeline.checkpoint import check_geometry
+
+        check_geometry(*trained, meta, windows)
     if batch.batch_size == 0:
         raise InputError(windows, f"no windows in split {cfg.split!r}")
     model.to(device)

@@ -239,14 +239,14 @@ TRAIN_LOSS = "train_loss"
 VAL_ADE = "val_ade"
 VAL_FDE = "val_fde"
 LR = "lr"
-SECONDS = "seconds"
+#: No wall-clock column: the same seed and data give the same metrics.parquet (and checkpoints) byte for
+#: byte; an epoch's duration is shown by the progress bar on stderr.
 RUN_METRICS: tuple[Column, ...] = (
     Column(EPOCH, pl.Int64, "", "epoch number, 1-based"),
     Column(TRAIN_LOSS, pl.Float64, "", "mean training loss over the epoch (model's loss())"),
     Column(VAL_ADE, pl.Float64, "m", "validation ADE after the epoch"),
     Column(VAL_FDE, pl.Float64, "m", "validation FDE after the epoch"),
     Column(LR, pl.Float64, "", "learning rate"),
-    Column(SECONDS, pl.Float64, "s", "wall time of the epoch (training + validation)"),
 )
 
 # ----------------------------------------------------------------------------------------------------

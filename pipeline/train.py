@@ -49,14 +49,16 @@ from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
     build,
+    check_geometry,
     load_checkpoint,
     model_from_checkpoint,
     resolve_run,
     save_checkpoint,
+    windows_geometry,
 )
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.runner import progress as progress_bar
-from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, SECONDS, TRAIN_LOSS, VAL_ADE, VAL_FDE
+from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, TRAIN_LOSS, VAL_ADE, VAL_FDE
 from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
     DEFAULT_MODEL,
     FIXED_ON_RESUME,
@@ -190,6 +192,8 @@ def train(
             raise InputError(windows, f"is not the windows file run {out} was trained on; pass "
                              "--allow-other-data to continue on it anyway")
 
+    if resume:  # a run continues on windows of its own geometry, even with --allow-other-data
+        check_geometry(load_checkpoint(out / LAST), out / LAST, io.read_meta(windows), windows)
     train_b = _load_split(windows, "train")
     if train_b.batch_size == 0:
         raise InputError(windows, "no windows in the train split")
@@ -259,6 +263,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
+    geometry = windows_geometry(io.read_meta(windows), windows)  # recorded in every checkpoint (predict checks it)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
     passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
     n_batches = math.ceil(passes * train_b.batch_size / cfg.batch_size)
@@ -283,7 +288,8 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         opt.load_state_dict(ck["optimizer"])
         if "scheduler" in ck:
             sched.load_state_dict(ck["scheduler"])
-        history = [dict(r) for r in ck["metrics"]]
+        # (rows of runs saved before RUN_METRICS lost its wall-clock column keep only the columns it has)
+        history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck["metrics"]]
         start_epoch, best_ade, best_epoch, bad = ck["epoch"], ck["best_val_ade"], ck["best_epoch"], ck["bad_epochs"]
         _set_rng_state(ck["rng"], device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
@@ -313,7 +319,6 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
         if stop == "early_stopping":
             break
-        t_ep = time.monotonic()
         bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
 
         def on_step(i: int, lv: float) -> None:
@@ -333,7 +338,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         v_ade, v_fde = evaluate_ade_fde(scored, val_dev, device, shard=(rank, world))
         epochs_run += 1
         history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
-                        LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
+                        LR: float(opt.param_groups[0]["lr"])})
         improved = v_ade < best_ade or select_last
         if improved:
             best_ade, best_epoch, bad = v_ade, epoch, 0
@@ -348,7 +353,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
                   "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
                   "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                  "rng": _rng_state(device),
+                  "rng": _rng_state(device), "window": geometry,
                   "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
             if ema is not None:
                 ck["train_state_dict"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}

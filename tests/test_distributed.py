@@ -121,7 +121,7 @@ def test_killed_rank_ends_job_and_resume_continues(windows, tmp_path):
     assert r.returncode == 0, e
     assert f"2 epoch(s) run, now at epoch {target}" in o
     after = pl.read_parquet(out / METRICS_FILE)
-    assert after.head(done).drop("seconds").equals(before.drop("seconds"))
+    assert after.head(done).equals(before)
     # the interrupted + resumed data-parallel run follows the uninterrupted single-process one
     _assert_same_curve(_single(windows, tmp_path / "one", target), after)
 

@@ -665,3 +665,89 @@ def test_derive_refuses_a_recording_too_large_for_the_memory_cap(stage_artifacts
             assert "needs about" in _error_line(r.stderr) and not out.exists()
         else:
             assert out.exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 6. A checkpoint records the window geometry it was trained on; predict refuses windows of another
+def _windows_at(stage_artifacts, tmp: Path, rate: str = "5", history: str = "3") -> Path:
+    scen, win = tmp / f"s_{rate}_{history}.parquet", tmp / f"w_{rate}_{history}.parquet"
+    res = runner.invoke(app, ["balance", str(stage_artifacts["derived"]), "--out", str(scen), "--no-balance",
+                              "--segment-s", "10", "--stride-s", "0.4", "--history-s", history, "--split", "5:2:1"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["window", str(stage_artifacts["derived"]), str(scen), "--out", str(win), "--rate-hz", rate])
+    assert res.exit_code == 0, res.output
+    return win
+
+
+@pytest.mark.parametrize("rate,history", [("10", "3"), ("5", "2"), ("2", "3")])
+@pytest.mark.parametrize("model", ["run", "pretrained"])
+def test_predict_refuses_windows_of_another_geometry(model, rate, history, stage_artifacts, tmp_path):
+    from xtrack.pipeline import io
+    from xtrack.pipeline.checkpoint import PRETRAINED_DIR
+
+    shipped = io.hash_file(PRETRAINED_DIR / "best.pt")
+    src = str(stage_artifacts["run"]) if model == "run" else "pretrained"
+    ok = runner.invoke(app, ["predict", src, str(stage_artifacts["windows"]), "--split", "all", "--out",
+                             str(tmp_path / "ok.parquet")])
+    assert ok.exit_code == 0, ok.output  # the geometry it was trained on (the shipped model: 5 Hz, 16 / 25, 9)
+    win = _windows_at(stage_artifacts, tmp_path, rate, history)
+    res = runner.invoke(app, ["predict", src, str(win), "--split", "all", "--out", str(tmp_path / "p.parquet")])
+    assert res.exit_code == 2, res.output
+    line = _one_line(res.stderr)
+    assert "do not fit the model" in line and f"{float(rate):g} Hz" in line and "5 Hz" in line
+    assert not (tmp_path / "p.parquet").exists()
+    assert io.hash_file(PRETRAINED_DIR / "best.pt") == shipped  # (its bytes are not changed)
+
+
+def test_checkpoints_record_their_geometry(stage_artifacts):
+    from xtrack.pipeline.checkpoint import LEGACY_WINDOW, PRETRAINED_DIR, checkpoint_geometry, load_checkpoint
+
+    ck = load_checkpoint(stage_artifacts["run"] / "best.pt")
+    assert ck["window"] == {"rate_hz": 5.0, "t_hist": 16, "t_fut": 25, "slots": 9}
+    assert "window" not in load_checkpoint(PRETRAINED_DIR / "best.pt")  # predates the field ...
+    assert checkpoint_geometry(load_checkpoint(PRETRAINED_DIR / "best.pt")) == LEGACY_WINDOW  # ... its defaults
+
+
+# ----------------------------------------------------------------------------------------------------
+# 13. Same inputs, same bytes: checkpoints and metrics.parquet of a retrain with the same seed; the
+# content of viz's recording (rerun's own chunk / row ids aside: rerun 0.41 draws them from the clock)
+def test_retrain_with_the_same_seed_gives_the_same_bytes(stage_artifacts, tmp_path):
+    from test_train_predict_evaluate import MODEL
+
+    from xtrack.pipeline import io
+
+    runs = [tmp_path / "a" / "run", tmp_path / "b" / "other_name"]
+    for r in runs:
+        res = runner.invoke(app, ["train", str(stage_artifacts["windows"]), "--model", MODEL, "--epochs", "2",
+                                  "--seed", "3", "--device", "cpu", "--out", str(r)])
+        assert res.exit_code == 0, res.output
+    for f in ("best.pt", "last.pt", "metrics.parquet", "train_config.json"):
+        assert (runs[0] / f).read_bytes() == (runs[1] / f).read_bytes(), f
+    assert "seconds" not in pl.read_parquet(runs[0] / "metrics.parquet").columns
+    p = [tmp_path / f"p{i}.parquet" for i in range(2)]
+    for r, q in zip(runs, p):
+        assert runner.invoke(app, ["predict", str(r), str(stage_artifacts["windows"]), "--name", "m", "--out",
+                                   str(q)]).exit_code == 0
+    assert io.read_meta(p[0])["source"]["checkpoint"] == io.read_meta(p[1])["source"]["checkpoint"]
+
+
+def _rrd_content(path: Path) -> list:
+    from rerun.chunk import RrdReader
+
+    out = []
+    for c in RrdReader(str(path)).stream().to_chunks():
+        rb = c.to_record_batch()
+        keep = [i for i, f in enumerate(rb.schema) if f.name != "rerun.controls.RowId"]
+        out.append((c.entity_path, rb.schema.names, [rb.column(i).to_pylist() for i in keep]))
+    return sorted(out, key=lambda e: (e[0], str(e[1]), str(e[2])))
+
+
+def test_viz_writes_the_same_content_each_run(stage_artifacts, tmp_path):
+    outs = [tmp_path / "a.rrd", tmp_path / "b.rrd"]
+    for o in outs:
+        res = runner.invoke(app, ["viz", "--windows", str(stage_artifacts["windows"]), "--predictions",
+                                  str(stage_artifacts["cv"]), "--out", str(o)])
+        assert res.exit_code == 0, res.output
+    a, b = (_rrd_content(o) for o in outs)
+    assert a == b
+    assert not any("log_time" in names or "log_tick" in names for _, names, _ in a)

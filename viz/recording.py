@@ -53,9 +53,15 @@ def write_recording(scene: Scene, out: Path, recording_id: str | None = None) ->
     bp = build_blueprint(tids, attention_model=shown_att, follow_bounds=_follow_bounds(scene, tids))
     rid = recording_id or f"xtrack-{scene.recording.recording_id}-{int(scene.t0_frames[0])}"
     with io.atomic_path(out) as tmp:
-        rec = rr.RecordingStream(scene.config.application_id, recording_id=rid)
+        # Same inputs, same content: no wall-clock in the recording (rerun's log_time / log_tick timelines
+        # and the start-time property are left out; the name is sent explicitly). The chunk and row ids
+        # rerun 0.41 generates from the clock (TUIDs) still differ between runs: it offers no way to fix them.
+        rec = rr.RecordingStream(scene.config.application_id, recording_id=rid, send_properties=False)
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
         try:
             rec.save(tmp, default_blueprint=bp)
+            rec.send_recording_name(rid)
             log.log_frame(rec, scene.recording.y_axis_up)
             counts = {
                 "road_polylines": log.log_road(rec, scene.recording.lane_geometry.get("polylines", [])),
