@@ -75,6 +75,7 @@ def _read_predictions(paths: list[Path]) -> pl.DataFrame:
         have = set(df.columns)
         if df.height == 0:
             raise InputError(p, "predictions file has no rows")
+        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
         df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
                                              if c.name not in have]), cols + opt)
         frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))

@@ -962,6 +962,24 @@ def sort_tracks(df: pl.DataFrame) -> pl.DataFrame:
     return df.sort(schema.TRACK_ID, schema.FRAME)
 
 
+def refuse_non_finite(df: pl.DataFrame, path: str | Path, columns=None, ident=(), what: str = "") -> None:
+    """InputError naming the file, the column and the first row (by ``ident``) when a float column of
+    ``df`` (``columns``, default all) holds NaN or inf. Missing values (null) are not NaN: every xtrack
+    writer stores "unknown" as null, so a NaN in an artifact was put there by something else."""
+    cols = [c for c in (columns if columns is not None else df.columns)
+            if c in df.columns and df.schema[c] in (pl.Float32, pl.Float64)]
+    if not cols:
+        return
+    bad = df.select([(pl.col(c).is_nan() | pl.col(c).is_infinite()).any().alias(c) for c in cols]).row(0, named=True)
+    for c in cols:
+        if bad[c]:
+            rows = df.filter(pl.col(c).is_nan() | pl.col(c).is_infinite())
+            r = rows.row(0, named=True)
+            who = ", ".join(f"{k} {r[k]}" for k in ident if k in r)
+            raise InputError(path, f"{what}column {c} holds {rows.height} NaN / infinite value(s) ({r[c]}"
+                                   f"{', first at ' + who if who else ''}): refusing it")
+
+
 def check_columns(path: Path, need: list[str], what: str) -> None:
     """InputError naming the columns of ``need`` that the Parquet file at ``path`` lacks."""
     have = set(pq.read_schema(path).names)

@@ -314,6 +314,8 @@ def _window_job(derived_path: str, scen: pl.DataFrame, rec_json: dict, cfg: Wind
     df = read_recording(derived_path, rec_id, NEEDED + [c for c in OPTIONAL if c in have])
     if df.height == 0:
         raise InputError(derived_path, f"scenarios reference recording {rec_id}, which has no rows")
+    # null is "unknown" (masked in the windows); a NaN or inf was put there by something else
+    io.refuse_non_finite(df, derived_path, ident=(schema.TRACK_ID, schema.FRAME), what=f"recording {rec_id}: ")
     return window_frame(df, scen, rec_json["y_axis_up"], d, t_hist, t_fut, cfg.neighbours == GHOST, derived_path)
 
 

@@ -71,6 +71,8 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
             arrays[name] = _array(df, name, dtype, shapes[name])
         except (KeyError, ValueError) as e:
             raise InputError(path, f"column {name} does not match its metadata shape ({e})") from None
+        if dtype.startswith("float") and not np.isfinite(arrays[name]).all():  # the window stage writes none
+            raise InputError(path, f"column {name} holds NaN / infinite values: refusing it")
     # Arrow-backed numpy views are read-only; torch needs writable memory, so take ownership once here.
     tensors = {f: torch.from_numpy(np.require(arrays[c], requirements="W")) for f, c in _BATCH_COLUMNS.items()}
     tensors["maneuver"] = torch.from_numpy(np.require(df[schema.MANEUVER_IDX].to_numpy(), np.int64, "W"))

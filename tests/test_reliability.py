@@ -751,3 +751,59 @@ def test_viz_writes_the_same_content_each_run(stage_artifacts, tmp_path):
     a, b = (_rrd_content(o) for o in outs)
     assert a == b
     assert not any("log_time" in names or "log_tick" in names for _, names, _ in a)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 10. NaN / inf travel no further: window refuses a derived file holding one, evaluate a predictions
+# file, load_windows a windows file (one line naming the file and the column)
+@pytest.mark.parametrize("col,value", [("x_m", float("nan")), ("speed_mps", float("inf")),
+                                       ("heading_rad", float("-inf")), ("lane_offset_m", float("nan")),
+                                       ("length_m", float("nan"))])
+def test_window_refuses_nan_in_a_derived_file(col, value, stage_artifacts, tmp_path):
+    from xtrack.pipeline import io
+
+    df, meta = io.read_parquet(stage_artifacts["derived"])
+    if col not in df.columns:
+        pytest.skip(f"{col} not in this derived table")
+    row = df.height // 3
+    bad = df.with_columns(pl.when(pl.int_range(df.height) == row).then(value).otherwise(pl.col(col)).alias(col))
+    d = tmp_path / "derived.parquet"
+    io.write_parquet(bad, d, meta)
+    out = tmp_path / "w.parquet"
+    res = runner.invoke(app, ["window", str(d), str(stage_artifacts["scenarios"]), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    line = _one_line(res.stderr)
+    assert str(d) in line and col in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("col,value", [("x_local_m", float("nan")), ("y_local_m", float("inf")),
+                                       ("mode_prob", float("nan"))])
+def test_evaluate_refuses_nan_in_predictions(col, value, stage_artifacts, tmp_path):
+    from xtrack.pipeline import io
+
+    df, meta = io.read_parquet(stage_artifacts["cv"])
+    bad = df.with_columns(pl.when(pl.int_range(df.height) == 7).then(value).otherwise(pl.col(col)).alias(col))
+    p = tmp_path / "cv.parquet"
+    io.write_parquet(bad, p, meta)
+    res = runner.invoke(app, ["evaluate", str(p), "--windows", str(stage_artifacts["windows"]), "--out",
+                              str(tmp_path / "report")])
+    assert res.exit_code == 2, res.output
+    line = _one_line(res.stderr)
+    assert str(p) in line and col in line
+    assert not (tmp_path / "report").exists()
+
+
+def test_windows_holding_nan_are_refused(stage_artifacts, tmp_path):
+    import numpy as np
+
+    from xtrack.pipeline import io, schema
+
+    df, meta = io.read_parquet(stage_artifacts["windows"])
+    a = np.array(df[schema.FUT_XY].to_numpy())
+    a[2, 5] = np.nan
+    bad = df.with_columns(pl.Series(schema.FUT_XY, a, dtype=df.schema[schema.FUT_XY]))
+    w = tmp_path / "windows.parquet"
+    io.write_parquet(bad, w, meta)
+    res = runner.invoke(app, ["predict", "cv", str(w), "--split", "all", "--out", str(tmp_path / "p.parquet")])
+    assert res.exit_code == 2 and schema.FUT_XY in _one_line(res.stderr), res.output
