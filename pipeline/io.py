@@ -45,26 +45,29 @@ META_KEY = b"xtrack"
 
 # ----------------------------------------------------------------------------------------------------
 # Temporary files. Every temporary beside a target is named ``.<target name>.<pid>.<8 random>.tmp`` and every
-# spool folder ``xtrack-spool-<target tag>-<pid>-<8 random>``: the owner's pid is in the name, so a later
+# scratch folder (spools, SUMO's work folders) ``xtrack-<kind>-<target tag>-<pid>-<8 random>``: the owner's pid
+# is in the name, so a later
 # run of a stage can tell the leftovers of a killed process (pid no longer alive) from the temporaries of
 # one still running, and removes only the former, and only those of its own target.
 _RAND = r"[a-z0-9_]{8}"  # tempfile's random part: 8 of "abcdefghijklmnopqrstuvwxyz0123456789_"
 
 
-def pid_alive(pid: int) -> bool:
-    """True unless process ``pid`` is gone (or a zombie). Another user's live process counts as alive."""
+def pid_alive(pid: int, since: float | None = None) -> bool:
+    """True unless process ``pid`` is gone, a zombie, or (``since``: a time the owner was surely alive,
+    e.g. the mtime of a file it wrote) a process started after ``since``: that pid was reused by another
+    process, and the owner is gone. Another user's live process counts as alive."""
+    import psutil
+
     if pid == os.getpid():
         return True
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        proc = psutil.Process(pid)
+        if proc.status() == psutil.STATUS_ZOMBIE:  # killed, never reaped: dead for our purpose
+            return False
+        return since is None or proc.create_time() <= since + 1.0  # (create_time has ~10 ms resolution)
+    except psutil.NoSuchProcess:
         return False
-    except PermissionError:
-        return True
-    try:  # a killed process whose parent never reaps it stays a zombie: dead for our purpose
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except (OSError, IndexError):
+    except (psutil.AccessDenied, OSError):
         return True
 
 
@@ -100,17 +103,24 @@ def remove_stale_temps(out: str | Path) -> list[Path]:
     if out.parent.is_dir():
         for p in out.parent.glob(f".{glob.escape(stem)}.*.tmp"):
             m = pat.match(p.name)
-            if m and not pid_alive(int(m.group(1))):
+            if m and not pid_alive(int(m.group(1)), _mtime(p)):
                 _remove_path(p)
                 removed.append(p)
-    base = _spool_base()
-    spat = re.compile(rf"^xtrack-spool-{_target_tag(out)}-(\d+)-{_RAND}$")
-    for p in Path(base).glob(f"xtrack-spool-{_target_tag(out)}-*"):
-        m = spat.match(p.name)
-        if m and not pid_alive(int(m.group(1))):
-            _remove_path(p)
-            removed.append(p)
+    for kind, base in SCRATCH_KINDS.items():
+        spat = re.compile(rf"^xtrack-{kind}-{_target_tag(out)}-(\d+)-{_RAND}$")
+        for p in Path(base()).glob(f"xtrack-{kind}-{_target_tag(out)}-*"):
+            m = spat.match(p.name)
+            if m and not pid_alive(int(m.group(1)), _mtime(p)):
+                _remove_path(p)
+                removed.append(p)
     return removed
+
+
+def _mtime(p: Path) -> float | None:
+    try:
+        return os.lstat(p).st_mtime
+    except OSError:
+        return None
 
 
 @contextlib.contextmanager
@@ -374,13 +384,26 @@ def _target_tag(out: str | Path | None) -> str:
     return hashlib.blake2b(key.encode(), digest_size=4).hexdigest()
 
 
+#: scratch folders tagged with the output they serve: kind -> where they are made. A later run for the same
+#: output removes those of dead processes (:func:`remove_stale_temps`)
+SCRATCH_KINDS = {"spool": lambda: _spool_base(), "sim": tempfile.gettempdir}
+
+
+@contextlib.contextmanager
+def scratch_dir(owner: str | Path | None, kind: str) -> Iterator[Path]:
+    """A temporary folder ``xtrack-<kind>-<owner's tag>-<pid>-<8 random>`` (kind of :data:`SCRATCH_KINDS`)
+    serving output ``owner``, removed on exit; a killed process's is removed by the next run for ``owner``."""
+    with tempfile.TemporaryDirectory(prefix=f"xtrack-{kind}-{_target_tag(owner)}-{os.getpid()}-",
+                                     dir=SCRATCH_KINDS[kind]()) as d:
+        yield Path(d)
+
+
 @contextlib.contextmanager
 def spool_dir(owner: str | Path | None = None) -> Iterator[Path]:
     """A temporary folder for spool files (in /dev/shm when possible) serving output ``owner``; removed on
     exit. Its name carries ``owner``'s tag and this process's pid; only this process reads its files."""
-    with tempfile.TemporaryDirectory(prefix=f"xtrack-spool-{_target_tag(owner)}-{os.getpid()}-",
-                                     dir=_spool_base()) as d:
-        yield Path(d)
+    with scratch_dir(owner, "spool") as d:
+        yield d
 
 
 def spool_write(df: pl.DataFrame | pa.Table, folder: str | Path) -> Path:
@@ -764,6 +787,41 @@ def write_manifest(folder: str | Path, stage: str, files) -> None:
     names = set(files) | (set(old) if old_stage == stage else set())
     with atomic_path(folder / MANIFEST) as tmp:
         tmp.write_text(json.dumps({"stage": stage, "files": sorted(names)}, indent=1) + "\n")
+
+
+def _node_identity(p: Path) -> tuple | None:
+    try:
+        st = os.lstat(p)
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+@contextlib.contextmanager
+def manifest_first(folder: str | Path, stage: str, files) -> Iterator[Path]:
+    """:func:`write_manifest` (creating ``folder``) before the block writes ``files``; when the block fails
+    before any of them was written (a setting the work rejects, an interrupt), the folder is put back as
+    it was: its old manifest or none, and no folder if there was none. Exit 2 leaves nothing written."""
+    folder = Path(folder)
+    existed = folder.is_dir()
+    man = folder / MANIFEST
+    old = man.read_bytes() if man.is_file() and not man.is_symlink() else None
+    before = {f: _node_identity(folder / f) for f in files}
+    folder.mkdir(parents=True, exist_ok=True)
+    write_manifest(folder, stage, files)
+    try:
+        yield folder
+    except BaseException:
+        if all(_node_identity(folder / f) == before[f] for f in files):  # nothing of ours was written
+            with contextlib.suppress(OSError):
+                if old is None:
+                    man.unlink()
+                else:
+                    with atomic_path(man) as tmp:
+                        tmp.write_bytes(old)
+                if not existed:
+                    folder.rmdir()  # (only when empty)
+        raise
 
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"

@@ -5,6 +5,7 @@ tries a variant of the case the issue reported (other files, other cut points, o
 
 from __future__ import annotations
 
+import contextlib
 import random
 import time
 from pathlib import Path
@@ -807,3 +808,124 @@ def test_windows_holding_nan_are_refused(stage_artifacts, tmp_path):
     io.write_parquet(bad, w, meta)
     res = runner.invoke(app, ["predict", "cv", str(w), "--split", "all", "--out", str(tmp_path / "p.parquet")])
     assert res.exit_code == 2 and schema.FUT_XY in _one_line(res.stderr), res.output
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4. SUMO never outlives xtrack: its children die with it even on kill -9, and the next run for the same
+# --out removes the dead run's SUMO work folders and spools (tagged with the output)
+def _sumo_children(pid: int) -> list:
+    import psutil
+
+    out = []
+    try:
+        for c in psutil.Process(pid).children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                if c.name() == "sumo" and "--fcd-output" in c.cmdline():  # a simulation, not `sumo --version`
+                    out.append(c)
+    except psutil.NoSuchProcess:
+        pass
+    return out
+
+
+@pytest.mark.parametrize("args,n_sumo", [(["--minutes", "30", "--frame-rate", "10"], 1),
+                                         (["--hours", "0.1", "--minutes", "3", "-j", "2"], 2)],
+                         ids=["one_recording", "corpus_2_workers"])
+def test_kill_9_of_simulate_kills_sumo_and_the_next_run_cleans_up(args, n_sumo, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    import psutil
+    from test_simulate import HAVE_SUMO
+
+    from xtrack.pipeline import io
+    from xtrack.pipeline.sim.run import check_out_dir
+
+    if not HAVE_SUMO:
+        pytest.skip("SUMO not installed")
+    out = tmp_path / "sim"
+    proc = subprocess.Popen([sys.executable, "-m", "xtrack.cli.main", "simulate", *args, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sumos: list = []
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None and len(sumos) < n_sumo:
+        sumos = _sumo_children(proc.pid)
+        time.sleep(0.05)
+    assert proc.poll() is None and len(sumos) >= n_sumo, "simulate ended before SUMO could be seen"
+    tag = io._target_tag(out)
+    left = list(Path(tempfile.gettempdir()).glob(f"xtrack-sim-{tag}-*"))
+    assert left, "no tagged SUMO work folder"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    _, alive = psutil.wait_procs(sumos, timeout=5)
+    assert not alive, f"{len(alive)} SUMO process(es) outlived simulate"
+    assert all(p.exists() for p in left)  # what a kill leaves, until the next run for this output
+    check_out_dir(out)  # (what every simulate for --out does first)
+    assert not any(p.exists() for p in left)
+    assert not list(Path(io._spool_base()).glob(f"xtrack-spool-{tag}-{proc.pid}-*"))
+    assert os.path.isdir(out)
+
+
+def test_pid_reused_by_another_process_does_not_keep_a_stale_temp(tmp_path):
+    """A dead owner's pid now held by a process started after the temporary was written: removed."""
+    import os
+
+    from xtrack.pipeline import io
+
+    out = tmp_path / "x.parquet"
+    stale = tmp_path / f".x.parquet.{os.getppid()}.abcd1234.tmp"  # a live pid (the test runner's parent)...
+    stale.write_text("left by a killed run")
+    os.utime(stale, (0, 0))  # ... that started long after this file was last written (1970)
+    assert io.remove_stale_temps(out) == [stale]
+    live = tmp_path / f".x.parquet.{os.getppid()}.efgh5678.tmp"
+    live.write_text("being written")
+    assert io.remove_stale_temps(out) == [] and live.exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 12. Exit 2 leaves nothing written
+def test_simulate_rejected_by_sumo_leaves_no_folder(tmp_path, monkeypatch):
+    """Whatever SUMO still rejects after the checks (here: a sumo binary that fails), simulate leaves the
+    --out folder as it was: none when there was none, the old manifest in an earlier simulate folder."""
+    from test_simulate import HAVE_SUMO
+
+    if not HAVE_SUMO:
+        pytest.skip("SUMO not installed")
+    from xtrack.pipeline.sim import tools
+
+    real = tools.run_tool
+
+    def failing(cmd, t, cwd):
+        if Path(cmd[0]).name == "sumo":
+            raise InputError("sumo", "SUMO failed: Quitting (on error).")
+        return real(cmd, t, cwd)
+
+    monkeypatch.setattr("xtrack.pipeline.sim.run.run_tool", failing)
+    out = tmp_path / "sim"
+    res = runner.invoke(app, ["simulate", "--minutes", "0.1", "--out", str(out)])
+    assert res.exit_code == 2 and "SUMO failed" in _one_line(res.stderr)
+    assert not out.exists()
+    out.mkdir()
+    (out / ".xtrack-manifest.json").write_text('{"stage": "simulate", "files": ["09_tracks.csv"]}')
+    before = _tree_bytes(out)
+    res = runner.invoke(app, ["simulate", "--minutes", "0.1", "--out", str(out)])
+    assert res.exit_code == 2 and _tree_bytes(out) == before
+
+
+def _tree_bytes(root: Path) -> dict:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_simulate_config_on_a_fifo_or_device_is_refused(tmp_path):
+    import os
+
+    fifo = tmp_path / "01_simulation.json"
+    os.mkfifo(fifo)
+    for cfg in (fifo, Path("/dev/zero")):
+        t = time.perf_counter()
+        res = runner.invoke(app, ["simulate", "--config", str(cfg), "--out", str(tmp_path / "sim")])
+        assert res.exit_code == 2, res.output
+        assert "regular file" in _one_line(res.stderr) and time.perf_counter() - t < 10
+    assert not (tmp_path / "sim").exists()

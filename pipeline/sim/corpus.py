@@ -25,10 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from xtrack.pipeline import io
 from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
 from xtrack.pipeline.runner import map_ordered
 from xtrack.pipeline.sim.config import SimConfig
-from xtrack.pipeline.sim.run import check_out_dir, check_outputs, output_paths, record_outputs, simulate
+from xtrack.pipeline.sim.run import MANIFEST_STAGE, check_out_dir, check_outputs, output_paths, simulate
 from xtrack.pipeline.sim.tools import find_sumo
 
 MAX_RECORDINGS = 999
@@ -198,9 +199,10 @@ def simulate_corpus(corpus: CorpusConfig, out_dir: str | Path) -> list[Path]:
     for cfg in configs:
         cfg.validate()
         check_outputs(output_paths(cfg, out_dir, "highd", corpus.digits))
-    record_outputs(out_dir, [p for cfg in configs for p in output_paths(cfg, out_dir, "highd", corpus.digits)])
+    names = [p.name for cfg in configs for p in output_paths(cfg, out_dir, "highd", corpus.digits)]
     jobs = [(cfg, str(out_dir), corpus.digits) for cfg in configs]
     done: list[Path] = []
-    for paths in map_ordered(_one, jobs, corpus.workers, "simulate"):
-        done += [Path(p) for p in paths]
+    with io.manifest_first(out_dir, MANIFEST_STAGE, names):  # (a failure before the first file: as before)
+        for paths in map_ordered(_one, jobs, corpus.workers, "simulate", owner=out_dir):
+            done += [Path(p) for p in paths]
     return done

@@ -12,8 +12,9 @@ recording can be rebuilt byte for byte (``xtrack simulate --config NN_simulation
 
 from __future__ import annotations
 
+import contextlib
 import json
-import tempfile
+import os
 from pathlib import Path
 
 from xtrack.pipeline import io
@@ -86,6 +87,8 @@ def simulation_record(cfg: SimConfig, tools: SumoTools) -> dict:
 
 def read_simulation(path: Path) -> SimConfig:
     """The :class:`SimConfig` recorded in a ``NN_simulation.json`` (InputError naming the file otherwise)."""
+    if not os.path.lexists(path):
+        raise InputError(path, "not found")
     path = io.check_file(path)  # (a FIFO or a device would block: refused)
     if path.stat().st_size > 1 << 20:
         raise InputError(path, "is larger than 1 MiB: not an xtrack simulation record")
@@ -173,10 +176,15 @@ def simulate(cfg: SimConfig, out_dir: str | Path, fmt: str = "highd", digits: in
     out_dir = check_out_dir(out_dir)
     check_outputs(output_paths(cfg, out_dir, fmt, digits))
     record = simulation_record(cfg, tools)
-    if manifest:
-        record_outputs(out_dir, output_paths(cfg, out_dir, fmt, digits))
-    with tempfile.TemporaryDirectory(prefix="xtrack-sim-") as tmp:
-        work = Path(tmp)
+    names = [p.name for p in output_paths(cfg, out_dir, fmt, digits)]
+    # listed before they are written; a failure before the first one leaves the folder as it was
+    with io.manifest_first(out_dir, MANIFEST_STAGE, names) if manifest else contextlib.nullcontext():
+        return _simulate(cfg, tools, record, out_dir, fmt, digits)
+
+
+def _simulate(cfg: SimConfig, tools: SumoTools, record: dict, out_dir: Path, fmt: str, digits: int) -> list[Path]:
+    # SUMO's work folder is tagged with the output: one left by a killed run goes with the next run's check
+    with io.scratch_dir(out_dir, "sim") as work:
         net = build_network(cfg, tools, work)
         routes = write_routes(cfg, work)
         if fmt == "sumo":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,12 +55,35 @@ def find_sumo() -> SumoTools:
     raise InputError(None, INSTALL_HINT + where)
 
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent: int):
+    """A ``preexec_fn``: the SUMO child is SIGKILLed when xtrack dies, even by ``kill -9`` (Linux
+    ``PR_SET_PDEATHSIG``; it fires when the thread that started the child ends: every caller runs SUMO
+    from its main thread, and a pool worker's jobs run in the worker's main thread). Then the parent-death
+    watch: a parent that died before the signal was armed is noticed by ``getppid`` and the child exits."""
+    def arm() -> None:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # not Linux: no such call (SUMO may then outlive a killed xtrack)
+            pass
+        if os.getppid() != parent:
+            os._exit(1)
+    return arm
+
+
 def run_tool(cmd: list[str], tools: SumoTools, cwd: Path) -> None:
-    """Run a SUMO binary in ``cwd``; a non-zero exit raises InputError with the last line it printed."""
+    """Run a SUMO binary in ``cwd``; a non-zero exit raises InputError with the last line it printed. The
+    child dies with this process (:func:`_die_with_parent`)."""
     env = dict(os.environ)
     if tools.home is not None:
         env["SUMO_HOME"] = str(tools.home)  # else sumo warns it cannot validate XML
-    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True,
+                       preexec_fn=_die_with_parent(os.getpid()))
     if r.returncode != 0:
         tail = (r.stderr or r.stdout).strip().splitlines()
         msg = tail[-1] if tail else f"exit code {r.returncode}"
