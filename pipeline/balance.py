@@ -294,27 +294,81 @@ def _print_counts(before: dict, after: dict) -> None:
     STDERR.print(t)
 
 
-def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceConfig(), workers: int = 1) -> dict:
-    """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``)."""
-    cfg.validate()
-    derived, out = Path(derived), Path(out)
-    io.check_output(out, "balance", "scenarios table", inputs=[derived])
+def _read_derived(derived: Path) -> tuple[dict, dict, list[str]]:
+    """(metadata, recordings, recording ids) of the derived table balance reads; InputError for a file that
+    is not one (a tracks table has every column balance reads, but not derive's smoothing)."""
     meta = io.read_meta(derived)
+    if meta.get("stage") != "derive":
+        raise InputError(derived, f"not a derived table (its stage is {meta.get('stage')!r}): run `xtrack derive` "
+                                  "on it first")
     check_columns(derived, NEEDED, "derived table")
     recs = meta["recordings"] if meta.get("recordings") else {}
-    rec_ids = recording_ids(derived, meta, "derived table")
+    return meta, recs, recording_ids(derived, meta, "derived table")
+
+
+def _candidates(derived: Path, recs: dict, rec_ids: list[str], cfg: BalanceConfig, workers: int,
+                owner: Path | None) -> pl.DataFrame:
+    """Every labelled candidate anchor, de-duplicated across scenes, sorted (recording, track, t0)."""
     jobs = [(str(derived), recs[r], cfg) for r in rec_ids]
-    parts = list(map_ordered(_balance_job, jobs, workers, "balance", owner=out))
+    parts = list(map_ordered(_balance_job, jobs, workers, "balance", owner=owner))
     cand = pl.concat(parts) if parts else _empty()
     if cand.height == 0:
         raise InputError(derived, f"no track holds a full {cfg.history_s:g} s + {cfg.future_s:g} s window "
                                   "without gaps: no scenarios")
     cand = cand.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
-    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
+    return drop_duplicate_scenes(cand).drop(_X0, _Y0)
+
+
+def _bin_sizes(cand: pl.DataFrame, kept: pl.DataFrame, cfg: BalanceConfig) -> list[int]:
+    """Kept windows of each of the ``cfg.folds`` folds (the assignment :func:`assign_splits` makes)."""
+    bins = assign_groups(cand, np.ones(cfg.folds), cfg.seed)
+    per_bin = dict(kept.select(pl.col(schema.SPLIT_GROUP).replace_strict(bins, return_dtype=pl.Int64))
+                   .to_series().value_counts().iter_rows())
+    return [int(per_bin.get(b, 0)) for b in range(cfg.folds)]
+
+
+def fold_sizes(derived: str | Path, cfg: BalanceConfig, workers: int = 1) -> list[int]:
+    """Windows of each of the ``cfg.folds`` folds after balancing (the same for every ``cfg.fold``): what
+    `crossval` checks before its first fold runs."""
+    derived = Path(derived)
+    _, recs, rec_ids = _read_derived(derived)
+    cand = assign_splits(_candidates(derived, recs, rec_ids, cfg, workers, None), cfg)
+    return _bin_sizes(cand, balance_classes(cand, cfg) if cfg.balance else cand, cfg)
+
+
+def fold_problem(sizes: list[int]) -> str | None:
+    """Why cross-validation folds of these sizes cannot run (a fold without a window leaves a test, val or
+    train split empty), or None."""
+    empty = [k for k, n in enumerate(sizes) if n == 0]
+    if not empty:
+        return None
+    have = len(sizes) - len(empty)
+    fix = f"use --folds {have} or fewer" if have >= 3 else "cross-validation needs at least 3 split groups"
+    return (f"{len(sizes)} folds, but {len(empty)} of them (fold {empty[0]}{', ...' if len(empty) > 1 else ''}) "
+            f"get no window: there are too few split groups; {fix}")
+
+
+def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceConfig(), workers: int = 1) -> dict:
+    """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``).
+
+    InputError (nothing written) when a split a model needs is empty: with ``folds``, any fold without a
+    window (every fold is test once, val once and train otherwise); else the train split."""
+    cfg.validate()
+    derived, out = Path(derived), Path(out)
+    io.check_output(out, "balance", "scenarios table", inputs=[derived])
+    meta, recs, rec_ids = _read_derived(derived)
+    cand = _candidates(derived, recs, rec_ids, cfg, workers, out)
     cand = assign_splits(cand, cfg)
     before = class_counts(cand)
     kept = balance_classes(cand, cfg) if cfg.balance else cand
     after = class_counts(kept)
+    if cfg.folds:
+        why = fold_problem(_bin_sizes(cand, kept, cfg))
+        if why is not None:
+            raise InputError("--folds", why)
+    elif not sum(after["train"].values()):
+        raise InputError("--split", f"the train split is empty ({len(set(cand[schema.SPLIT_GROUP]))} split groups for "
+                                    f"shares {':'.join(f'{v:g}' for v in cfg.split)}): nothing to train on")
     kept = kept.with_row_index(schema.SCENARIO_ID).with_columns(pl.col(schema.SCENARIO_ID).cast(pl.Int64))
     out_meta = {
         "stage": "balance",

@@ -32,7 +32,7 @@ def lane_change_track(rec_id, tid, change_frame, to_left: bool, frame0=0, n=500,
 
 
 def scen(tmp_path, parts, recs, name="s", **cfg):
-    p = write_tracks(tmp_path / f"{name}_tracks.parquet", parts, recs)
+    p = write_tracks(tmp_path / f"{name}_tracks.parquet", parts, recs, stage="derive")
     out = tmp_path / f"{name}.parquet"
     meta = balance(p, out, BalanceConfig(**cfg))
     df, m = io.read_parquet(out)
@@ -138,7 +138,7 @@ def test_bad_options_and_input(tmp_path):
     assert parse_ratio("70:10:20", "--split") == (70.0, 10.0, 20.0)
     with pytest.raises(InputError, match="--ratio"):
         parse_ratio("1:1", "--ratio")
-    p = write_tracks(tmp_path / "t.parquet", [make_tracks("r", 1, np.arange(50), 0.0, 0.0)], [rec("r")])
+    p = write_tracks(tmp_path / "t.parquet", [make_tracks("r", 1, np.arange(50), 0.0, 0.0)], [rec("r")], "derive")
     with pytest.raises(InputError, match="no track holds a full"):
         balance(p, tmp_path / "s.parquet")
     df, meta = io.read_parquet(p)

@@ -51,14 +51,15 @@ def make_tracks(rec_id: str, track_id: int, frames, x, y, lane=1, driving_dir=0.
     return schema.conform(pl.DataFrame(cols, strict=False), schema.TRACKS)
 
 
-def write_tracks(path: Path, parts: list[pl.DataFrame], recs: list[RecordingMeta]) -> Path:
-    """Write TRACKS parts with their RecordingMeta as an ingest-style tracks.parquet."""
+def write_tracks(path: Path, parts: list[pl.DataFrame], recs: list[RecordingMeta], stage: str = "ingest") -> Path:
+    """Write TRACKS parts with their RecordingMeta as an ingest-style tracks.parquet (``stage="derive"``: a
+    hand-made derived table for balance, which reads only tracks columns)."""
     rate = {r.recording_id: r.frame_rate_hz for r in recs}
     df = pl.concat(parts).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME)
     df = df.with_columns(
         (pl.col(schema.FRAME) / pl.col(schema.RECORDING_ID).replace_strict(rate, return_dtype=pl.Float64))
         .alias(schema.T_S))
-    meta = {"stage": "ingest", "config": {}, "recordings": {r.recording_id: r.to_json() for r in recs},
+    meta = {"stage": stage, "config": {}, "recordings": {r.recording_id: r.to_json() for r in recs},
             "inputs": {}}
     return io.write_parquet(schema.conform(df, schema.TRACKS), path, meta)
 

@@ -929,3 +929,61 @@ def test_simulate_config_on_a_fifo_or_device_is_refused(tmp_path):
         assert res.exit_code == 2, res.output
         assert "regular file" in _one_line(res.stderr) and time.perf_counter() - t < 10
     assert not (tmp_path / "sim").exists()
+
+
+@pytest.mark.parametrize("folds", ["1000", "40", "9"])
+def test_crossval_with_more_folds_than_groups_is_refused_before_any_fold(folds, stage_artifacts, tmp_path):
+    wd = tmp_path / "cv"
+    res = runner.invoke(app, ["crossval", str(stage_artifacts["derived"]), "--models", "cv", "--folds", folds,
+                              "--workdir", str(wd)])
+    assert res.exit_code == 2, res.output
+    assert "--folds" in _error_line(res.stderr) and "split groups" in _error_line(res.stderr)
+    assert not wd.exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# Also: balance refuses an empty train split and a tracks file given for a derived one; every reader
+# refuses zero / negative vehicle sizes (NGSIM included); CommonRoad refuses an unknown version, links to
+# missing lanelets and duplicate lanelet ids
+@pytest.mark.parametrize("args,needle", [(["--folds", "1000"], "--folds"), (["--folds", "9"], "--folds"),
+                                         (["--split", "0:1:1"], "train split is empty")])
+def test_balance_refuses_an_empty_split(args, needle, stage_artifacts, tmp_path):
+    out = tmp_path / "s.parquet"
+    res = runner.invoke(app, ["balance", str(stage_artifacts["derived"]), "--segment-s", "10", *args, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert needle in _error_line(res.stderr)
+    assert not out.exists()
+
+
+def test_balance_refuses_a_tracks_file(stage_artifacts, tmp_path):
+    res = runner.invoke(app, ["balance", str(stage_artifacts["tracks"]), "--out", str(tmp_path / "s.parquet")])
+    assert res.exit_code == 2 and "not a derived table" in _one_line(res.stderr), res.output
+
+
+@pytest.mark.parametrize("col,value", [(5, 0.0), (5, -15.0), (6, 0.0), (6, -6.0)])  # v_Length, v_Width
+def test_ngsim_vehicle_sizes_must_be_positive(col, value, tmp_path):
+    from test_ingest_ngsim import VEHICLES, write_text
+
+    rows = [list(r) for r in VEHICLES]
+    rows[5][col] = value
+    _ingest_refused(write_text(tmp_path / "ng.txt", [tuple(r) for r in rows]), "ngsim", tmp_path, "must be > 0")
+
+
+def _cr_variant(tmp: Path, edit) -> Path:
+    text = (DATA / "commonroad" / "USA_US101-8_2_T-1.xml").read_text()
+    p = tmp / "USA_US101-8_2_T-1.xml"
+    p.write_text(edit(text))
+    return p
+
+
+@pytest.mark.parametrize("edit,needle", [
+    (lambda t: t.replace('commonRoadVersion="2018b"', 'commonRoadVersion="2099z"'), "version"),
+    (lambda t: t.replace('commonRoadVersion="2018b"', 'commonRoadVersion="2018"'), "version"),
+    (lambda t: t.replace('<lanelet id="61">', '<lanelet id="61"><successor ref="999"/>', 1), "not a lanelet"),
+    (lambda t: t.replace('ref="61"/>', 'ref="6100"/>', 1), "not a lanelet"),
+    (lambda t: t.replace('<lanelet id="29">', '<lanelet id="29"><predecessor ref="5"/>', 1), "not a lanelet"),
+    (lambda t: t.replace('<lanelet id="62">', '<lanelet id="61">', 1), "defined twice"),
+], ids=["version_2099z", "version_2018", "missing_successor", "missing_adjacent", "missing_predecessor",
+        "duplicate_id"])
+def test_commonroad_structure_is_checked(edit, needle, tmp_path):
+    _ingest_refused(_cr_variant(tmp_path, edit), "commonroad", tmp_path, needle)

@@ -58,6 +58,8 @@ from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neigh
 from xtrack.pipeline.schema import RecordingMeta
 
 SOURCE_FORMAT = "commonroad"
+#: the ``commonRoadVersion`` values whose layout this reader knows (obstacle / dynamicObstacle, lanelets)
+VERSIONS = ("2018b", "2020a")
 
 #: CommonRoad ObstacleType -> schema.VEHICLE_CLASSES (anything else -> "other")
 _CLASS_OF_TYPE: dict[str, str] = {
@@ -134,6 +136,18 @@ def _parse_lanelets(root: ET.Element, path: Path) -> list[dict]:
         )
     if not out:
         raise InputError(path, "scenario has no lanelets")
+    ids = [ll["id"] for ll in out]
+    dup = next((i for i in ids if ids.count(i) > 1), None)
+    if dup is not None:
+        raise InputError(path, f"lanelet id {dup} is defined twice")
+    known = set(ids)
+    for ll in out:
+        for kind in ("successors", "predecessors", "adjacent_left", "adjacent_right"):
+            refs = ll[kind] if isinstance(ll[kind], list) else [] if ll[kind] is None else [ll[kind]]
+            missing = [r for r in refs if r not in known]
+            if missing:
+                raise InputError(path, f"lanelet {ll['id']}: its {kind.replace('_', ' ').rstrip('s')} {missing[0]} is "
+                                       "not a lanelet of the scenario")
     return out
 
 
@@ -418,6 +432,10 @@ def parse_scenario(path: Path) -> tuple[pl.DataFrame, RecordingMeta]:
         raise InputError(path, f"commonRoad element needs a finite timeStepSize > 0 (seconds), got "
                                f"{root.get('timeStepSize')!r}")
 
+    version = root.get("commonRoadVersion")
+    if version is not None and version not in VERSIONS:  # (a scene that names none is read as 2018b)
+        raise InputError(path, f"CommonRoad version {version!r} is not one xtrack reads ({', '.join(VERSIONS)}): "
+                               "its elements may mean something else")
     lanelets = _parse_lanelets(root, path)
     for ll in lanelets:
         ll["centre"] = centreline(ll["left"], ll["right"])

@@ -27,9 +27,11 @@ from xtrack.pipeline.io import check_file  # noqa: F401  (re-exported for the ad
 from xtrack.pipeline.io import sort_tracks as io_sort_tracks
 from xtrack.pipeline.schema import (
     FRAME,
+    LENGTH_M,
     RECORDING_ID,
     TRACK_ID,
     TRACKS,
+    WIDTH_M,
     X_M,
     Y_M,
     RecordingMeta,
@@ -266,6 +268,13 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
                 raise InputError(path, f"{bad.height} row(s) with a non-finite {c.name} ({r[c.name]}), first: "
                                        f"track {r[TRACK_ID]} frame {r[FRAME]}")
 
+    # every vehicle has a size (the neighbour search, the windows' slot sizes and the viz boxes use it)
+    for c in (LENGTH_M, WIDTH_M):
+        small = df.filter(pl.col(c) <= 0)
+        if small.height:
+            r = small.row(0, named=True)
+            raise InputError(path, f"{small.height} row(s) with {c} {r[c]} (vehicle sizes must be > 0), first: "
+                                   f"track {r[TRACK_ID]} frame {r[FRAME]}")
     # Frames in source order: the adapters yield their rows as the source lists them (the dispatcher sorts
     # after this check), so a frame smaller than the one before it *in the file*, within one track, is seen
     # here whatever the layout (track-major like highD / NGSIM, time-major like SUMO FCD and mcap) and

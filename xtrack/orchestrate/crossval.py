@@ -43,7 +43,7 @@ from xtrack.orchestrate.run import (
     predict_stages,
 )
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.balance import BalanceConfig
+from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
@@ -116,6 +116,11 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     b0.validate()
     w_cfg = cfg.window.validate()
     check_workdir(wd)
+    # every fold needs windows (each is test once, val once, train otherwise): checked before the first
+    # fold runs, not when fold k finds its split empty after the others were written
+    why = fold_problem(fold_sizes(derived, b0))
+    if why is not None:
+        raise InputError("--folds", why)
 
     def out(path: Path, stage: str, what: str):
         return lambda: io.check_output(path, stage, what, inputs=[derived])
