@@ -43,7 +43,7 @@ from rich.table import Table
 
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
-from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
+from xtrack.pipeline.errors import SEED_MAX, InputError, check_at_most, check_int
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import STDERR, map_ordered
@@ -51,6 +51,8 @@ from xtrack.pipeline.runner import STDERR, map_ordered
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
 _X0, _Y0 = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
+#: the longest duration option, s (11.6 days: frame counts at any rate xtrack reads stay far inside int64)
+MAX_DURATION_S = 1e6
 #: the most cross-validation folds (each needs a split group of its own; see :func:`fold_problem`)
 MAX_FOLDS = 1000
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
@@ -86,6 +88,7 @@ class BalanceConfig:
             if not 0 < getattr(self, name) < math.inf:
                 raise InputError(None, f"--{name.replace('_', '-')} must be a finite number > 0, got "
                                        f"{getattr(self, name)}")
+            check_at_most(getattr(self, name), f"--{name.replace('_', '-')}", MAX_DURATION_S, " s")
         if self.segment_s < self.history_s + self.future_s:
             raise InputError(None, f"--segment-s {self.segment_s:g} is shorter than one window "
                                    f"({self.history_s + self.future_s:g} s)")
@@ -281,7 +284,9 @@ def balance_classes(df: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
 
 
 def _balance_job(path: str, rec: dict, cfg: BalanceConfig) -> pl.DataFrame:
-    return candidates_frame(read_recording(path, rec["recording_id"], NEEDED), rec, cfg)
+    df = read_recording(path, rec["recording_id"], NEEDED)
+    io.refuse_non_finite(df, path, ident=(schema.TRACK_ID, schema.FRAME), what=f"recording {rec['recording_id']}: ")
+    return candidates_frame(df, rec, cfg)
 
 
 def _print_counts(before: dict, after: dict) -> None:

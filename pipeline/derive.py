@@ -47,7 +47,7 @@ import polars as pl
 import pyarrow as pa
 
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import InputError, check_at_most
 from xtrack.pipeline.frames import wrap_angle
 from xtrack.pipeline.io import check_columns, num_rows, read_recording, recording_ids, sort_tracks
 from xtrack.pipeline.runner import map_ordered
@@ -76,6 +76,10 @@ class DeriveConfig:
             raise InputError(None, "the derive noise bound needs positive noise_ref_m and max_accel_noise_mps2")
         if not 0 <= self.standstill_mps < math.inf:
             raise InputError(None, f"--standstill-mps must be a finite number >= 0, got {self.standstill_mps}")
+        if self.window_s is not None:
+            check_at_most(self.window_s, "--window-s", MAX_AUTO_WINDOW_S * 15, " s")
+        check_at_most(self.standstill_mps, "--standstill-mps", 100.0, " m/s")
+        check_at_most(self.noise_ref_m, "noise_ref_m", 10.0, " m")
         return self
 
 

@@ -39,6 +39,14 @@ def check_int(value, option: str, lo: int, hi: int, path: str | Path | None = No
     return value
 
 
+def check_at_most(value: float, option: str, hi: float, unit: str = "") -> float:
+    """``value`` unless it exceeds ``hi`` (InputError naming ``option``): the upper bound of a duration,
+    rate or size option, so that no count derived from it (frames, samples, steps) overflows."""
+    if value > hi:
+        raise InputError(None, f"{option} must be at most {hi:g}{unit}, got {value:g}")
+    return value
+
+
 #: seconds a process of a torchrun job that failed waits before reporting: long enough for rank 0 to report
 #: the same input error, or for torchrun's agent (polling every 0.1 s) to stop it after another one died
 REPORT_GRACE_S = 10.0

@@ -198,6 +198,7 @@ def _attention(pred_path: Path, model: str, idx: pl.DataFrame, rows: np.ndarray)
     if not side.is_file():
         return None
     df, meta = read_attention(side)
+    io.refuse_non_finite(df, side, [schema.WEIGHT], ident=(*KEYS, schema.LAYER, schema.HEAD))
     if meta.get("predictions") not in (None, io.hash_file(pred_path)):
         print(f"warning: {side}: written with other predictions than {pred_path.name}; attention not evaluated",
               file=sys.stderr)

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from xtrack.model.recipe import NO_INIT, OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
-from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_int
+from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_at_most, check_int
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
 #: X-TRACK this project recommends (the paper's presets stay available by name)
@@ -119,6 +119,8 @@ class TrainConfig:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
         check_int(c.seed, "--seed", 0, SEED_MAX)
+        if c.max_minutes is not None:
+            check_at_most(c.max_minutes, "--max-minutes", 1e7, " min")
         for opt, val in (("--epochs", c.epochs), ("--batch-size", c.batch_size), ("--patience", c.patience),
                          ("--min-val-windows", c.min_val_windows), ("--min-epoch-steps", c.min_epoch_steps)):
             check_int(val, opt, 0, COUNT_MAX)

@@ -93,6 +93,9 @@ class WindowConfig:
             raise InputError(None, f"--neighbours must be ghost or mask, got {self.neighbours!r}")
         if not 0 < self.rate_hz < math.inf:
             raise InputError(None, f"--rate-hz must be a finite number > 0, got {self.rate_hz}")
+        lo, hi = schema.FRAME_RATE_RANGE_HZ
+        if not lo <= self.rate_hz <= hi:
+            raise InputError(None, f"--rate-hz must be in {lo:g}..{hi:g} Hz, got {self.rate_hz:g}")
         return self
 
 

@@ -987,3 +987,24 @@ def _cr_variant(tmp: Path, edit) -> Path:
         "duplicate_id"])
 def test_commonroad_structure_is_checked(edit, needle, tmp_path):
     _ingest_refused(_cr_variant(tmp_path, edit), "commonroad", tmp_path, needle)
+
+
+@pytest.mark.parametrize("over", [{"minutes": 170.0, "flow_per_lane_veh_h": 4000.0, "lanes": 6, "road_length_m": 20000.0,
+                                   "observed_start_m": 300.0, "frame_rate_hz": 25},
+                                  {"speed_limit_mps": 1.0, "road_length_m": 20000.0, "minutes": 60.0}])
+def test_simulation_work_as_a_whole_is_bounded(over, tmp_path):
+    res = runner.invoke(app, ["simulate", "--config", str(_sim_record(tmp_path, **over)), "--out", str(tmp_path / "s")])
+    assert res.exit_code == 2 and "vehicle-steps" in _one_line(res.stderr), res.output
+
+
+@pytest.mark.parametrize("args,opt", [
+    (["window", "{derived}", "{scenarios}", "--rate-hz", "1e-300"], "--rate-hz"),
+    (["derive", "{tracks}", "--window-s", "1e300"], "--window-s"),
+    (["balance", "{derived}", "--stride-s", "1e300"], "--stride-s"),
+    (["balance", "{derived}", "--segment-s", "1e300"], "--segment-s"),
+    (["balance", "{derived}", "--history-s", "1e300", "--segment-s", "1e301"], "--history-s"),
+])
+def test_huge_durations_and_rates_are_one_line(args, opt, stage_artifacts, tmp_path):
+    a = [x.format(**{k: str(v) for k, v in stage_artifacts.items()}) for x in args]
+    res = runner.invoke(app, [*a, "--out", str(tmp_path / "o.parquet")])
+    assert res.exit_code == 2 and opt in _one_line(res.stderr), res.output

@@ -71,6 +71,9 @@ BOUNDS: dict[str, tuple[float, float]] = {
 OPTIONS = {"minutes": "--minutes", "seed": "--seed", "lanes": "--lanes", "frame_rate_hz": "--frame-rate"}
 #: recorded frames per recording at most (3 hours at 25 Hz; SUMO steps at the frame rate)
 MAX_FRAMES = 270_000
+#: SUMO's work per recording at most (:attr:`SimConfig.vehicle_steps`): 1e9 is ~100x the densest corpus
+#: recording (15 min at 10 Hz, 4 lanes of 2,200 veh/h into a lane drop: ~1e7), minutes to hours of SUMO time
+MAX_VEHICLE_STEPS = 1e9
 
 
 @dataclass(frozen=True)
@@ -159,6 +162,11 @@ class SimConfig:
         if self.num_frames > MAX_FRAMES:
             raise InputError(path, f"--minutes {self.minutes:g} at --frame-rate {self.frame_rate_hz} is "
                                    f"{self.num_frames} frames; at most {MAX_FRAMES} per recording")
+        if self.vehicle_steps > MAX_VEHICLE_STEPS:
+            raise InputError(path, f"the settings ask SUMO for about {self.vehicle_steps:.1e} vehicle-steps (demand x "
+                                   f"road length / speed limit x simulated time x frame rate); at most "
+                                   f"{MAX_VEHICLE_STEPS:.0e} (hours of SUMO time): lower the flows, road_length_m, "
+                                   "--minutes, warmup_s or --frame-rate")
         if self.num_frames < 1:
             raise InputError(path, f"--minutes {self.minutes:g} at --frame-rate {self.frame_rate_hz} records no frame")
         if self.lateral_resolution_m > self.lane_width_m:
@@ -204,6 +212,14 @@ class SimConfig:
     @property
     def num_frames(self) -> int:
         return int(round(self.minutes * 60 * self.frame_rate_hz))
+
+    @property
+    def vehicle_steps(self) -> float:
+        """Free-flow estimate of SUMO's work: vehicles on the road at a time (the demand of both carriageways
+        times the time to drive the road at the speed limit) x simulated steps. Congestion only adds to it."""
+        demand_veh_s = (2 * self.lanes * self.flow_per_lane_veh_h + 2 * self.ramp_flow_veh_h) / 3600.0
+        on_road = demand_veh_s * self.road_length_m / self.speed_limit_mps
+        return on_road * self.end_s * self.frame_rate_hz
 
     @property
     def end_s(self) -> float:
