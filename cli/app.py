@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import sys
@@ -49,12 +50,17 @@ def guarded(fn):
         except MemoryError:
             fail("out of memory: the input is too large for the memory available to this process")
         except OSError as e:
-            if not _own_path(e, [*args, *kwargs.values()]):
+            # a full disk or quota, a file-size limit, a read-only file system: the machine's state, wherever
+            # it hit (a spool in /dev/shm too); any other OSError only when it is about the command's paths
+            if e.errno not in _SPACE_ERRNOS and not _own_path(e, [*args, *kwargs.values()]):
                 raise
             problem = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
             fail(problem if e.filename is None else f"{os.fsdecode(e.filename)}: {problem}")
 
     return wrapper
+
+
+_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 
 
 def _paths(values) -> list[Path]:

@@ -21,6 +21,7 @@ import contextlib
 import glob
 import hashlib
 import json
+import math
 import mmap
 import os
 import re
@@ -439,6 +440,14 @@ def read_meta(path: str | Path) -> dict:
     return _checked_meta(path, raw)
 
 
+#: numbers the stages read back from an artifact's metadata (or its ``config``): (type, lower bound)
+_META_NUMBERS: dict[str, tuple[type | tuple[type, ...], float]] = {
+    "t_hist": (int, 1), "t_fut": (int, 1), "layers": (int, 1), "heads": (int, 1), "slots": (int, 1),
+    "dt_s": ((int, float), 1e-9), "rate_hz": ((int, float), 1e-9), "history_s": ((int, float), 1e-9),
+    "future_s": ((int, float), 1e-9), "stride_s": ((int, float), 1e-9), "segment_s": ((int, float), 1e-9),
+}
+
+
 def _checked_meta(path: Path, raw: bytes) -> dict:
     """The metadata JSON of an artifact, its structure checked: a file made or edited elsewhere may hold
     anything under the ``xtrack`` key (InputError naming the file, never a traceback later)."""
@@ -453,6 +462,22 @@ def _checked_meta(path: Path, raw: bytes) -> dict:
         if key in meta and not isinstance(meta[key], types):
             raise InputError(path, f"its xtrack metadata {key!r} is a {type(meta[key]).__name__}, expected a "
                                    f"{types.__name__} (damaged, or not written by xtrack)")
+    for where, d in (("", meta), ("config ", meta.get("config") or {})):
+        for key, (kind, lo) in _META_NUMBERS.items():
+            if key not in d:
+                continue
+            v = d[key]
+            ok = not isinstance(v, bool) and isinstance(v, kind) and (kind is int or math.isfinite(v)) and v >= lo
+            if not ok:
+                raise InputError(path, f"its xtrack metadata {where}{key!r} is {v!r}, expected a "
+                                       f"{'whole' if kind is int else 'finite'} number >= {lo:g} (damaged, or not "
+                                       "written by xtrack)")
+    shapes = meta.get("array_shapes")
+    if shapes is not None and not (isinstance(shapes, dict) and all(
+            isinstance(v, list) and all(isinstance(n, int) and not isinstance(n, bool) and 0 < n < 1 << 31 for n in v)
+            for v in shapes.values())):
+        raise InputError(path, "its xtrack metadata 'array_shapes' is not a map of shapes (damaged, or not written "
+                               "by xtrack)")
     for rec_id, rec in (meta.get("recordings") or {}).items():
         why = schema.recording_meta_problem(rec)
         if why is None and rec["recording_id"] != rec_id:

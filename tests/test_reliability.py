@@ -1008,3 +1008,31 @@ def test_huge_durations_and_rates_are_one_line(args, opt, stage_artifacts, tmp_p
     a = [x.format(**{k: str(v) for k, v in stage_artifacts.items()}) for x in args]
     res = runner.invoke(app, [*a, "--out", str(tmp_path / "o.parquet")])
     assert res.exit_code == 2 and opt in _one_line(res.stderr), res.output
+
+
+@pytest.mark.parametrize("which,key,value", [("scenarios", "config.history_s", "3"), ("scenarios", "config.future_s", None),
+                                             ("windows", "t_fut", "25"), ("windows", "dt_s", float("nan")),
+                                             ("windows", "array_shapes", {"hist_traj": ["S", 16]}),
+                                             ("cv", "t_fut", -4)])
+def test_crafted_stage_metadata_numbers_are_one_line(which, key, value, stage_artifacts, tmp_path):
+    import json
+
+    import pyarrow.parquet as pq
+
+    a = {k: str(v) for k, v in stage_artifacts.items()}
+    t = pq.read_table(stage_artifacts[which])
+    meta = json.loads(pq.read_metadata(stage_artifacts[which]).metadata[b"xtrack"])
+    d = meta
+    *head, last = key.split(".")
+    for k in head:
+        d = d[k]
+    d[last] = value
+    bad = tmp_path / f"{which}.parquet"
+    pq.write_table(t.replace_schema_metadata({b"xtrack": json.dumps(meta).encode()}), bad)
+    a[which] = str(bad)
+    args = {"scenarios": ["window", a["derived"], a["scenarios"], "--out", str(tmp_path / "w.parquet")],
+            "windows": ["predict", "cv", a["windows"], "--out", str(tmp_path / "p.parquet")],
+            "cv": ["evaluate", a["cv"], "--windows", a["windows"], "--out", str(tmp_path / "r")]}[which]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    _one_line(res.stderr)
