@@ -373,16 +373,17 @@ def test_stream_writer_deferred_metadata_and_chunking(tmp_path):
 
     df = pl.DataFrame({schema.RECORDING_ID: ["01"] * 4, schema.X_M: [0.5, 1.5, None, 3.0], "k": [1, 1, 2, 2]})
     one = tmp_path / "one.parquet"
+    recs = {"01": schema.RecordingMeta("01", 25.0, False, "t").to_json()}  # (read_meta checks recordings)
     with ParquetStreamWriter(one, None) as w:  # deferred: metadata given after the rows
         w.write(df)
-        w.set_meta({"stage": "t", "recordings": {"01": {}}})
+        w.set_meta({"stage": "t", "recordings": recs})
     back, meta = read_parquet(one)
-    assert back.equals(df, null_equal=True) and meta == {"stage": "t", "recordings": {"01": {}}}
+    assert back.equals(df, null_equal=True) and meta == {"stage": "t", "recordings": recs}
     # the same rows in other chunks (as a worker's spool file gives them) write the same bytes
     two = tmp_path / "two.parquet"
     with ParquetStreamWriter(two, None) as w:
         w.write(pa.concat_tables([df.slice(0, 1).to_arrow(), df.slice(1, 3).to_arrow()]))
-        w.set_meta({"stage": "t", "recordings": {"01": {}}})
+        w.set_meta({"stage": "t", "recordings": recs})
     assert one.read_bytes() == two.read_bytes()
     # metadata given up front is final once rows were written; deferred metadata must be given
     with pytest.raises(RuntimeError), ParquetStreamWriter(tmp_path / "x.parquet", {"a": 1}) as w:

@@ -116,11 +116,6 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     b0.validate()
     w_cfg = cfg.window.validate()
     check_workdir(wd)
-    # every fold needs windows (each is test once, val once, train otherwise): checked before the first
-    # fold runs, not when fold k finds its split empty after the others were written
-    why = fold_problem(fold_sizes(derived, b0))
-    if why is not None:
-        raise InputError("--folds", why)
 
     def out(path: Path, stage: str, what: str):
         return lambda: io.check_output(path, stage, what, inputs=[derived])
@@ -159,6 +154,19 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     for split, preds, tag in (("test", fold_preds, ""), ("val", val_preds, "_val"))[:1 + cfg.val_report]:
         stages += _scored(wd, split, tag, fold_windows, preds, cfg.models, out,
                           (lambda: _selected_on_val(fold_windows, trained)) if split == "val" else None)
+    # every fold needs windows (each is test once, val once, train otherwise): checked with the stages' checks
+    # (after the output paths, before anything runs), not when fold k finds its split empty after the
+    # others were written
+    last, path_check = stages[-1], stages[-1].check
+
+    def check_last() -> None:
+        if path_check is not None:
+            path_check()
+        why = fold_problem(fold_sizes(derived, b0))
+        if why is not None:
+            raise InputError("--folds", why)
+
+    last.check = check_last
     return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
 
 
