@@ -953,7 +953,7 @@ def check_memory(path: str | Path, need_bytes: float, what: str) -> None:
 def recording_rows(path: str | Path, rec_id: str) -> int:
     """Rows of recording ``rec_id`` in an artifact, from its row groups' statistics (no data read): the
     row groups whose recording_id range may hold it (an upper bound when a group spans several)."""
-    md = pq.ParquetFile(path).metadata
+    md = parquet_metadata(path)
     col = md.schema.names.index(schema.RECORDING_ID) if schema.RECORDING_ID in md.schema.names else None
     n = 0
     for i in range(md.num_row_groups):
@@ -1072,4 +1072,14 @@ def check_columns(path: Path, need: list[str], what: str) -> None:
 
 
 def num_rows(path: Path) -> int:
-    return pq.ParquetFile(path).metadata.num_rows
+    return parquet_metadata(path).num_rows
+
+
+def parquet_metadata(path: str | Path) -> pq.FileMetaData:
+    """The Parquet footer of ``path``; InputError naming the file when it cannot be read (gone mid-run)."""
+    try:
+        return pq.ParquetFile(path).metadata
+    except FileNotFoundError:
+        raise InputError(path, "file not found (deleted while xtrack read it?)") from None
+    except OSError as e:
+        raise InputError(path, f"cannot be read ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None

@@ -480,7 +480,8 @@ def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artif
     line = _error_line(res.stderr)
     problem = line.split(str(victim), 1)[-1]
     assert str(victim) in line, line
-    assert ("deleted" in problem or "not found" in problem) if how == "delete" else "changed" in problem, line
+    gone = ("deleted", "not found", "No such file")  # (wherever the stage noticed first)
+    assert any(g in problem for g in gone) if how == "delete" else "changed" in problem, line
     written = [] if not out.exists() else [p.name for p in out.iterdir()] if out.is_dir() else [out.name]
     assert not [w for w in written if w in ("out.parquet", "best.pt", "last.pt", "metrics.json", "metrics.md")]
 
