@@ -87,6 +87,7 @@ def _read_predictions(paths: list[Path]) -> pl.DataFrame:
         have = set(df.columns)
         if df.height == 0:
             raise InputError(p, "predictions file has no rows")
+        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
         df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
                                              if c.name not in have]), cols + opt)
         frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
@@ -219,6 +220,7 @@ def _attention(pred_path: Path, model: str, idx: pl.DataFrame, rows: np.ndarray)
     if not side.is_file():
         return None
     df, meta = read_attention(side)
+    io.refuse_non_finite(df, side, [schema.WEIGHT], ident=(*KEYS, schema.LAYER, schema.HEAD))
     if meta.get("predictions") not in (None, io.hash_file(pred_path)):
         print(f"warning: {side}: written with other predictions than {pred_path.name}; attention not evaluated",
               file=sys.stderr)

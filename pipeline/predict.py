@@ -22,6 +22,7 @@ predictions just replaced).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,14 +53,14 @@ class PredictConfig:
     batch_size: int = INFERENCE_BATCH
 
 
-def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict]:
-    """(model, default name, provenance) for a physics baseline name or a run reference (a run directory,
-    a ``.pt`` checkpoint or ``pretrained``; ``pipeline.checkpoint.resolve_run``)."""
+def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict, tuple[dict, Path] | None]:
+    """(model, default name, provenance, (checkpoint, its path) or None) for a physics baseline name or a run
+    reference (a run directory, a ``.pt`` checkpoint or ``pretrained``; ``pipeline.checkpoint.resolve_run``)."""
     from xtrack.pipeline.checkpoint import PRETRAINED, load_checkpoint, model_from_checkpoint, resolve_run
 
     p = Path(source)
     if source in BASELINES and not p.exists():
-        return PhysicsBaseline(source), source, {"baseline": source}
+        return PhysicsBaseline(source), source, {"baseline": source}, None
     if not p.exists() and source != PRETRAINED:
         from xtrack.model.registry import preset_names
 
@@ -73,8 +74,8 @@ def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict]:
     model = model_from_checkpoint(ck, ck_path)
     name = PRETRAINED if source == PRETRAINED else (p.resolve().name if p.is_dir() else p.stem)
     cap = _time_cap(p) if p.is_dir() else None
-    return model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0)),
-                         **({"time_cap": cap} if cap else {})}
+    return (model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0)),
+                          **({"time_cap": cap} if cap else {})}, (ck, ck_path))
 
 
 def _time_cap(run_dir: Path) -> dict | None:
@@ -207,7 +208,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     inputs = [windows, src, *([src / BEST] if src.is_dir() else [])]
     io.check_output(out, "predict", "predictions file", inputs=inputs)
     io.check_output(att_out, attn.STAGE, "attention artifact", inputs=inputs)
-    model, default_name, provenance = resolve_model(cfg.source)
+    model, default_name, provenance, trained = resolve_model(cfg.source)
     if "run" in provenance and cfg.source != PRETRAINED:
         # the run's name, not its path: with the checkpoint's content hash beside it that identifies the
         # model, and the bytes do not depend on where the files lie (a copied or moved workdir keeps every
@@ -219,6 +220,10 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     except ValueError as e:
         raise InputError("--device", str(e)) from None
     batch, index, meta = load_windows(windows, None if cfg.split == "all" else cfg.split)
+    if trained is not None:  # a learned model: the windows must be cut like the ones it was trained on
+        from xtrack.pipeline.checkpoint import check_geometry
+
+        check_geometry(*trained, meta, windows)
     if batch.batch_size == 0:
         raise InputError(windows, f"no windows in split {cfg.split!r}")
     model.to(device)
@@ -240,10 +245,11 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
         att = [a.double().numpy() for a in out_t.attention]
         if not all(np.isfinite(a).all() for a in att):
             raise InputError(cfg.source, "model produced NaN or inf attention weights")
+        io.check_name_length(att_out)  # before the predictions are written: both or neither
     io.write_parquet(df, out, pmeta)
     if att is not None:
         table = attn.attention_frame(index, att, batch.slot_valid.numpy(), name)
         attn.write_attention(table, att_out, name, windows_hash, io.hash_file(out), len(att), att[0].shape[-1])
-    elif att_out.exists():
+    elif os.path.lexists(att_out):  # (lexists: False, not an error, for a name too long to exist)
         att_out.unlink()  # checked above: our own sidecar, of the predictions just replaced
     return df

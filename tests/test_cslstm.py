@@ -305,7 +305,9 @@ def test_protocol_refuses_folds_and_evaluate_refuses_balanced_windows(tmp_path):
 
 def test_export_refuses_scenarios_of_another_table_or_protocol(tmp_path):
     tracks = write_scene(tmp_path)
-    balance(tracks, tmp_path / "paper.parquet", BalanceConfig(balance=False, segment_s=9.0, stride_s=1.0))
+    derived = tmp_path / "derived.parquet"
+    derive(tracks, derived)  # the paper's balance reads derived tables only
+    balance(derived, tmp_path / "paper.parquet", BalanceConfig(balance=False, segment_s=9.0, stride_s=1.0))
     with pytest.raises(InputError, match="not a cslstm sample set"):
         export_mat(tracks, tmp_path / "paper.parquet", tmp_path / "m1")
     balance(tracks, tmp_path / "cs.parquet", BalanceConfig(protocol="cslstm"))

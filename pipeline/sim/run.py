@@ -12,8 +12,9 @@ recording can be rebuilt byte for byte (``xtrack simulate --config NN_simulation
 
 from __future__ import annotations
 
+import contextlib
 import json
-import tempfile
+import os
 from pathlib import Path
 
 from xtrack.pipeline import io
@@ -86,7 +87,11 @@ def simulation_record(cfg: SimConfig, tools: SumoTools) -> dict:
 
 def read_simulation(path: Path) -> SimConfig:
     """The :class:`SimConfig` recorded in a ``NN_simulation.json`` (InputError naming the file otherwise)."""
-    path = Path(path)
+    if not os.path.lexists(path):
+        raise InputError(path, "not found")
+    path = io.check_file(path)  # (a FIFO or a device would block: refused)
+    if path.stat().st_size > 1 << 20:
+        raise InputError(path, "is larger than 1 MiB: not an xtrack simulation record")
     try:
         d = json.loads(path.read_text())
     except FileNotFoundError:
@@ -100,7 +105,7 @@ def read_simulation(path: Path) -> SimConfig:
     ):
         raise InputError(path, f"not an xtrack simulation record (no format {SIMULATION_FORMAT!r} + config)")
     cfg = SimConfig.from_json(d["config"], path)
-    cfg.validate()
+    cfg.validate(path)
     return cfg
 
 
@@ -134,8 +139,8 @@ def check_outputs(paths: list[Path]) -> None:
         if p.is_dir() or p.is_symlink() or (p.exists() and not p.is_file()):
             raise InputError(p, "exists and is not a regular file; choose another --out folder")
         if p.exists():
-            man = io.read_manifest(p.parent) or {}
-            if man.get("stage") != MANIFEST_STAGE or p.name not in man.get("files", []):
+            stage, own, _ = io.manifest_entries(p.parent)
+            if stage != MANIFEST_STAGE or p.name not in own:
                 raise InputError(p, "already exists and was not written by xtrack simulate; choose another "
                                     "--out folder or remove it")
 
@@ -171,10 +176,15 @@ def simulate(cfg: SimConfig, out_dir: str | Path, fmt: str = "highd", digits: in
     out_dir = check_out_dir(out_dir)
     check_outputs(output_paths(cfg, out_dir, fmt, digits))
     record = simulation_record(cfg, tools)
-    if manifest:
-        record_outputs(out_dir, output_paths(cfg, out_dir, fmt, digits))
-    with tempfile.TemporaryDirectory(prefix="xtrack-sim-") as tmp:
-        work = Path(tmp)
+    names = [p.name for p in output_paths(cfg, out_dir, fmt, digits)]
+    # listed before they are written; a failure before the first one leaves the folder as it was
+    with io.manifest_first(out_dir, MANIFEST_STAGE, names) if manifest else contextlib.nullcontext():
+        return _simulate(cfg, tools, record, out_dir, fmt, digits)
+
+
+def _simulate(cfg: SimConfig, tools: SumoTools, record: dict, out_dir: Path, fmt: str, digits: int) -> list[Path]:
+    # SUMO's work folder is tagged with the output: one left by a killed run goes with the next run's check
+    with io.scratch_dir(out_dir, "sim") as work:
         net = build_network(cfg, tools, work)
         routes = write_routes(cfg, work)
         if fmt == "sumo":

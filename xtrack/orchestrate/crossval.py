@@ -43,7 +43,7 @@ from xtrack.orchestrate.run import (
     predict_stages,
 )
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.balance import BalanceConfig
+from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
@@ -71,6 +71,7 @@ class CrossvalConfig:
 
 def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
     """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings)."""
+    io.check_output(out, "window", "windows file", inputs=paths)
     frames, meta = [], None
     for p in paths:
         df, m = io.read_parquet(p, what="windows artifact")
@@ -98,6 +99,7 @@ def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> 
 
 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
+    io.check_output(out, "predict", "predictions file", inputs=paths)
     df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
     io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MODE, schema.STEP), out,
                      {"stage": "predict", "crossval": [os.path.relpath(p, out.parent) for p in paths]})  # workdir-relative
@@ -152,6 +154,19 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     for split, preds, tag in (("test", fold_preds, ""), ("val", val_preds, "_val"))[:1 + cfg.val_report]:
         stages += _scored(wd, split, tag, fold_windows, preds, cfg.models, out,
                           (lambda: _selected_on_val(fold_windows, trained)) if split == "val" else None)
+    # every fold needs windows (each is test once, val once, train otherwise): checked with the stages' checks
+    # (after the output paths, before anything runs), not when fold k finds its split empty after the
+    # others were written
+    last, path_check = stages[-1], stages[-1].check
+
+    def check_last() -> None:
+        if path_check is not None:
+            path_check()
+        why = fold_problem(fold_sizes(derived, b0))
+        if why is not None:
+            raise InputError("--folds", why)
+
+    last.check = check_last
     return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
 
 
