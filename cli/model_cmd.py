@@ -116,19 +116,19 @@ def _launch(nproc: int, windows: Path, out: Path, opts: dict, precision: str, re
 @app.command("models")
 @guarded
 def models_cmd() -> None:
-    """List every model preset with its architecture and training recipe (what `xtrack train` uses)."""
+    """List every model of the catalogue: the presets with their architecture and training recipe (what
+    `xtrack train` uses), the physics baselines and the shipped model (these predict without training)."""
     from dataclasses import asdict
 
-    from xtrack.model.physics import BASELINES
-    from xtrack.model.registry import preset, preset_names, recipe
+    from xtrack.model import registry
 
-    for name in preset_names():
-        r = ", ".join(f"{k}={v}" for k, v in asdict(recipe(name)).items())
+    for name in registry.preset_names():
+        r = ", ".join(f"{k}={v}" for k, v in asdict(registry.recipe(name)).items())
         mark = " (default)" if name == TrainConfig.model else ""
-        typer.echo(f"{name}{mark}: arch {preset(name).arch}; recipe {r}")
-    typer.echo(f"physics baselines (no training): {', '.join(BASELINES)}")
-    typer.echo("pretrained (no training): the shipped x-track-ctx trained on 5 h of simulated highway "
-               "(`xtrack predict pretrained WINDOWS`, `xtrack train WINDOWS --init pretrained`)")
+        typer.echo(f"{name}{mark}: arch {registry.preset(name).arch}; recipe {r}")
+    typer.echo(f"physics baselines (no training): {', '.join(registry.names((registry.BASELINE,)))}")
+    typer.echo(f"{registry.PRETRAINED} (no training): the shipped x-track-ctx trained on 5 h of simulated highway "
+               f"(`xtrack predict {registry.PRETRAINED} WINDOWS`, `xtrack train WINDOWS --init {registry.PRETRAINED}`)")
 
 
 @app.command("predict")

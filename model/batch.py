@@ -36,7 +36,7 @@ towards y, so a positive yaw rate turns right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
@@ -178,7 +178,3 @@ class WindowBatch:
         if B and self.fut_mask is not None and not bool(self.fut_mask.any(1).all()):
             raise ValueError("fut_mask: a window has no existing future step")
         return self
-
-    @classmethod
-    def field_names(cls) -> list[str]:
-        return [f.name for f in fields(cls) if f.name != "dt_s"]

@@ -112,9 +112,9 @@ _X_TRACK = XNetConfig()
 PRESETS: dict[str, XNetConfig] = {
     "x-track": _X_TRACK,
     "x-traj": replace(_X_TRACK, kinematic=False, features="traj", alpha_dyn=0.0),
-    # The paper's encoder/decoder ablations of X-TRACK (name: x-track-<encoder>-<decoder>).
+    # The paper's encoder/decoder ablations of X-TRACK (name: x-track-<encoder>-<decoder>; its sLSTM-LSTM
+    # cell is x-track itself, ``registry.ALIASES``).
     "x-track-lstm-lstm": replace(_X_TRACK, encoder="lstm", decoder="lstm"),
-    "x-track-slstm-lstm": _X_TRACK,
     "x-track-lstm-slstm": replace(_X_TRACK, encoder="lstm", decoder="slstm"),
     "x-track-slstm-slstm": replace(_X_TRACK, encoder="slstm", decoder="slstm"),
     "x-track-rel": replace(_X_TRACK, features="kin+rel"),

@@ -71,14 +71,6 @@ def write_attention(df: pl.DataFrame, out: str | Path, model: str, windows_hash:
     return io.write_parquet(schema.conform(df, schema.ATTENTION), out, meta)
 
 
-def is_attention_artifact(path: str | Path) -> bool:
-    """True when ``path`` is a readable Parquet file written by :func:`write_attention`."""
-    try:
-        return io.read_meta(path).get("stage") == STAGE
-    except InputError:
-        return False
-
-
 def read_attention(path: str | Path) -> tuple[pl.DataFrame, dict]:
     """(table with ``schema.ATTENTION`` columns, metadata) of an attention artifact; InputError otherwise."""
     path = Path(path)

@@ -18,12 +18,12 @@ from pathlib import Path
 import torch
 
 from xtrack.model.base import TrajectoryModel
+from xtrack.model.registry import PRETRAINED
 from xtrack.pipeline import io
 from xtrack.pipeline.errors import InputError
 
 BEST = "best.pt"
 LAST = "last.pt"
-PRETRAINED = "pretrained"
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 
 

@@ -531,7 +531,7 @@ def plot_rmse(report: dict, path: Path, models: list[str] | None = None, title: 
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from xtrack.model.constants import PHYSICS_BASELINES
+    from xtrack.pipeline.catalogue import is_baseline
     from xtrack.pipeline.palette import hex_color, model_colors
 
     rows = {m["model"]: m for m in report["models"]}
@@ -551,7 +551,7 @@ def plot_rmse(report: dict, path: Path, models: list[str] | None = None, title: 
             beyond[n] = [(h, float(y)) for h, y, o in zip(hs, ys, out) if o]
             label += f" ({beyond[n][-1][1]:.1f} m at {beyond[n][-1][0]} s)"
         c = hex_color(colors[n])
-        ax.plot(hs, np.minimum(ys, top), ls="--" if n in PHYSICS_BASELINES else "-", color=c, lw=1.6,
+        ax.plot(hs, np.minimum(ys, top), ls="--" if is_baseline(n) else "-", color=c, lw=1.6,
                 marker="o", markevery=[i for i in range(len(hs)) if not out[i]], ms=4, label=label, clip_on=False)
         if out.any():
             ax.plot(np.asarray(hs)[out], np.full(int(out.sum()), top), ls="none", marker="^", ms=8, color=c,

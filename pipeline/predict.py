@@ -30,7 +30,7 @@ import numpy as np
 import polars as pl
 
 from xtrack.model.base import ModelOutput, TrajectoryModel
-from xtrack.model.physics import BASELINES, PhysicsBaseline
+from xtrack.model.physics import PhysicsBaseline
 from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_device, set_cuda_math
 from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
@@ -55,27 +55,28 @@ class PredictConfig:
 
 def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict, tuple[dict, Path] | None]:
     """(model, default name, provenance, (checkpoint, its path) or None) for a physics baseline name or a run
-    reference (a run directory, a ``.pt`` checkpoint or ``pretrained``; ``pipeline.checkpoint.resolve_run``)."""
-    from xtrack.pipeline.checkpoint import PRETRAINED, load_checkpoint, model_from_checkpoint, resolve_run
+    reference (a run directory, a ``.pt`` checkpoint or ``pretrained``), as ``pipeline.catalogue.resolve``
+    names it."""
+    from xtrack.model import registry
+    from xtrack.pipeline.catalogue import resolve
+    from xtrack.pipeline.checkpoint import load_checkpoint, model_from_checkpoint
 
-    p = Path(source)
-    if source in BASELINES and not p.exists():
-        return PhysicsBaseline(source), source, {"baseline": source}, None
-    if not p.exists() and source != PRETRAINED:
-        from xtrack.model.registry import preset_names
-
-        what = "a model preset, not a trained run" if source in preset_names() else "no such run, checkpoint or model"
-        raise InputError(source, f"{what}: predict takes a run directory or .pt checkpoint of a trained preset "
-                                 f"({', '.join(preset_names())}: `xtrack train WINDOWS --model NAME --out "
-                                 f"runs/NAME`), {PRETRAINED!r} (the shipped model) or a physics baseline "
-                                 f"({', '.join(BASELINES)})")
-    ck_path = resolve_run(source)
+    ref = resolve(source)
+    if ref.kind == registry.BASELINE:
+        return PhysicsBaseline(ref.name), ref.name, {"baseline": ref.name}, None
+    if ref.kind == registry.PRESET:
+        raise InputError(source, f"a model preset, not a trained run: predict takes a run directory or .pt "
+                                 f"checkpoint of a trained preset ({', '.join(registry.preset_names())}: `xtrack "
+                                 f"train WINDOWS --model NAME --out runs/NAME`), {registry.PRETRAINED!r} (the "
+                                 f"shipped model) or a physics baseline "
+                                 f"({', '.join(registry.names((registry.BASELINE,)))})")
+    ck_path = ref.checkpoint
     ck = load_checkpoint(ck_path)
     model = model_from_checkpoint(ck, ck_path)
-    name = PRETRAINED if source == PRETRAINED else (p.resolve().name if p.is_dir() else p.stem)
-    cap = _time_cap(p) if p.is_dir() else None
-    return (model, name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0)),
-                          **({"time_cap": cap} if cap else {})}, (ck, ck_path))
+    p = Path(source)
+    cap = _time_cap(p) if ref.kind != registry.SHIPPED and p.is_dir() else None
+    return (model, ref.name, {"run": str(source), "checkpoint": io.hash_file(ck_path), "epoch": int(ck.get("epoch", 0)),
+                              **({"time_cap": cap} if cap else {})}, (ck, ck_path))
 
 
 def _time_cap(run_dir: Path) -> dict | None:
@@ -202,7 +203,8 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     if cfg.split not in PRED_SPLITS:
         raise InputError("--split", f"unknown split {cfg.split!r}; expected one of {', '.join(PRED_SPLITS)}")
     att_out = attn.sidecar_path(out)
-    from xtrack.pipeline.checkpoint import BEST, PRETRAINED
+    from xtrack.model.registry import PRETRAINED
+    from xtrack.pipeline.checkpoint import BEST
 
     src = Path(cfg.source)
     inputs = [windows, src, *([src / BEST] if src.is_dir() else [])]

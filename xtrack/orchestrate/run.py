@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from xtrack.model.constants import PHYSICS_BASELINES as PHYSICS_MODELS
+from xtrack.model.registry import PRETRAINED
 from xtrack.orchestrate.executor import Stage, execute
 from xtrack.pipeline import io
 from xtrack.pipeline.attention import sidecar_path
@@ -32,9 +33,6 @@ from xtrack.pipeline.window import WindowConfig
 #: what `run`, `demo` and `crossval` train and score when no --models are given: the recommended model,
 #: the paper's two and the physics baselines
 DEFAULT_MODELS: tuple[str, ...] = (DEFAULT_MODEL, "x-track", "x-traj", *PHYSICS_MODELS)
-#: the model shipped with the package (``pipeline/pretrained/``, x-track-ctx trained on 5 h of simulated
-#: traffic): a --models entry that predicts without training, reported as "pretrained"
-PRETRAINED = "pretrained"
 #: `xtrack demo` also shows the shipped model beside the freshly trained one
 DEMO_MODELS: tuple[str, ...] = (DEFAULT_MODEL, PRETRAINED, "x-track", "x-traj", *PHYSICS_MODELS)
 
@@ -69,14 +67,10 @@ def artifact_paths(workdir: Path) -> dict[str, Path]:
 
 
 def check_models(models: tuple[str, ...]) -> None:
-    from xtrack.model.registry import preset_names
+    """InputError unless every entry of --models is a catalogue name (``pipeline.catalogue.check_names``)."""
+    from xtrack.pipeline.catalogue import check_names
 
-    known = set(preset_names()) | set(PHYSICS_MODELS) | {PRETRAINED}
-    bad = [m for m in models if m not in known]
-    if bad:
-        raise InputError("--models", f"unknown model(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
-    if not models:
-        raise InputError("--models", "no model given")
+    check_names(models)
 
 
 def _check_train(tc: TrainConfig, run_dir: Path) -> None:
@@ -112,9 +106,11 @@ def model_names(models: tuple[str, ...], seeds: tuple[int, ...]) -> list[tuple[s
     """(reported name, preset or baseline, training seed or None) for every model x seed: one entry per
     learned model and seed (named NAME@seedS when there are several seeds), one per physics baseline and
     for the shipped ``pretrained`` model (neither is trained)."""
+    from xtrack.model.registry import entry
+
     out = []
     for m in models:
-        if m in PHYSICS_MODELS or m == PRETRAINED:
+        if not entry(m).trained:
             out.append((m, m, None))
         else:
             out += [(m if len(seeds) == 1 else f"{m}{SEED_SEP}{s}", m, s) for s in seeds]
@@ -156,13 +152,14 @@ def predict_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Pa
 def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Path, pred: Path, split: str,
                    suffix: str) -> Stage:
     """Predict ``split`` of ``windows`` with run ``runs/name`` (learned) or ``m`` itself (baseline, shipped)."""
-    from xtrack.pipeline.checkpoint import resolve_run
+    from xtrack.pipeline.catalogue import resolve
     from xtrack.pipeline.predict import PredictConfig, predict
 
     tag = "" if split == "test" else f":{split}"  # (test keeps the stage names of earlier work dirs)
     if seed is None:  # physics baseline or the shipped model: predict only
         pc = PredictConfig(source=m, split=split, name=m)
-        inputs = {"windows": windows} | ({"run": resolve_run(m)} if m == PRETRAINED else {})
+        ck = resolve(m).checkpoint  # the shipped model's file (a baseline has none)
+        inputs = {"windows": windows} | ({"run": ck} if ck is not None else {})
         return Stage(f"predict:{m}{suffix}{tag}", pred, inputs, asdict(pc),
                      lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
     run_dir = runs / name
@@ -219,7 +216,9 @@ def plan(cfg: RunConfig) -> list[Stage]:
                         check=lambda: check_evaluate(p["report"])))
     # Learned models that return attention write it beside their predictions; models without attention
     # (physics baselines, CS-LSTM) write none, and a missing sidecar is an absent optional input.
-    att_paths = {f"attention:{m}": sidecar_path(q) for m, q in zip(cfg.models, pred_paths) if m not in PHYSICS_MODELS}
+    from xtrack.pipeline.catalogue import is_baseline
+
+    att_paths = {f"attention:{m}": sidecar_path(q) for m, q in zip(cfg.models, pred_paths) if not is_baseline(m)}
     stages.append(Stage("viz", p["viz"], {"windows": p["windows"]} | {m: q for m, q in zip(cfg.models, pred_paths)}
                         | att_paths, {"scenarios": cfg.viz_scenarios},
                         lambda: _viz(p["windows"], pred_paths, list(att_paths.values()), p["derived"], p["viz"],
