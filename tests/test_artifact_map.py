@@ -1,0 +1,114 @@
+"""Who writes and who reads each artifact (issue 24: "every artifact read and written in one module"),
+measured by a scan of the source like ``tests/test_layers.py``'s import scan.
+
+Every low-level file access of the production modules and the docs scripts is found in the syntax tree: a
+read is a call of ``read_parquet`` / ``scan_parquet`` / ``read_meta`` / ``read_bytes`` / ``load`` /
+``loads``, a write one of ``write_parquet`` / ``ParquetStreamWriter`` / ``save`` / ``atomic_path``. A call
+touches an artifact when its text with the name of the function around it matches the artifact's pattern
+in :data:`PATTERNS` (unless the call names another input, :data:`OTHER_INPUTS`) (``what="windows artifact"``, ``out / METRICS_JSON``, ...). Readers going
+through the artifact's own module (``load_windows``, ``read_attention``, ``load_checkpoint``) are not file
+accesses and do not count.
+
+:data:`EXPECTED` states the map as it is; ``test_the_map_is_as_stated`` keeps the statement honest (a new
+writer or reader fails it until stated here). The one-writer / one-reader tests are ``xfail`` (strict)
+for the artifacts that still have several, with the modules the issue wants moved in the reason: the gap is
+measured, not hidden, and a fix has to remove the mark.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+
+import pytest
+from test_layers import MODULES, REPO
+
+READS = {"read_parquet", "scan_parquet", "read_meta", "read_bytes", "load", "loads"}
+WRITES = {"write_parquet", "ParquetStreamWriter", "save", "atomic_path"}
+PATTERNS = {
+    "windows": r"window",
+    "predictions": r"pred",
+    "attention": r"attention|\batt",
+    "checkpoint": r"checkpoint|BytesIO|\bBEST\b|\bLAST\b",
+    "report": r"METRICS_JSON|metrics\.json|report|_models\b",  # (docs/results_tables.py: ``_models(path)``)
+}
+#: the files besides the five artifacts that the same functions read
+OTHER_INPUTS = r"derived|scenarios|tracks|CONFIG_FILE|train_config|stamp"
+#: artifact -> (writer modules, reader modules), as the code stands
+EXPECTED: dict[str, tuple[set[str], set[str]]] = {
+    "windows": ({"xtrack.pipeline.window", "xtrack.orchestrate.crossval"},
+                {"xtrack.pipeline.windows", "xtrack.pipeline.evaluate", "xtrack.pipeline.train",
+                 "xtrack.orchestrate.crossval", "docs.brier_train_prior"}),
+    "predictions": ({"xtrack.pipeline.predict", "xtrack.orchestrate.crossval"},
+                    {"xtrack.pipeline.evaluate", "xtrack.viz.scene", "xtrack.cli.mcap_cmd",
+                     "xtrack.orchestrate.crossval", "docs.brier_train_prior", "docs.compare_runs"}),
+    "attention": ({"xtrack.pipeline.attention"}, {"xtrack.pipeline.attention"}),
+    "checkpoint": ({"xtrack.pipeline.checkpoint"}, {"xtrack.pipeline.checkpoint"}),
+    "report": ({"xtrack.pipeline.evaluate"}, {"docs.figures", "docs.results_tables"}),
+}
+#: what the issue still wants moved, per artifact and direction
+GAPS = {
+    ("windows", "writers"): "crossval merges fold windows with its own write_parquet; the window module's "
+                            "writer should serve it",
+    ("windows", "readers"): "evaluate / train read the windows' metadata with io.read_meta, crossval and "
+                            "docs/brier_train_prior.py read the file themselves; pipeline.windows should be the reader",
+    ("predictions", "writers"): "crossval merges fold predictions with its own write_parquet",
+    ("predictions", "readers"): "evaluate, viz/scene, cli/mcap_cmd, crossval and docs scripts each read the file; "
+                                "one predictions module should own its reader",
+    ("report", "readers"): "docs/figures.py and docs/results_tables.py parse metrics.json themselves; the report "
+                           "module should offer the reader",
+}
+
+
+def _sources() -> dict[str, object]:
+    return dict(MODULES) | {f"docs.{p.stem}": p for p in sorted((REPO / "docs").glob("*.py"))}
+
+
+def _scan() -> dict[str, tuple[set[str], set[str]]]:
+    found: dict[str, tuple[set[str], set[str]]] = {a: (set(), set()) for a in PATTERNS}
+
+    def visit(node: ast.AST, func: str, mod: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else func
+            if isinstance(child, ast.Call):
+                f = child.func
+                name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", None)
+                if name in READS or name in WRITES:
+                    write = name in WRITES
+                    call = ast.unparse(child)
+                    # a call's file is often just ``out`` or ``p``: the function around it says what it is,
+                    # unless the call names another table (``window`` reads the derived one)
+                    text = call if re.search(OTHER_INPUTS, call) else f"{inner} {call}"
+                    for art, rx in PATTERNS.items():
+                        if re.search(rx, text):
+                            found[art][0 if write else 1].add(mod)
+            visit(child, inner, mod)
+
+    for mod, path in _sources().items():
+        visit(ast.parse(path.read_text(), str(path)), "", mod)
+    return found
+
+
+SCAN = _scan()
+
+
+def test_the_map_is_as_stated():
+    assert SCAN == EXPECTED
+
+
+def _cases(direction: str):
+    i = 0 if direction == "writers" else 1
+    for art in PATTERNS:
+        gap = GAPS.get((art, direction))
+        marks = [pytest.mark.xfail(strict=True, reason=f"issue 24: {gap}")] if gap else []
+        yield pytest.param(art, i, id=art, marks=marks)
+
+
+@pytest.mark.parametrize(("artifact", "i"), list(_cases("writers")))
+def test_one_writer(artifact, i):
+    assert len(SCAN[artifact][i]) == 1, sorted(SCAN[artifact][i])
+
+
+@pytest.mark.parametrize(("artifact", "i"), list(_cases("readers")))
+def test_one_reader(artifact, i):
+    assert len(SCAN[artifact][i]) == 1, sorted(SCAN[artifact][i])
