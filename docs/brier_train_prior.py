@@ -27,7 +27,7 @@ import torch
 from xtrack.model.constants import MANEUVERS
 from xtrack.model.metrics import paired_interval
 from xtrack.pipeline import schema
-from xtrack.pipeline.evaluate import md_table
+from xtrack.pipeline.report import md_table
 
 KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from xtrack.pipeline.evaluate import md_table
+from xtrack.pipeline.report import md_table
 
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",

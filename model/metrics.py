@@ -506,7 +506,10 @@ def per_window_values(inputs: EvalInputs, metrics: tuple[Metric, ...] = METRICS)
 
 
 # ----------------------------------------------------------------------------------------------------
-# Bootstrap intervals: resample windows with replacement (seeded), recompute the aggregate.
+# Bootstrap intervals: resample windows with replacement (seeded), recompute the aggregate. The method is
+# scipy.stats.bootstrap(method="percentile")'s, to float rounding on the same resamples
+# (tests/test_metrics.py); kept by hand because scipy draws with numpy's generator, and every published
+# interval was drawn with torch's: switching would move them by Monte-Carlo noise (up to ~6 % of a width).
 BOOTSTRAP_SAMPLES = 2000
 
 

@@ -50,8 +50,15 @@ def resolve(ref: str | Path) -> ModelRef:
     if p.exists():
         return ModelRef(ref, RUN, p.resolve().name if p.is_dir() else p.stem, resolve_run(p))
     if e is None:
-        raise InputError(ref, f"no such run, checkpoint or model; models: {', '.join(registry.names())}")
+        raise InputError(ref, f"no such run, checkpoint or model: {predictable()}")
     return ModelRef(ref, e.kind, e.name)
+
+
+def predictable() -> str:
+    """What ``predict`` takes, every name spelt out (the end of its error lines)."""
+    return (f"predict takes a run directory or .pt checkpoint of a trained preset ({', '.join(registry.preset_names())}: "
+            f"`xtrack train WINDOWS --model NAME --out runs/NAME`), {registry.PRETRAINED!r} (the shipped model) or "
+            f"a physics baseline ({', '.join(registry.names((registry.BASELINE,)))})")
 
 
 def check_names(models: tuple[str, ...] | list[str], option: str = "--models") -> list[registry.Entry]:

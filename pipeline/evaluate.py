@@ -23,6 +23,9 @@ step at h exists (sqrt of the masked sum of squared Euclidean errors over their 
 reference multiplies its feet by 0.3048), the number of those samples, and where a model gives scales the
 mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
 other table is then computed on the same windows with the missing steps left out (``model.metrics``).
+
+This module computes the report (``compute``) and writes it (``evaluate``); ``pipeline.report`` renders its
+Markdown and ``pipeline.plots`` draws its figures (both re-exported here).
 """
 
 from __future__ import annotations
@@ -40,7 +43,6 @@ from xtrack.model.metrics import (
     BOOTSTRAP_SAMPLES,
     HORIZONS_S,
     METRICS,
-    TABLES,
     EvalInputs,
     aggregate,
     bootstrap_interval,
@@ -52,6 +54,14 @@ from xtrack.model.metrics import (
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)
+from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for the docs scripts)
+    BASELINE_REFERENCE,
+    TIME_CAP_MARK,
+    get_path,
+    md_table,
+    render_markdown,
+)
 
 KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
 _ROW = "__window_row"  # row of the window in load_windows order (internal join column)
@@ -69,8 +79,6 @@ PRED_REQUIRED = [*KEYS, schema.MODE, schema.MODE_PROB, schema.STEP, schema.X_LOC
 PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MODE_MANEUVER]
 #: tolerance of "the mode probabilities of a window sum to 1"
 PROB_SUM_TOL = 1e-6
-#: the model every other is compared with (paired bootstrap differences)
-BASELINE_REFERENCE = "cv"
 #: below this many scored windows evaluate warns that its figures are mostly noise
 FEW_WINDOWS = 100
 #: seed of the bootstrap resampling (fixed: the same predictions give the same intervals)
@@ -254,7 +262,7 @@ def _seed_spread(models: list[dict]) -> dict:
             continue
         entry: dict = {"seeds": sorted(int(m["model"].rpartition(SEED_SEP)[2]) for m in ms)}
         for met in METRICS:
-            vals = [_get(m, met.key) for m in ms]
+            vals = [get_path(m, met.key) for m in ms]
             if met.interval and all(v is not None for v in vals):
                 v = np.asarray(vals, dtype=np.float64)
                 entry[met.name] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)), "min": float(v.min()),
@@ -287,10 +295,6 @@ def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
         if cap and meta.get("model"):
             out[str(meta["model"])] = cap
     return out
-
-
-#: marks a model whose training the wall-clock cap ended, in every table of metrics.md
-TIME_CAP_MARK = " (time-capped)"
 
 
 def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
@@ -377,249 +381,6 @@ def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | N
             "bootstrap": {"samples": BOOTSTRAP_SAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95,
                           "reference": BASELINE_REFERENCE},
             "models": models, **({"seed_spread": spread} if spread else {})}
-
-
-def _fmt(v, digits: int = 3) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
-
-
-def md_table(header: list[str], rows: list[list[str]]) -> str:
-    """A markdown table: the header row, its separator, one line per row (cells already formatted)."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _get(d: dict, key: tuple[str, ...]):
-    for k in key:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
-def _ci(v) -> str:
-    return "-" if not v or any(x is None for x in v) else f"[{v[0]:.3f}, {v[1]:.3f}]"
-
-
-#: published NGSIM figures (US-101 + I-80, the standard test split of preprocess_data.m), RMSE in m at 1..5 s,
-#: quoted under table L as a reference for the CV sanity line; not computed here and not on these data
-PUBLISHED_NGSIM_RMSE_M = {
-    "cv (as re-listed by later papers)": (0.59, 1.59, 2.87, 4.44, 6.25),
-    "CS-LSTM (Deo & Trivedi 2018)": (0.61, 1.27, 2.08, 3.10, 4.37),
-}
-
-
-def render_literature(report: dict) -> str:
-    """Table L: the literature's protocol (module docstring), one row per model, CV first."""
-    ms = sorted(report["models"], key=lambda r: r["model"] != BASELINE_REFERENCE)
-    hs = report["horizons_s"]
-    nll = any(_get(r, ("nll_at", f"{h}s")) is not None for r in ms for h in hs)
-    head = ["Model", *[f"RMSE {h} s" for h in hs]] + ([f"NLL {h} s" for h in hs] if nll else [])
-    rows = []
-    for r in ms:
-        row = [r["model"], *[_fmt(_get(r, ("rmse", f"{h}s")), 2) for h in hs]]
-        if nll:
-            row += [_fmt(_get(r, ("nll_at", f"{h}s")), 2) for h in hs]
-        rows.append(row)
-    n = ms[0].get("n_at", {}) if ms else {}
-    counts = ", ".join(f"{h} s: {n[f'{h}s']}" for h in hs if f"{h}s" in n)
-    ref = "; ".join(f"{k} {' / '.join(f'{v:.2f}' for v in vals)}" for k, vals in PUBLISHED_NGSIM_RMSE_M.items())
-    title = ("## Table L: the literature's protocol (CS-LSTM / NGSIM): RMSE (m) over every sample, missing "
-             "future steps masked")
-    note = (f"Samples counted per horizon ({ms[0]['model'] if ms else '-'}): {counts or '-'}. NLL: nats of the "
-            f"position at that horizon (metres; models with scales). For reference, published on NGSIM (not "
-            f"these data): {ref}.")
-    tail = ("Tables below: the same windows, missing steps left out; the paper's own tables come from its "
-            "balanced windows (`xtrack balance` without --protocol).")
-    return f"{title}\n\n{md_table(head, rows)}\n\n{note}\n\n{tail}\n"
-
-
-def render_markdown(report: dict) -> str:
-    """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
-    bootstrap intervals (table D) of the metrics that have them; under the cslstm protocol table L first."""
-    from xtrack.pipeline.train_config import time_cap_text
-
-    capped = [m for m in report["models"] if m.get("time_cap")]
-    ms = [dict(m, model=m["model"] + TIME_CAP_MARK) if m.get("time_cap") else m for m in report["models"]]
-    names = [m["model"] for m in ms]
-    literature = report.get("protocol") == schema.PROTOCOL_CSLSTM
-    parts = [render_literature(report)] if literature else []
-    for tkey, (title, layout) in TABLES.items():
-        if tkey == "L":  # rendered by render_literature
-            continue
-        mets = [m for m in METRICS if m.table == tkey and any(_get(r, m.key) is not None for r in ms)]
-        if not mets:
-            continue
-        if layout == "horizons":
-            head, rows = ["Horizon (s)", *names], [[m.label, *[_fmt(_get(r, m.key)) for r in ms]] for m in mets]
-        elif layout == "maneuvers":
-            head = ["Model"]
-            for m in mets:
-                head += [m.label] + [f"{m.label} {man}" for man in schema.MANEUVERS if m.per_maneuver]
-            rows = []
-            for r in ms:
-                row = [r["model"]]
-                for m in mets:
-                    row.append(_fmt(_get(r, m.key)))
-                    if m.per_maneuver:
-                        row += [_fmt(_get(r["per_maneuver"][man], m.key)) for man in schema.MANEUVERS]
-                rows.append(row)
-        else:
-            head = ["Model", "windows", *[m.label for m in mets]]
-            rows = [[r["model"], str(r["n_windows"]), *[_fmt(_get(r, m.key), m.digits) for m in mets]] for r in ms]
-        parts.append(f"## Table {tkey}: {title}\n\n{md_table(head, rows)}\n")
-    ivl = [m for m in METRICS if m.interval]
-    bs = report.get("bootstrap", {})
-    if ivl and any(r.get("intervals") for r in ms):
-        head = ["Model"] + [f"{m.name} 95% CI" for m in ivl]
-        ref = bs.get("reference", BASELINE_REFERENCE)
-        head += [f"{m.name} - {ref} [95% CI]" for m in ivl]
-        rows = []
-        for r in ms:
-            row = [r["model"], *[_ci(r.get("intervals", {}).get(m.name)) for m in ivl]]
-            for m in ivl:
-                d = r.get("vs_cv", {}).get(m.name)
-                row.append("-" if d is None or d["diff"] is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
-            rows.append(row)
-        parts.append(f"## Table D: 95 % bootstrap intervals ({bs.get('samples')} resamples of the windows, seed "
-                     f"{bs.get('seed')}) and paired differences to {ref} on the same windows\n\n"
-                     f"{md_table(head, rows)}\n")
-    spread = report.get("seed_spread") or {}
-    if spread:
-        head = ["Model", "seeds"] + [f"{m.name} mean ± std (min - max)" for m in ivl]
-        rows = []
-        for base, e in spread.items():
-            cells = [base, ",".join(str(s) for s in e["seeds"])]
-            for m in ivl:
-                d = e.get(m.name)
-                cells.append("-" if not d else f"{d['mean']:.3f} ± {d['std']:.3f} ({d['min']:.3f} - {d['max']:.3f})")
-            rows.append(cells)
-        parts.append(f"## Table F: spread over training seeds (each seed scored on the same windows)\n\n"
-                     f"{md_table(head, rows)}\n")
-    note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
-    note += "".join(f"\n**Warning:** {m['model']}{TIME_CAP_MARK}: {time_cap_text(m['time_cap'])}.\n" for m in capped)
-    return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
-
-
-#: a model whose RMSE at the longest horizon exceeds this multiple of the median model's sets no axis:
-#: its points beyond the axis are drawn on its top edge as triangles, their values in the legend
-OUTLIER_FACTOR = 2.5
-
-
-def fitted_top(values: list[list[float]], factor: float = OUTLIER_FACTOR) -> float:
-    """Top of a y-axis from 0 that shows ``values`` (one list per series, NaN = none) without letting an
-    outlier series flatten the others: the largest value of the series whose last finite value is at most
-    ``factor`` x the median of those last values, plus 8 %."""
-    last = [next((v for v in reversed(vs) if np.isfinite(v)), np.nan) for vs in values]
-    finite = [v for v in last if np.isfinite(v)]
-    if not finite:
-        return 1.0
-    limit = factor * float(np.median(finite))
-    kept = [v for vs, e in zip(values, last) if np.isfinite(e) and e <= limit for v in vs if np.isfinite(v)]
-    return 1.08 * max(kept) if kept else 1.08 * max(finite)
-
-
-def plot_rmse(report: dict, path: Path, models: list[str] | None = None, title: str | None = None) -> dict:
-    """RMSE against horizon of ``models`` (default every model of the report, in its order), one line each in
-    its palette colour (``pipeline.palette``; physics baselines dashed), the legend outside the axes, the
-    y-axis fitted to the models (:func:`fitted_top`). Returns what was drawn: {"models", "colors", "ylim",
-    "beyond": {model: [(horizon s, RMSE m), ...]}} (for tests and the docs' figure script)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-
-    from xtrack.pipeline.catalogue import is_baseline
-    from xtrack.pipeline.palette import hex_color, model_colors
-
-    rows = {m["model"]: m for m in report["models"]}
-    names = [m for m in (models if models is not None else list(rows)) if m in rows]
-    colors = model_colors(names)
-    hs = report["horizons_s"]
-    series = {n: [np.nan if rows[n]["rmse"].get(f"{h}s") is None else rows[n]["rmse"][f"{h}s"] for h in hs]
-              for n in names}
-    top = fitted_top(list(series.values()))
-    fig, ax = plt.subplots(figsize=(10, 4.8), dpi=100)
-    beyond: dict[str, list] = {}
-    for n in names:
-        ys = np.asarray(series[n], dtype=np.float64)
-        out = ys > top
-        label = n
-        if out.any():
-            beyond[n] = [(h, float(y)) for h, y, o in zip(hs, ys, out) if o]
-            label += f" ({beyond[n][-1][1]:.1f} m at {beyond[n][-1][0]} s)"
-        c = hex_color(colors[n])
-        ax.plot(hs, np.minimum(ys, top), ls="--" if is_baseline(n) else "-", color=c, lw=1.6,
-                marker="o", markevery=[i for i in range(len(hs)) if not out[i]], ms=4, label=label, clip_on=False)
-        if out.any():
-            ax.plot(np.asarray(hs)[out], np.full(int(out.sum()), top), ls="none", marker="^", ms=8, color=c,
-                    clip_on=False)
-    ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("RMSE (m)")
-    ax.set_xticks(hs)
-    ax.set_xlim(hs[0] - 0.1, hs[-1] + 0.1)
-    ax.set_ylim(0, top)
-    ax.grid(True, alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=10)
-    handles, labels = ax.get_legend_handles_labels()
-    notes = [(Line2D([], [], color="0.4", ls="--"), "dashed: physics baselines (no learning)")]
-    if beyond:
-        notes.append((Line2D([], [], color="0.4", ls="none", marker="^"), "beyond the axis (last value in brackets)"))
-    ax.legend(handles + [h for h, _ in notes], labels + [t for _, t in notes], fontsize=8, loc="upper left",
-              bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
-    plt.close(fig)
-    return {"models": names, "colors": colors, "ylim": (0.0, top), "beyond": beyond}
-
-
-#: (reliability entry, panel title) of the reliability diagrams
-RELIABILITY_PANELS = (("maneuver", "lateral maneuver probability\n(every window and class, one vs rest)"),
-                      ("modes", "mode probability\n(event: the mode has the smallest ADE)"))
-
-
-def plot_reliability(report: dict, path: Path) -> bool:
-    """Reliability diagrams (predicted probability vs observed frequency per bin, marker area ~ windows in
-    the bin, ECE in the legend) of every model that gives probabilities; False (nothing written) if none."""
-    ms = [m for m in report["models"] if m.get("reliability")]
-    if not ms:
-        return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from xtrack.pipeline.palette import hex_color, model_colors
-
-    fig, axes = plt.subplots(1, len(RELIABILITY_PANELS), figsize=(10, 4.5), dpi=100)
-    colors = [hex_color(c) for c in model_colors(m["model"] for m in ms).values()]  # the models' own colours
-    for ax, (key, title) in zip(axes, RELIABILITY_PANELS):
-        ax.plot([0, 1], [0, 1], color="0.6", ls=":", lw=1)
-        for i, m in enumerate(ms):
-            r = m["reliability"].get(key)
-            if not r:
-                continue
-            pts = [(p, o, n) for p, o, n in zip(r["predicted"], r["observed"], r["n"]) if p is not None]
-            p, o, n = (np.asarray(v, dtype=np.float64) for v in zip(*pts))
-            ece = "-" if r["ece"] is None else f"{r['ece']:.3f}"
-            ax.plot(p, o, color=colors[i], lw=1, label=f"{m['model']} (ECE {ece})")
-            ax.scatter(p, o, s=8 + 200 * n / n.sum(), color=colors[i])
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1)
-        ax.set_aspect("equal")
-        ax.set_xlabel("predicted probability")
-        ax.set_ylabel("observed frequency")
-        ax.set_title(title, fontsize=9)
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
-    plt.close(fig)
-    return True
 
 
 def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,

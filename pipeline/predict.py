@@ -58,18 +58,14 @@ def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict, tuple[dict, 
     reference (a run directory, a ``.pt`` checkpoint or ``pretrained``), as ``pipeline.catalogue.resolve``
     names it."""
     from xtrack.model import registry
-    from xtrack.pipeline.catalogue import resolve
+    from xtrack.pipeline.catalogue import predictable, resolve
     from xtrack.pipeline.checkpoint import load_checkpoint, model_from_checkpoint
 
     ref = resolve(source)
     if ref.kind == registry.BASELINE:
         return PhysicsBaseline(ref.name), ref.name, {"baseline": ref.name}, None
     if ref.kind == registry.PRESET:
-        raise InputError(source, f"a model preset, not a trained run: predict takes a run directory or .pt "
-                                 f"checkpoint of a trained preset ({', '.join(registry.preset_names())}: `xtrack "
-                                 f"train WINDOWS --model NAME --out runs/NAME`), {registry.PRETRAINED!r} (the "
-                                 f"shipped model) or a physics baseline "
-                                 f"({', '.join(registry.names((registry.BASELINE,)))})")
+        raise InputError(source, f"a model preset, not a trained run: {predictable()}")
     ck_path = ref.checkpoint
     ck = load_checkpoint(ck_path)
     model = model_from_checkpoint(ck, ck_path)

@@ -154,3 +154,31 @@ def test_attention_entropy_is_normalised_over_the_valid_slots():
     assert ent[0].item() == pytest.approx(1.0)
     assert ent[1].item() == pytest.approx(0.5, abs=1e-9)  # (0 + 1) / 2 heads
     assert e.attention_entropy(2) is None
+
+
+@pytest.mark.parametrize("agg", ["mean", "rms", "max"])
+def test_bootstrap_matches_scipy_given_the_same_resamples(agg, monkeypatch):
+    """``scipy.stats.bootstrap(method="percentile")`` and the hand-written intervals are the same method: fed
+    scipy's own resamples (numpy's generator, reproduced here), the hand-written ``bootstrap_interval`` and
+    ``paired_interval`` give its intervals to float rounding. They are kept because they draw the resamples
+    with torch's seeded generator, which every published interval was computed with; scipy's draws move the
+    endpoints by Monte-Carlo noise (median 2 %, up to 6 % of the width on 60 test intervals)."""
+    import numpy as np
+    from scipy import stats
+
+    from xtrack.model import metrics
+
+    g = np.random.default_rng(7)
+    v, w = g.lognormal(0.5, 0.6, 273), g.lognormal(0.4, 0.6, 273)
+    fn = {"mean": np.mean, "rms": lambda x, axis: np.sqrt(np.mean(x ** 2, axis)), "max": np.max}[agg]
+    monkeypatch.setattr(metrics, "bootstrap_indices", lambda n, seed, samples=metrics.BOOTSTRAP_SAMPLES: torch.from_numpy(
+        np.random.default_rng(seed).integers(0, n, (samples, n))))
+    ref = stats.bootstrap((v,), lambda x, axis=-1: fn(x, axis=axis), n_resamples=metrics.BOOTSTRAP_SAMPLES,
+                          method="percentile", vectorized=True, rng=np.random.default_rng(5)).confidence_interval
+    lo, hi = metrics.bootstrap_interval(torch.from_numpy(v), agg, seed=5)
+    assert (lo, hi) == pytest.approx((ref.low, ref.high), rel=1e-12, abs=1e-12)
+    ref = stats.bootstrap((v, w), lambda a, b, axis=-1: fn(a, axis=axis) - fn(b, axis=axis), paired=True,
+                          n_resamples=metrics.BOOTSTRAP_SAMPLES, method="percentile", vectorized=True,
+                          rng=np.random.default_rng(5)).confidence_interval
+    _, lo, hi = metrics.paired_interval(torch.from_numpy(v), torch.from_numpy(w), agg, seed=5)
+    assert (lo, hi) == pytest.approx((ref.low, ref.high), rel=1e-12, abs=1e-12)
