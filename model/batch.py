@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
-from xtrack.model.constants import GRID_CELLS
+from xtrack.model.constants import DT_S, GRID_CELLS
 
 TENSOR_FIELDS = (
     "hist_traj",
@@ -84,7 +84,7 @@ class WindowBatch:
     grid_hist: torch.Tensor | None = None
     grid_mask: torch.Tensor | None = None
     fut_mask: torch.Tensor | None = None
-    dt_s: float = 0.2
+    dt_s: float = DT_S
 
     def __post_init__(self) -> None:
         like = self.hist_traj

@@ -15,6 +15,17 @@ YAW_RATE_MAX_RPS: float = math.radians(71.26)
 #: right preceding / alongside / following (``schema.NEIGHBOUR_COLUMNS`` order).
 N_SLOTS: int = 9
 
+#: The paper's window geometry, the stages' defaults: the model samples at ``RATE_HZ`` (``DT_S`` s a step),
+#: sees ``HISTORY_S`` s of history (``T_HIST`` samples, t0 included) and predicts ``FUTURE_S`` s ahead
+#: (``T_FUT`` samples). Stated here once: ``WindowConfig.rate_hz``, ``BalanceConfig.history_s`` /
+#: ``future_s``, ``WindowBatch.dt_s`` and the synthetic batches default to them.
+RATE_HZ: float = 5.0
+HISTORY_S: float = 3.0
+FUTURE_S: float = 5.0
+DT_S: float = 1.0 / RATE_HZ  # 0.2 s (1 / 5 rounds to the same double as the literal 0.2)
+T_HIST: int = round(HISTORY_S * RATE_HZ) + 1  # 16
+T_FUT: int = round(FUTURE_S * RATE_HZ)  # 25
+
 #: Lateral maneuver classes, in the index order of ``WindowBatch.maneuver``.
 MANEUVERS: tuple[str, ...] = ("keep_lane", "lane_change_left", "lane_change_right")
 

@@ -69,6 +69,7 @@ from torch import nn
 from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import check_choice, encode_grid
 from xtrack.model.batch import WindowBatch
+from xtrack.model.constants import T_FUT, T_HIST
 from xtrack.model.maneuver_parts import N_LAT, N_LON, ManeuverBaseline
 from xtrack.model.recipe import TrainRecipe
 
@@ -99,8 +100,8 @@ class STDANConfig:
     pretrain_epochs: int = 6
     pretrain_steps: int = 2000
     brake_ratio: float = 0.8
-    t_hist: int = 16
-    t_fut: int = 25
+    t_hist: int = T_HIST
+    t_fut: int = T_FUT
 
 
 class GLU(nn.Module):

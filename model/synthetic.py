@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import GRID_CELLS, N_SLOTS
+from xtrack.model.constants import DT_S, GRID_CELLS, N_SLOTS, T_FUT, T_HIST
 from xtrack.model.grid import assign_cells, grid_row
 
 LANE_W_M = 3.7
@@ -37,7 +37,7 @@ def _motion(t: np.ndarray, x0, v0, a, y0, y_shift, tc, dur: float = 4.0):
     return x, y, np.hypot(vx, vy), np.broadcast_to(a[:, None], x.shape), heading, yaw
 
 
-def highway_batch(n: int = 64, seed: int = 0, t_hist: int = 16, t_fut: int = 25, dt: float = 0.2,
+def highway_batch(n: int = 64, seed: int = 0, t_hist: int = T_HIST, t_fut: int = T_FUT, dt: float = DT_S,
                   p_valid: float = 0.75, p_extra: float = 0.5) -> WindowBatch:
     """``n`` deterministic windows: targets at 20..32 m/s with a constant acceleration (U(-1.5, 1) m/s^2, an
     eighth braking at -4 m/s^2) that keep their lane or change it (a third each way), the change centred

@@ -71,8 +71,8 @@ class BalanceConfig:
 
     seed: int = 0
     stride_s: float = 0.2
-    history_s: float = 3.0
-    future_s: float = 5.0
+    history_s: float = schema.HISTORY_S
+    future_s: float = schema.FUTURE_S
     segment_s: float = 60.0
     ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     balance: bool = True

@@ -36,9 +36,15 @@ import polars as pl
 # models (which must not import polars) and shared from there.
 from xtrack.model.constants import (  # noqa: F401
     A_LON_MAX_MPS2,
+    DT_S,
+    FUTURE_S,
     GRID_CELLS,
+    HISTORY_S,
     MANEUVERS,
     N_SLOTS,
+    RATE_HZ,
+    T_FUT,
+    T_HIST,
     YAW_RATE_MAX_RPS,
 )
 

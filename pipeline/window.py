@@ -89,7 +89,7 @@ CHUNK = 8192  # scenarios per vectorised block: bounds memory at ~100 MB per blo
 class WindowConfig:
     """rate_hz: model sample rate (Hz); neighbours: 'ghost' or 'mask' for missing neighbour slots."""
 
-    rate_hz: float = 5.0
+    rate_hz: float = schema.RATE_HZ
     neighbours: str = GHOST
 
     def validate(self) -> WindowConfig:
