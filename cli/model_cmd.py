@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, fail, guarded
+from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.pipeline.errors import InputError, reports_errors
 from xtrack.pipeline.train_config import PRECISIONS, TrainConfig, TrainRuntime
 
@@ -134,8 +135,8 @@ def models_cmd() -> None:
 @app.command("predict")
 @guarded
 def predict_cmd(
-    source: Annotated[str, typer.Argument(help="run directory (uses best.pt), .pt checkpoint, 'pretrained' (the shipped model) or "
-                                         "baseline cv | ca | ctra")],
+    source: Annotated[str, typer.Argument(help=f"run directory (uses best.pt), .pt checkpoint, {PRETRAINED!r} (the shipped "
+                                         f"model) or baseline {' | '.join(PHYSICS_BASELINES)}")],
     windows: Annotated[Path, typer.Argument(help="windows.parquet")],
     out: Annotated[Path, typer.Option("--out", "-o", help="predictions.parquet to write")],
     split: Annotated[str, typer.Option(help="train | val | test | all")] = "test",

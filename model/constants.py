@@ -33,6 +33,10 @@ MANEUVERS: tuple[str, ...] = ("keep_lane", "lane_change_left", "lane_change_righ
 #: rate and acceleration.
 PHYSICS_BASELINES: tuple[str, ...] = ("cv", "ca", "ctra")
 
+#: The catalogue name of the model shipped inside the package (``model.registry``: x-track-ctx trained on 5 h
+#: of simulated highway; it predicts without training).
+PRETRAINED: str = "pretrained"
+
 #: CS-LSTM's social grid (Deo & Trivedi 2018), as in its public code: 13 rows of 15 ft along the road
 #: (centred on -90, -75, ..., +90 ft of longitudinal offset from the target, row 0 furthest behind) x 3
 #: columns (left lane, own lane, right lane); a vehicle is in the grid when |offset| < 90 ft.

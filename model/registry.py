@@ -23,7 +23,7 @@ from types import ModuleType
 from typing import Any
 
 from xtrack.model.base import TrajectoryModel
-from xtrack.model.constants import PHYSICS_BASELINES
+from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.model.recipe import TrainRecipe
 
 #: the modules that define learned models, one line each (the registration)
@@ -38,8 +38,6 @@ MODEL_MODULES: tuple[str, ...] = (
 )
 
 PRESET, BASELINE, SHIPPED = "preset", "baseline", "shipped"
-#: the catalogue name of the shipped model (x-track-ctx trained on 5 h of simulated highway traffic)
-PRETRAINED = "pretrained"
 #: names earlier versions listed, mapped to today's entry. "x-track-slstm-lstm" was the paper's ablation
 #: name of X-TRACK itself (sLSTM encoder, LSTM decoder: the same config object as "x-track"); runs and
 #: work directories written before it left the catalogue may still name it (train_config.json, --models).

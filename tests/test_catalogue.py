@@ -193,3 +193,13 @@ def test_shipped_checkpoint_predicts_as_before():
     assert torch.equal(got, _predict(direct, batch).xy)
     want = torch.load(OLD / "predictions_d9c6c66.pt", weights_only=True)["pretrained_xy"]
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_the_cli_names_the_catalogue_without_importing_torch():
+    """The names the CLI's help and defaults need (the baselines, ``pretrained``) come from
+    ``model.constants``: `xtrack --help` stays fast (no torch, no model module at start-up)."""
+    import subprocess
+
+    code = "import sys, xtrack.cli.main; print('torch' in sys.modules, 'xtrack.model.registry' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from xtrack.model.constants import PHYSICS_BASELINES as PHYSICS_MODELS
-from xtrack.model.registry import PRETRAINED
+from xtrack.model.constants import PRETRAINED
 from xtrack.orchestrate.executor import Stage, execute
 from xtrack.pipeline import io
 from xtrack.pipeline.attention import sidecar_path
