@@ -178,10 +178,19 @@ def test_old_checkpoint_predicts_as_before():
     torch.testing.assert_close(_predict(model, batch.index(slice(0, 1))).xy, want["xy1"], rtol=1e-5, atol=1e-5)
 
 
+#: sha256 of the shipped checkpoint of d9c6c66 (``pipeline/pretrained/best.pt`` then)
+SHIPPED_D9C6C66 = "f1b207016a123bc9a1198da4dcfd54c9a5cd12dfe182c11801dfec4f2d52e590"
+
+
 def test_shipped_checkpoint_predicts_as_before():
-    """``pretrained`` through the resolver: to the bit what its weights in a directly built x-track-ctx
-    predict, and within 1e-5 m of what d9c6c66 predicted (see above for why not to the bit there)."""
+    """``pretrained`` through the resolver predicts to the bit what its weights in a directly built
+    x-track-ctx predict; the checkpoint shipped at d9c6c66 (``pretrained`` itself, or kept beside a newer
+    shipped model under ``pipeline/pretrained/``) predicts within 1e-5 m of what d9c6c66 predicted (see
+    above for why not to the bit there)."""
+    import hashlib
+
     from xtrack.model import xtrack_ctx
+    from xtrack.pipeline.checkpoint import PRETRAINED_DIR
     from xtrack.pipeline.predict import resolve_model
 
     model, name, prov, (ck, path) = resolve_model(registry.PRETRAINED)
@@ -189,10 +198,12 @@ def test_shipped_checkpoint_predicts_as_before():
     direct = xtrack_ctx.build(xtrack_ctx.CtxConfig(**ck["config"]))
     direct.load_state_dict(ck["state_dict"])
     batch = synthetic_batch(40, seed=23)
-    got = _predict(model, batch).xy
-    assert torch.equal(got, _predict(direct, batch).xy)
+    assert torch.equal(_predict(model, batch).xy, _predict(direct, batch).xy)
+    old = [p for p in sorted(PRETRAINED_DIR.rglob("*.pt")) if hashlib.sha256(p.read_bytes()).hexdigest() == SHIPPED_D9C6C66]
+    assert old, f"the checkpoint shipped at d9c6c66 is no longer under {PRETRAINED_DIR}"
+    model = resolve_model(str(old[0]))[0]
     want = torch.load(OLD / "predictions_d9c6c66.pt", weights_only=True)["pretrained_xy"]
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(_predict(model, batch).xy, want, rtol=1e-5, atol=1e-5)
 
 
 def test_the_cli_names_the_catalogue_without_importing_torch():
