@@ -383,3 +383,30 @@ def test_train_predict_evaluate_on_the_literature_sample_set(tmp_path):
     # after frame 60: none reaches 5 s), 9 and 10 (68 each; 5 s ahead exists for t0 30..49)
     assert cv["n_windows"] == 9 + 2 * 68 and cv["n_at"]["5s"] == 2 * 20
     assert all(v is not None and math.isfinite(v) for v in cv["rmse"].values())
+
+
+def test_viz_draws_a_short_future_up_to_its_last_existing_step(tmp_path):
+    """The missing steps of a short future (zeros in the windows) are neither drawn nor scored: the truth
+    ends at the track's last frame and the errors average over the existing steps only."""
+    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.viz.log import errors_m
+    from xtrack.viz.scene import VizConfig, load_scene
+
+    tracks = write_scene(tmp_path)
+    derive(tracks, tmp_path / "derived.parquet")
+    balance(tmp_path / "derived.parquet", tmp_path / "scen.parquet", BalanceConfig(protocol="cslstm", split=(0, 0, 1)))
+    window(tmp_path / "derived.parquet", tmp_path / "scen.parquet", tmp_path / "win.parquet")
+    predict(tmp_path / "win.parquet", tmp_path / "cv.parquet", PredictConfig(source="cv"))
+    scene = load_scene(tmp_path / "win.parquet", [tmp_path / "cv.parquet"],
+                       cfg=VizConfig(scenarios=10_000, per_vehicle=10_000))
+    ex = scene.fut_exists
+    assert (~ex).any() and (scene.fut_len == ex.sum(1)).all()  # the existing steps are a prefix
+    b = int(np.argmin(ex.sum(1)))
+    truth = scene.truth_xy()
+    assert np.isnan(truth[b, ex[b].sum():]).all() and np.isfinite(truth[b, : ex[b].sum()]).all()
+    ade, fde = errors_m(scene)
+    d = np.hypot(*(scene.pred_xy[0, b, : ex[b].sum()] - truth[b, : ex[b].sum()]).T)
+    assert ade[0, b] == pytest.approx(d.mean()) and fde[0, b] == pytest.approx(d[-1])
+    # the target's drawn future ends at its track's last frame (vehicle 1: frame 99)
+    last = scene.vehicles.filter(pl.col(schema.TRACK_ID) == 1)[schema.FRAME].max()
+    assert last == 99

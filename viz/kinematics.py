@@ -43,6 +43,7 @@ def rollouts(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     b = scene.batch
     init = b.init_state.double().numpy()
     gt = np.concatenate([b.fut_kin.double().numpy(), b.fut_state.double().numpy()], axis=-1)
+    gt[~scene.fut_exists] = np.nan  # missing steps of a short future (zeros in the windows) are not drawn
     pred = np.full(scene.pred_xy.shape[:3] + (4,), np.nan)
     for m in range(len(scene.models)):
         has_xy = np.isfinite(scene.pred_xy[m]).all(axis=(1, 2))  # (B,)

@@ -189,13 +189,14 @@ def log_predictions(rec: rr.RecordingStream, scene: Scene) -> int:
     tids, t0, clear = scene.track_ids, scene.t0_frames, _clear_frames(scene)
     start = scene.to_source(scene.batch.init_state[:, None, :2].double().numpy())  # (B, 1, 2)
     gt = np.concatenate([start, scene.to_source(scene.batch.fut_xy.double().numpy())], axis=1)  # (B, T_f+1, 2)
+    gt_len = 1 + scene.fut_len  # a short future's strip ends at its last existing step
     pred = [np.concatenate([start, scene.to_source(scene.pred_xy[m])], axis=1) for m in range(len(scene.models))]
     n_modes = _mode_counts(scene)
     n = 0
     for tid in np.unique(tids):
         rows = np.flatnonzero(tids == tid)
         path = ent.prediction(tid, ent.GROUND_TRUTH)
-        _send_overlay(rec, path, rows, [[gt[r]] for r in rows], t0, clear, rate)
+        _send_overlay(rec, path, rows, [[gt[r, : gt_len[r]]] for r in rows], t0, clear, rate)
         rec.log(path, rr.LineStrips2D.from_fields(colors=[GT_COLOR], radii=[GROUND_TRUTH_PT], draw_order=[4.0]),
                 static=True)
         n += 1
@@ -342,9 +343,13 @@ def log_rollouts(rec: rr.RecordingStream, scene: Scene) -> int:
 
 
 def errors_m(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Per model and window ADE and FDE (M, B) in metres (NaN where a model has no prediction)."""
-    d = np.hypot(*(scene.pred_xy - scene.batch.fut_xy.double().numpy()[None]).transpose(3, 0, 1, 2))  # (M, B, T_f)
-    return d.mean(axis=-1), d[..., -1]
+    """Per model and window ADE and FDE (M, B) in metres over the existing future steps, FDE at the last of
+    them (NaN where a model has no prediction)."""
+    d = np.hypot(*(scene.pred_xy - scene.truth_xy()[None]).transpose(3, 0, 1, 2))  # (M, B, T_f)
+    ex = scene.fut_exists
+    last = ex.shape[1] - 1 - np.argmax(ex[:, ::-1], axis=1)  # (B,) the last existing step
+    ade = np.where(ex[None], d, 0.0).sum(-1) / ex.sum(-1)[None]
+    return ade, d[:, np.arange(d.shape[1]), last]
 
 
 def _attention_table(scene: Scene, i: int) -> list[str]:
@@ -371,7 +376,8 @@ def _modes_lines(scene: Scene, i: int, n_modes: list[int]) -> list[str]:
         p = scene.mode_prob[m, i, : n_modes[m]] if n_modes[m] > 1 else None
         if p is None or not np.isfinite(p).all():
             continue
-        d = np.hypot(*(scene.mode_xy[m, i, : n_modes[m]] - scene.batch.fut_xy[i].double().numpy()).transpose(2, 0, 1))
+        ex = scene.fut_exists[i]
+        d = np.hypot(*(scene.mode_xy[m, i, : n_modes[m]] - scene.truth_xy()[i]).transpose(2, 0, 1))[:, ex]
         lines += ["", f"**Modes of {name}** (p, most likely first): " + ", ".join(f"{v:.2f}" for v in p)
                   + f"; minADE {d.mean(-1).min():.2f} m, minFDE {d[:, -1].min():.2f} m"]
     return lines

@@ -85,6 +85,24 @@ class Scene:
     def t0_frames(self) -> np.ndarray:
         return self.index[schema.T0_FRAME].to_numpy()
 
+    @property
+    def fut_exists(self) -> np.ndarray:
+        """(B, T_f) bool: the true future step exists (windows of the literature's protocol keep short
+        futures, their missing steps masked; ``WindowBatch.fut_mask``)."""
+        m = self.batch.fut_mask
+        return np.ones(self.batch.fut_xy.shape[:2], bool) if m is None else m.numpy().astype(bool)
+
+    @property
+    def fut_len(self) -> np.ndarray:
+        """(B,) int64 steps of each window's true future up to its first missing one (at least 1)."""
+        return np.cumprod(self.fut_exists, axis=1).sum(axis=1)
+
+    def truth_xy(self) -> np.ndarray:
+        """(B, T_f, 2) float64 local m: the true future, NaN at missing steps."""
+        xy = self.batch.fut_xy.double().numpy().copy()
+        xy[~self.fut_exists] = np.nan
+        return xy
+
     def to_source(self, xy_local: np.ndarray) -> np.ndarray:
         """Local points (B, ..., 2) of each window -> source-frame points (B, ..., 2)."""
         extra = xy_local.ndim - 2
@@ -315,13 +333,14 @@ def vehicles_from_windows(scene_index: pl.DataFrame, batch: WindowBatch, slot_id
     }
     fut_src = to_source(batch.fut_xy.double().numpy())  # (B, T_f, 2)
     T_f = fut_src.shape[1]
+    ok = np.ones(B * T_f, bool) if batch.fut_mask is None else batch.fut_mask.numpy().reshape(-1)  # missing: none
     fut = {
-        schema.TRACK_ID: np.repeat(tid[:, 0], T_f),
-        schema.FRAME: fut_frames.reshape(-1),
-        schema.X_M: fut_src[..., 0].reshape(-1),
-        schema.Y_M: fut_src[..., 1].reshape(-1),
-        "_rot": np.repeat(scene_index[schema.ROT_RAD].to_numpy(), T_f),
-        _IS_TARGET: np.ones(B * T_f, dtype=bool),
+        schema.TRACK_ID: np.repeat(tid[:, 0], T_f)[ok],
+        schema.FRAME: fut_frames.reshape(-1)[ok],
+        schema.X_M: fut_src[..., 0].reshape(-1)[ok],
+        schema.Y_M: fut_src[..., 1].reshape(-1)[ok],
+        "_rot": np.repeat(scene_index[schema.ROT_RAD].to_numpy(), T_f)[ok],
+        _IS_TARGET: np.ones(B * T_f, dtype=bool)[ok],
     }
     df = pl.concat([pl.DataFrame(hist), pl.DataFrame(fut)]).unique([schema.TRACK_ID, schema.FRAME], keep="first",
                                                                   maintain_order=True)
