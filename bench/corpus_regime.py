@@ -1,70 +1,95 @@
-"""Traffic regime of derived data sets side by side: speed distribution and balance candidates per class.
+"""Traffic regime of derived data sets side by side, and each set's distance to the first (the reference).
 
-For each ``--set NAME DERIVED SCENARIOS`` (``xtrack derive`` output and the ``xtrack balance`` output made
-from it) prints one line per figure::
+For each ``--set NAME DERIVED`` (``xtrack derive`` output) computes the statistics of
+``xtrack.pipeline.regime`` (speed, longitudinal acceleration, time headway, lane-change rate per
+vehicle-km, lateral speed and duration of lane changes, lane width, constant velocity's error per window)
+and prints, on stdout:
 
-    NAME rows: N                      (derived rows with a speed)
-    NAME speed_median_mps: N          (over every frame of every track)
-    NAME speed_p10_mps / speed_p90_mps: N
-    NAME share_below_10_mps / share_below_5_mps / share_below_2_mps: N
-    NAME recording_median_speed_p10/p50/p90_mps: N   (spread of the per-recording median speed)
-    NAME candidates_<class>: N        (balance candidates before down-sampling, all splits)
-    NAME anchor_speed_median_mps_<class>: N          (speed at the candidates' t0)
-    NAME share_in_<REF>_p10_p90: N    (share of this set's frames inside the first set's p10-p90 speed band)
+* per set: its totals (recordings, frames, vehicle hours and km, lane changes, candidate windows per
+  class) and the speed figures of the README's corpus table (shares below 10 / 5 / 2 m/s, the spread of
+  the per-recording median speed, the share of frames inside the reference's p10-p90 speed band);
+* one Markdown table: per statistic the reference's median [p10, p90], then each other set's with its
+  Wasserstein-1 distance (the statistic's unit) and KS statistic to the reference;
+* with ``--json PATH`` the same figures as JSON (what ``bench/calibrate_corpus.py`` compares against).
 
-Usage: python bench/corpus_regime.py --set us101 us/derived.parquet us/scenarios.parquet \\
-           --set corpus corpus/derived.parquet corpus/scenarios.parquet
+Usage: python bench/corpus_regime.py --set us101 us/derived.parquet --set corpus corpus/derived.parquet \\
+           [--workers 2] [--json regime.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+from pathlib import Path
 
-import polars as pl
+import numpy as np
 
-from xtrack.pipeline.io import read_meta, read_parquet
-from xtrack.pipeline.schema import FRAME, MANEUVER, MANEUVERS, RECORDING_ID, SPEED_MPS, TRACK_ID
+from xtrack.pipeline import regime
 
 
-def stats(derived: str, scenarios: str) -> tuple[dict[str, float], pl.Series]:
-    d, _ = read_parquet(derived)
-    d = d.select(RECORDING_ID, TRACK_ID, FRAME, SPEED_MPS).drop_nulls(SPEED_MPS)
-    s = d[SPEED_MPS]
-    out: dict[str, float] = {
-        "rows": d.height,
-        "speed_median_mps": s.median(),
-        "speed_p10_mps": s.quantile(0.1),
-        "speed_p90_mps": s.quantile(0.9),
-        "share_below_10_mps": (s < 10).mean(),
-        "share_below_5_mps": (s < 5).mean(),
-        "share_below_2_mps": (s < 2).mean(),
-    }
-    per_rec = d.group_by(RECORDING_ID).agg(pl.col(SPEED_MPS).median())[SPEED_MPS]
+def speed_figures(sample: regime.RegimeSample, parts_median: list[float], band: tuple[float, float]) -> dict:
+    """The README table's speed lines of one set."""
+    v, w = sample.values["speed_mps"]
+    out = {f"share_below_{k}_mps": float(w[v < k].sum() / w.sum()) for k in (10, 5, 2)}
+    out["share_in_reference_p10_p90"] = float(w[(v >= band[0]) & (v <= band[1])].sum() / w.sum())
     for q in (0.1, 0.5, 0.9):
-        out[f"recording_median_speed_p{round(q * 100)}_mps"] = per_rec.quantile(q)
-    cand = read_meta(scenarios)["candidates"]
-    sc, _ = read_parquet(scenarios)
-    at_t0 = sc.join(d, left_on=[RECORDING_ID, TRACK_ID, "t0_frame"], right_on=[RECORDING_ID, TRACK_ID, FRAME])
-    for m in MANEUVERS:
-        out[f"candidates_{m}"] = sum(split.get(m, 0) for split in cand.values())
-        out[f"anchor_speed_median_mps_{m}"] = at_t0.filter(pl.col(MANEUVER) == m)[SPEED_MPS].median()
-    return out, s
+        out[f"recording_median_speed_p{round(q * 100)}_mps"] = float(np.quantile(parts_median, q))
+    return out
+
+
+def recording_medians(derived: str, workers: int) -> list[float]:
+    """Median speed of each recording (the spread of regimes across recordings)."""
+    import polars as pl
+
+    from xtrack.pipeline.schema import RECORDING_ID, SPEED_MPS
+
+    d = pl.scan_parquet(derived).select(RECORDING_ID, SPEED_MPS).drop_nulls(SPEED_MPS)
+    return d.group_by(RECORDING_ID).agg(pl.col(SPEED_MPS).median()).collect()[SPEED_MPS].to_list()
+
+
+def report(sets: list[tuple[str, str]], workers: int = 1, cfg: regime.RegimeConfig = regime.RegimeConfig()) -> dict:
+    """Compute every set's statistics; returns {"sets": {name: {totals, speed, summary}}, "distances":
+    {name: {statistic: {w1, ks}}}, "table": markdown} (distances against the first set)."""
+    samples = {name: regime.regime_stats(path, cfg, workers) for name, path in sets}
+    ref_name = sets[0][0]
+    ref = samples[ref_name]
+    band = (regime.summary(ref, "speed_mps")["p10"], regime.summary(ref, "speed_mps")["p90"])
+    out: dict = {"sets": {}, "distances": {}}
+    for name, path in sets:
+        s = samples[name]
+        out["sets"][name] = {
+            "derived": str(path),
+            "totals": s.totals,
+            "speed": speed_figures(s, recording_medians(path, workers), band),
+            "summary": {st: regime.summary(s, st) for st in regime.STAT_NAMES},
+        }
+        if name != ref_name:
+            out["distances"][name] = regime.distances(ref, s)
+    out["table"] = regime.markdown_table(ref, {n: samples[n] for n, _ in sets[1:]}, ref_name)
+    return out
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.4g}"
+    return str(v)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument(
-        "--set", nargs=3, action="append", required=True, metavar=("NAME", "DERIVED", "SCENARIOS")
-    )
+    ap.add_argument("--set", nargs=2, action="append", required=True, metavar=("NAME", "DERIVED"))
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
     a = ap.parse_args()
-    ref_name, ref_band = None, None
-    for name, derived, scenarios in a.set:
-        out, s = stats(derived, scenarios)
-        if ref_band is None:
-            ref_name, ref_band = name, (out["speed_p10_mps"], out["speed_p90_mps"])
-        out[f"share_in_{ref_name}_p10_p90"] = s.is_between(*ref_band).mean()
-        for k, v in out.items():
-            print(f"{name} {k}: {v:.3f}" if isinstance(v, float) else f"{name} {k}: {v}")
+    out = report([(n, p) for n, p in a.set], a.workers)
+    for name, s in out["sets"].items():
+        for k, v in {**s["totals"], **s["speed"]}.items():
+            print(f"{name} {k}: {_fmt(v)}")
+    print()
+    print(out["table"])
+    if a.json is not None:
+        a.json.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
 
 
 if __name__ == "__main__":
