@@ -73,7 +73,10 @@ class SimConfig:
     Drivers (SUMO vType attributes, cars; trucks derived): Krauss ``sigma`` (imperfection 0..1), ``tau_s``
     (desired headway, s), ``min_gap_m``; ``accel_scale`` / ``decel_scale`` multiply :data:`VTYPES`' values;
     ``speed_factor_dev`` the cars' desired-speed spread; SL2015 ``lc_assertive``, ``lc_speed_gain``,
-    ``lc_cooperative``, ``lc_keep_right``.
+    ``lc_cooperative``, ``lc_keep_right``. Lateral motion of a lane change (SL2015 sublane model):
+    ``max_speed_lat_scale`` multiplies :data:`VTYPES`' maxSpeedLat (m/s), ``lc_accel_lat_mps2`` is
+    lcAccelLat (the lateral acceleration, m/s^2: below ~0.7 the lateral speed profile is a bell, not a
+    plateau), ``lc_sigma`` lcSigma (lateral driving imperfection, 0 = none).
     """
 
     minutes: float = 2.0
@@ -116,6 +119,10 @@ class SimConfig:
     lc_speed_gain: float = 1.5
     lc_cooperative: float = 1.0
     lc_keep_right: float = 1.0
+    # lateral dynamics of a lane change (SL2015); the defaults are SUMO's own and are not written
+    max_speed_lat_scale: float = 1.0
+    lc_accel_lat_mps2: float = 1.0
+    lc_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         # one type per field (15 and 15.0 are the same config and must write the same NN_simulation.json)

@@ -49,9 +49,10 @@ class Range:
     scale: float = 1.0
 
 
-#: per-seed draws, in drawing order; values of the ramp fields only matter when the layout has that ramp.
+#: per-seed draws of the first corpus (``v1``, the one the first shipped model was trained on), in drawing
+#: order; values of the ramp fields only matter when the layout has that ramp.
 # fmt: off
-RANGES: tuple[Range, ...] = (
+RANGES_V1: tuple[Range, ...] = (
     Range("lanes", 2, 4, "lanes", "main lanes per carriageway", step=1),
     Range("speed_limit_mps", 80, 130, "km/h", "speed limit (trucks stay capped at 90 km/h)", step=10,
           scale=1 / 3.6, digits=4),
@@ -82,15 +83,43 @@ RANGES: tuple[Range, ...] = (
 #: carry (Krauss lane capacity ~ 3600 / (tau + (length + minGap) / speed) veh/h: ~2,000-3,500 at the drawn
 #: tau), so a queue backs up through the observed section (the README's 5-hour corpus: 6 of its 9
 #: lane-drop recordings have a median speed below 10 m/s)
-BOTTLENECK_SHARE = 0.5
-BOTTLENECK_FLOW = (1200.0, 2200.0)
+BOTTLENECK_SHARE_V1 = 0.5
+BOTTLENECK_FLOW_V1 = (1200.0, 2200.0)
 #: ramp layouts (``on_ramp``, ``off_ramp``) and their probabilities; both ramps = a weaving section
-LAYOUTS: tuple[tuple[str, bool, bool, float], ...] = (
+LAYOUTS_V1: tuple[tuple[str, bool, bool, float], ...] = (
     ("straight", False, False, 0.20),
     ("on-ramp", True, False, 0.30),
     ("off-ramp", False, True, 0.15),
     ("weaving", True, True, 0.35),
 )
+
+
+@dataclass(frozen=True)
+class CorpusSpec:
+    """The distribution a corpus's recordings are drawn from: ``ranges`` (drawn in this order), the share
+    of recordings with a downstream lane drop and their demand (veh/h/lane), the ramp layouts
+    (name, on_ramp, off_ramp, probability; ``location_id`` = index), and ``fixed``: SimConfig fields every
+    recording takes, as (field, value) pairs."""
+
+    name: str
+    ranges: tuple[Range, ...]
+    bottleneck_share: float
+    bottleneck_flow: tuple[float, float]
+    layouts: tuple[tuple[str, bool, bool, float], ...]
+    fixed: tuple[tuple[str, float], ...] = ()
+    doc: str = ""
+
+
+#: the first corpus's draws (README "A varied simulated corpus" until issue 28; the v1 shipped model)
+V1 = CorpusSpec("v1", RANGES_V1, BOTTLENECK_SHARE_V1, BOTTLENECK_FLOW_V1, LAYOUTS_V1,
+                doc="free flow to stop-and-go on 2-4 lanes (the first shipped model's corpus)")
+SPECS: dict[str, CorpusSpec] = {s.name: s for s in (V1,)}
+DEFAULT_SPEC = "v1"
+#: the default spec's draws (what ``xtrack simulate --hours`` uses without ``--corpus``)
+RANGES = SPECS[DEFAULT_SPEC].ranges
+BOTTLENECK_SHARE = SPECS[DEFAULT_SPEC].bottleneck_share
+BOTTLENECK_FLOW = SPECS[DEFAULT_SPEC].bottleneck_flow
+LAYOUTS = SPECS[DEFAULT_SPEC].layouts
 
 
 @dataclass(frozen=True)
@@ -105,6 +134,7 @@ class CorpusConfig:
     seed: int = 0
     workers: int = 1
     frame_rate_hz: int = 10
+    spec: str = DEFAULT_SPEC
 
     @property
     def recordings(self) -> int:
@@ -127,36 +157,41 @@ class CorpusConfig:
             raise InputError(None, f"--seed must be >= 0, got {self.seed}")
         if self.workers < 1:
             raise InputError(None, f"--workers must be >= 1, got {self.workers}")
+        if self.spec not in SPECS:
+            raise InputError(None, f"--corpus must be one of {', '.join(SPECS)}, got {self.spec!r}")
 
     def configs(self) -> list[SimConfig]:
         """The recordings' configs, recording ids 1..K."""
         return [
-            draw_config(self.seed + k, self.minutes, recording_id=k + 1, frame_rate_hz=self.frame_rate_hz)
+            draw_config(self.seed + k, self.minutes, recording_id=k + 1, frame_rate_hz=self.frame_rate_hz,
+                        spec=SPECS[self.spec])
             for k in range(self.recordings)
         ]
 
 
-def draw_config(seed: int, minutes: float, recording_id: int = 1, frame_rate_hz: int = 10) -> SimConfig:
-    """The :class:`SimConfig` of ``seed``: every :data:`RANGES` field drawn, then the bottleneck
-    (:data:`BOTTLENECK_SHARE`), then the layout of :data:`LAYOUTS` (``location_id`` = its index); fields of
-    an absent ramp or lane drop keep their defaults."""
+def draw_config(seed: int, minutes: float, recording_id: int = 1, frame_rate_hz: int = 10,
+                spec: CorpusSpec | None = None) -> SimConfig:
+    """The :class:`SimConfig` of ``seed`` under ``spec`` (default: :data:`DEFAULT_SPEC`): every range
+    field drawn, then the bottleneck (``spec.bottleneck_share``), then the layout of ``spec.layouts``
+    (``location_id`` = its index); fields of an absent ramp or lane drop keep their defaults."""
+    spec = SPECS[DEFAULT_SPEC] if spec is None else spec
     rng = np.random.Generator(np.random.PCG64(seed))
-    values: dict[str, float | int] = {}
-    for r in RANGES:
+    values: dict[str, float | int] = dict(spec.fixed)
+    for r in spec.ranges:
         if r.step is None:
             v = float(rng.uniform(r.low, r.high))
         else:
             v = r.low + r.step * int(rng.integers(0, round((r.high - r.low) / r.step) + 1))
         v = round(v * r.scale, r.digits)
         values[r.field] = int(v) if r.step == 1 else v
-    if rng.uniform() < BOTTLENECK_SHARE:
+    if rng.uniform() < spec.bottleneck_share:
         values["drop_lanes"] = 1
-        values["flow_per_lane_veh_h"] = round(float(rng.uniform(*BOTTLENECK_FLOW)))
+        values["flow_per_lane_veh_h"] = round(float(rng.uniform(*spec.bottleneck_flow)))
     else:
         values["drop_at_m"] = SimConfig.drop_at_m
-    probs = np.array([p for *_, p in LAYOUTS])
-    layout = int(rng.choice(len(LAYOUTS), p=probs / probs.sum()))
-    _, on, off, _ = LAYOUTS[layout]
+    probs = np.array([p for *_, p in spec.layouts])
+    layout = int(rng.choice(len(spec.layouts), p=probs / probs.sum()))
+    _, on, off, _ = spec.layouts[layout]
     base = SimConfig()
     if not on:
         values["ramp_flow_veh_h"] = base.ramp_flow_veh_h
@@ -168,17 +203,20 @@ def draw_config(seed: int, minutes: float, recording_id: int = 1, frame_rate_hz:
                    location_id=layout, on_ramp=on, off_ramp=off, **values)  # fmt: skip
 
 
-def ranges_markdown() -> str:
-    """The draw table as Markdown (the README shows it)."""
+def ranges_markdown(spec: CorpusSpec | None = None) -> str:
+    """The draw table of ``spec`` (default: :data:`DEFAULT_SPEC`) as Markdown (the README shows it)."""
+    spec = SPECS[DEFAULT_SPEC] if spec is None else spec
     rows = ["| setting | range | unit | what |", "|---|---|---|---|"]
-    for r in RANGES:
+    for r in spec.ranges:
         span = f"{r.low:g}-{r.high:g}" + (f" (step {r.step:g})" if r.step not in (None, 1) else "")
         rows.append(f"| `{r.field}` | {span} | {r.unit} | {r.note} |")
-    lo, hi = BOTTLENECK_FLOW
-    rows.append(f"| `drop_lanes` | 1 in {BOTTLENECK_SHARE:.0%} of recordings, else 0 | lanes | downstream "
+    lo, hi = spec.bottleneck_flow
+    rows.append(f"| `drop_lanes` | 1 in {spec.bottleneck_share:.0%} of recordings, else 0 | lanes | downstream "
                 f"bottleneck; these recordings draw `flow_per_lane_veh_h` from {lo:g}-{hi:g} |")  # fmt: skip
-    layouts = ", ".join(f"{name} {p:.0%}" for name, _, _, p in LAYOUTS)
+    layouts = ", ".join(f"{name} {p:.0%}" for name, _, _, p in spec.layouts)
     rows.append(f"| layout (`on_ramp`, `off_ramp`) | {layouts} | | `location_id` = index in this list |")
+    for f, v in spec.fixed:
+        rows.append(f"| `{f}` | {v:g} (every recording) | | |")
     return "\n".join(rows)
 
 

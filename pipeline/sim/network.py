@@ -191,6 +191,18 @@ def _g(v: float) -> str:
     return f"{v:.6g}"
 
 
+def _lateral(cfg: SimConfig) -> str:
+    """SL2015 lateral-dynamics attributes that differ from SUMO's defaults (so a default config writes the
+    vType lines it always wrote)."""
+    base = SimConfig()
+    out = ""
+    if cfg.lc_accel_lat_mps2 != base.lc_accel_lat_mps2:
+        out += f' lcAccelLat="{_g(cfg.lc_accel_lat_mps2)}"'
+    if cfg.lc_sigma != base.lc_sigma:
+        out += f' lcSigma="{_g(cfg.lc_sigma)}"'
+    return out
+
+
 def vtype_xml(cfg: SimConfig) -> str:
     """The ``<vType>`` lines of the demand mix: VTYPES' sizes and speeds with ``cfg``'s driver parameters."""
     out = []
@@ -204,6 +216,7 @@ def vtype_xml(cfg: SimConfig) -> str:
         )
         gain = cfg.lc_speed_gain * (TRUCK_SPEED_GAIN_RATIO if truck else 1.0)
         keep = cfg.lc_keep_right * (TRUCK_KEEP_RIGHT_RATIO if truck else 1.0)
+        lat = t.max_speed_lat_mps if cfg.max_speed_lat_scale == 1 else _g(t.max_speed_lat_mps * cfg.max_speed_lat_scale)
         out.append(
             f'    <vType id="{t.id}" vClass="{"truck" if truck else "passenger"}" '
             f'probability="{_g(t.share * share)}" length="{t.length_m}" width="{t.width_m}" '
@@ -212,8 +225,8 @@ def vtype_xml(cfg: SimConfig) -> str:
             f'accel="{_g(t.accel_mps2 * cfg.accel_scale)}" decel="{_g(t.decel_mps2 * cfg.decel_scale)}" '
             f'sigma="{_g(cfg.sigma)}" tau="{_g(cfg.tau_s)}" laneChangeModel="SL2015" lcStrategic="1.0" '
             f'lcSpeedGain="{_g(gain)}" lcKeepRight="{_g(keep)}" lcAssertive="{_g(cfg.lc_assertive)}" '
-            f'lcCooperative="{_g(cfg.lc_cooperative)}" lcSublane="1.0" '
-            f'latAlignment="center" maxSpeedLat="{t.max_speed_lat_mps}"/>'
+            f'lcCooperative="{_g(cfg.lc_cooperative)}" lcSublane="1.0"{_lateral(cfg)} '
+            f'latAlignment="center" maxSpeedLat="{lat}"/>'
         )
     return "\n".join(out)
 
