@@ -139,6 +139,9 @@ RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
 # (fold 4: FDE 4.67 m at epoch 4, 6.24 m at epoch 40); from these weights it stayed within 4.67-5.44 m.
 # On the simulated highway's validation split (654 windows, seed 0): 0.534 / 1.368 m vs 0.616 / 1.613 m.
 RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
+# The multi-modal presets start from the same weights: the shipped single-mode network's encoder,
+# interaction and decoder, with their own (new) mode heads (``pipeline.train.shared_init``).
+RECIPES["x-track-ctx-mm"] = RECIPES["x-track-ctx-man"] = RECIPES["x-track-ctx"]
 
 
 def context_features(batch: WindowBatch) -> torch.Tensor:

@@ -127,11 +127,17 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
     weights being ``cfg.init`` or, when None, the preset's recipe's; (config, None, {}) for "none"."""
     if cfg.init is None:
         cfg = replace(cfg, init=cfg.recipe().init)
+    named_by_recipe = cfg.init == cfg.recipe().init
     if cfg.init == NO_INIT:
         return cfg, None, {}
     path = resolve_run(cfg.init)
     ck = load_checkpoint(path)
     src_model = (ck.get("train_config") or {}).get("model")
+    info = {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
+    if src_model is not None and cfg.model != src_model and ("model" in given or named_by_recipe) \
+            and heads_differ_only(cfg.model_config(), ck.get("config") or {}):
+        # another head on the same network (a multi-modal preset from the single-mode shipped weights)
+        return cfg, ck, {**info, "init_shared": True}
     if "model" in given and src_model is not None and cfg.model != src_model:
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")
     if src_model is not None:
@@ -141,7 +147,40 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
         if f in given and getattr(cfg, f) is not None and getattr(cfg, f) != src_cfg.get(f, getattr(cfg, f)):
             raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
                              f"{cfg.init} ({src_cfg.get(f)!r})")
-    return cfg, ck, {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
+    return cfg, ck, info
+
+
+#: model-config fields that only shape a model's heads: a checkpoint that differs from a model in these
+#: alone initialises the rest of it (:func:`shared_init`)
+HEAD_FIELDS = ("modes", "mode_kind")
+#: parameter-name prefixes of those heads (``XTrackCtx.head``: the control head, K times wider with K modes;
+#: ``mode_head``: the mode probabilities and scales)
+HEAD_PREFIXES = ("head.", "mode_head.")
+
+
+def heads_differ_only(model_cfg, src_cfg: dict) -> bool:
+    """Whether model config ``model_cfg`` equals the checkpoint's (``src_cfg``, asdict) but for
+    :data:`HEAD_FIELDS` (and differs in one of them)."""
+    mine = json.loads(json.dumps(asdict(model_cfg)))
+    if set(mine) != set(src_cfg) or not any(f in mine for f in HEAD_FIELDS):
+        return False
+    return all(mine[k] == src_cfg[k] for k in mine if k not in HEAD_FIELDS) and \
+        any(mine[f] != src_cfg[f] for f in HEAD_FIELDS if f in mine)
+
+
+def shared_init(model: torch.nn.Module, ck: dict, path: str | Path = "checkpoint") -> list[str]:
+    """Copy every tensor of checkpoint ``ck`` into ``model`` except its heads (:data:`HEAD_PREFIXES`),
+    which keep the model's own initialisation; returns the names left so. The rest (encoder, interaction,
+    decoder, input normalisation) must fit exactly (InputError otherwise)."""
+    own = model.state_dict()
+    src = ck["state_dict"]
+    body = {k for k in own if not k.startswith(HEAD_PREFIXES)}
+    missing = sorted(k for k in body if k not in src or src[k].shape != own[k].shape)
+    if missing:
+        raise InputError(path, f"checkpoint weights do not fit the model apart from its heads ({len(missing)} "
+                               f"tensors, first: {missing[0]})")
+    model.load_state_dict({**own, **{k: src[k] for k in body}})
+    return sorted(set(own) - body)
 
 
 def train(
@@ -204,7 +243,11 @@ def train(
     if select_last and rank == 0:
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
               f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
-    if from_recipe and init_ck is not None and rank == 0:
+    if init_ck is not None and init_info.get("init_shared") and rank == 0:
+        why = "the preset's recipe; " if from_recipe else ""
+        print(f"{cfg.model}: starting from the weights of --init {cfg.init}: its encoder, interaction and "
+              f"decoder, with new heads ({why}--init none trains from a random start)", file=sys.stderr)
+    elif from_recipe and init_ck is not None and rank == 0:
         print(f"{cfg.model}: starting from the weights of --init {cfg.init} (the preset's recipe; --init none "
               f"trains from a random start)", file=sys.stderr)
 
@@ -247,7 +290,12 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     seed_everything(cfg.seed)
     set_cuda_math(runtime.precision)
     last_ck = load_checkpoint(out / LAST) if resume else None
-    if init_ck is not None or last_ck is not None:
+    if last_ck is None and init_info.get("init_shared"):
+        # a new head on the source's network: its encoder, interaction, decoder and input normalisation
+        model_cfg = cfg.model_config()
+        model = build(model_cfg)
+        shared_init(model, init_ck, cfg.init)
+    elif init_ck is not None or last_ck is not None:
         # fine-tuning: the source's weights and fitted input normalisation; resuming: the run's own
         src = init_ck if last_ck is None else last_ck
         model = model_from_checkpoint(src, cfg.init if last_ck is None else out / LAST)
@@ -287,7 +335,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         start_epoch, best_ade, best_epoch, bad = ck["epoch"], ck["best_val_ade"], ck["best_epoch"], ck["bad_epochs"]
         _set_rng_state(ck["rng"], device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
-                     if k in ("init", "init_checkpoint")}
+                     if k in ("init", "init_checkpoint", "init_shared")}
 
     train_dev, val_dev = _to_device(train_b, device), _to_device(val_b, device)
     # every process holds the same weights (rank 0's, broadcast by DDP) and the same optimiser state

@@ -97,3 +97,36 @@ def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_p
     assert "starting from the weights" not in res.stderr
     rec = json.loads((scratch / "train_config.json").read_text())
     assert rec["train"]["init"] == "none" and "init_checkpoint" not in rec
+
+
+def test_multimodal_presets_start_from_the_shipped_network_with_new_heads(us101_windows, tmp_path):
+    """x-track-ctx-mm / -man's recipes start from the shipped single-mode weights: every tensor but the
+    heads (control head, K modes wide; mode probabilities and scales) is the shipped one, the heads are the
+    model's own initialisation (zero controls: every mode starts at constant velocity)."""
+    from xtrack.pipeline.checkpoint import build
+    from xtrack.pipeline.train import HEAD_PREFIXES, TrainConfig, _init_source, shared_init
+
+    shipped = load_model("pretrained").state_dict()
+    for preset in ("x-track-ctx-mm", "x-track-ctx-man"):
+        cfg, ck, info = _init_source(TrainConfig(model=preset), set())
+        assert cfg.model == preset and info["init"] == "pretrained" and info["init_shared"] is True
+        torch.manual_seed(0)
+        model = build(cfg.model_config())
+        fresh = {k: v.clone() for k, v in model.state_dict().items()}
+        new = shared_init(model, ck)
+        assert new and all(k.startswith(HEAD_PREFIXES) for k in new)
+        assert any(k.startswith("mode_head.") for k in new) and "head.weight" in new
+        got = model.state_dict()
+        assert all(torch.equal(got[k], shipped[k]) for k in got if k not in new)
+        assert all(torch.equal(got[k], fresh[k]) for k in new)
+        assert got["head.weight"].shape[0] == 2 * 6 and shipped["head.weight"].shape[0] == 2
+    run = tmp_path / "mm"
+    res = RUNNER.invoke(app, ["train", str(us101_windows), "--model", "x-track-ctx-mm", "--epochs", "1",
+                              "--min-epoch-steps", "0", "--out", str(run)])
+    assert res.exit_code == 0, res.output
+    assert "encoder, interaction and decoder, with new heads" in res.stderr
+    rec = json.loads((run / "train_config.json").read_text())
+    assert rec["init_shared"] is True and rec["train"]["init"] == "pretrained" and rec["model"]["modes"] == 6
+    # the multi-modal run predicts K modes; --init none still starts from random weights
+    c2, ck2, _ = _init_source(TrainConfig(model="x-track-ctx-mm", init="none"), {"init"})
+    assert ck2 is None and c2.init == "none"

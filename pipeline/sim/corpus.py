@@ -160,11 +160,12 @@ class CorpusConfig:
         if self.spec not in SPECS:
             raise InputError(None, f"--corpus must be one of {', '.join(SPECS)}, got {self.spec!r}")
 
-    def configs(self) -> list[SimConfig]:
-        """The recordings' configs, recording ids 1..K."""
+    def configs(self, spec: CorpusSpec | None = None) -> list[SimConfig]:
+        """The recordings' configs, recording ids 1..K (drawn from ``spec``, default the named ``self.spec``)."""
+        spec = SPECS[self.spec] if spec is None else spec
         return [
             draw_config(self.seed + k, self.minutes, recording_id=k + 1, frame_rate_hz=self.frame_rate_hz,
-                        spec=SPECS[self.spec])
+                        spec=spec)
             for k in range(self.recordings)
         ]
 
@@ -225,16 +226,18 @@ def _one(cfg: SimConfig, out_dir: str, digits: int) -> list[str]:
     return [str(p) for p in simulate(cfg, out_dir, "highd", digits, manifest=False)]
 
 
-def simulate_corpus(corpus: CorpusConfig, out_dir: str | Path) -> list[Path]:
+def simulate_corpus(corpus: CorpusConfig, out_dir: str | Path, spec: CorpusSpec | None = None) -> list[Path]:
     """Write every recording of ``corpus`` to ``out_dir`` (highD + ``NN_simulation.json`` each); returns the paths.
+    ``spec``: draw from this spec instead of the registered one ``corpus.spec`` names (calibration
+    candidates, ``bench/calibrate_corpus.py``).
 
     Every output path is checked before the first simulation starts; recordings are written atomically as
     they finish, so an interrupted build leaves complete recordings only (each file appears whole).
     """
-    corpus.validate()
+    (corpus if spec is None else replace(corpus, spec=DEFAULT_SPEC)).validate()
     find_sumo()
     out_dir = check_out_dir(out_dir)
-    configs = corpus.configs()
+    configs = corpus.configs(spec)
     for cfg in configs:
         cfg.validate()
         check_outputs(output_paths(cfg, out_dir, "highd", corpus.digits))
