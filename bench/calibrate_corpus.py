@@ -48,7 +48,59 @@ def _candidate(spec: CorpusSpec) -> None:
 
 
 # probe of the lane change's lateral dynamics alone: v1's traffic with a bell-shaped lateral speed profile
+# (seeds 3-4, 2 x 4 min): peak lateral speed 1.02 [0.85, 1.32] m/s against US-101's 1.42 [0.99, 1.86]; core
+# 2.2 [1.8, 3.5] s against 2.1 [1.3, 3.5] s: faster lateral motion is needed, not a softer start
 _candidate(derived_spec(V1, "probe-lat", fixed=(("lc_accel_lat_mps2", 0.5), ("max_speed_lat_scale", 1.5))))
+
+# c1, the first full candidate, from v1's gaps (docs/benchmarks.md) and the US-101 scenes' own figures:
+# - speed: US-101 is congested but moving (p10-p90 4.4-17.0 m/s, 5.7 % of the time below 2 m/s); v1 spends
+#   twice that time at a standstill (queues behind a lane drop) and reaches free-flow speeds US-101 never
+#   shows: lower limits (60-100 km/h), fewer lane drops (40 %), a smaller Krauss sigma (fewer stop-and-go
+#   waves) and demand near capacity on 3-5 lanes (US-101 has 5 and an auxiliary lane: weaving is the most
+#   likely layout);
+# - time headway: US-101's p10 is 0.70 s against v1's 1.16 s: tau 0.6-1.4 s, standstill gap 1-2.5 m;
+# - a_lon: US-101's derived a_lon swings by +-1-2 m/s^2 within a second (p10-p90 -2.06..1.41 m/s^2 against
+#   v1's -0.5..0.7): measurement noise of the positions (observation_noise; added to v1's recordings 02-03
+#   after the fact, 0.1 m along the road at 1 Hz gave -1.17..1.25 m/s^2, 0.2 m at 0.7 Hz -1.79..1.85);
+# - lane changes: faster lateral motion (maxSpeedLat x 1.2-2.2, lcAccelLat 0.6-1.6 m/s^2), more
+#   overtaking eagerness and less keep-right (US-101 changes lanes both ways alike);
+# - lane width: US-101's lanelets are 3.32-3.65 m (p10-p90) against v1's 3.5 m everywhere;
+# - trucks: 2 % of US-101's vehicles are longer than 8 m.
+C1_RANGES = (
+    Range("lanes", 3, 5, "lanes", "main lanes per carriageway", step=1),
+    Range("speed_limit_mps", 60, 100, "km/h", "speed limit (trucks stay capped at 90 km/h)", step=10,
+          scale=1 / 3.6, digits=4),
+    Range("flow_per_lane_veh_h", 1000, 2000, "veh/h/lane",
+          "main-road demand per lane and carriageway (without a lane drop)", digits=0),
+    Range("truck_share", 0.0, 0.06, "", "share of trucks (10 m rigid, 16.5 m semi)"),
+    Range("ramp_flow_veh_h", 300, 1200, "veh/h", "on-ramp demand per carriageway", digits=0),
+    Range("exit_share", 0.05, 0.2, "", "share of main-road vehicles leaving at the off-ramp"),
+    Range("aux_start_m", 320, 420, "m", "start of the auxiliary lane (observed section: 300-700 m)", digits=0),
+    Range("aux_length_m", 150, 260, "m", "acceleration / deceleration / weaving lane length", digits=0),
+    Range("drop_at_m", 750, 900, "m", "where a lane drop (if any) ends the rightmost lane", digits=0),
+    Range("sigma", 0.1, 0.5, "", "Krauss driver imperfection (random deceleration: stop-and-go)", digits=2),
+    Range("tau_s", 0.6, 1.4, "s", "desired time headway", digits=2),
+    Range("min_gap_m", 1.0, 2.5, "m", "standstill gap", digits=2),
+    Range("accel_scale", 0.8, 1.3, "", "x each type's acceleration (cars 2.6-2.8, trucks 1.0-1.2 m/s^2)",
+          digits=2),
+    Range("decel_scale", 0.8, 1.3, "", "x each type's comfortable deceleration (4.0-4.5 m/s^2)", digits=2),
+    Range("speed_factor_dev", 0.05, 0.20, "", "cars' desired-speed spread (std of speed / limit)", digits=2),
+    Range("lc_assertive", 0.7, 2.0, "", "SL2015 lcAssertive: accepts smaller gaps when > 1", digits=2),
+    Range("lc_speed_gain", 1.0, 4.0, "", "SL2015 lcSpeedGain (cars; trucks 2/3 of it): overtaking eagerness",
+          digits=2),
+    Range("lc_cooperative", 0.3, 1.0, "", "SL2015 lcCooperative: makes room for merging vehicles", digits=2),
+    Range("lc_keep_right", 0.1, 1.0, "", "SL2015 lcKeepRight (cars; trucks 2x): returns right", digits=2),
+    Range("lane_width_m", 3.3, 3.7, "m", "lane width", digits=2),
+    Range("max_speed_lat_scale", 1.2, 2.2, "", "x each type's maxSpeedLat (cars 1.0, trucks 0.6 m/s)", digits=2),
+    Range("lc_accel_lat_mps2", 0.6, 1.6, "m/s^2", "SL2015 lcAccelLat: lateral acceleration of a lane change",
+          digits=2),
+    Range("obs_noise_lon_m", 0.08, 0.2, "m", "position measurement noise along the road (std)", digits=3),
+    Range("obs_noise_lat_m", 0.05, 0.15, "m", "position measurement noise across the road (std)", digits=3),
+    Range("obs_noise_hz", 0.7, 1.0, "Hz", "corner frequency of the measurement noise", digits=2),
+)
+C1_LAYOUTS = (("straight", False, False, 0.15), ("on-ramp", True, False, 0.25), ("off-ramp", False, True, 0.15),
+              ("weaving", True, True, 0.45))
+_candidate(CorpusSpec("c1", C1_RANGES, 0.4, (1200.0, 2000.0), C1_LAYOUTS))
 
 
 def spec_named(name: str) -> CorpusSpec:

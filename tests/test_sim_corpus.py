@@ -264,3 +264,24 @@ def test_corpus_is_independent_of_workers_and_rebuilds_from_its_record(tmp_path)
     with pytest.raises(InputError, match="simulation folder"):
         simulate_corpus(corpus, tmp_path / "w3")
     assert (tmp_path / "w3" / "01_tracks.csv").read_text() == "mine\n"
+
+
+def test_observation_noise_scale_spectrum_and_determinism():
+    """Each vehicle's position noise: the configured std along / across the road, low-pass (correlated
+    over a tenth of a second, not beyond a few seconds), the same for the same seed, independent between
+    vehicles; a config without noise writes exact positions (fcd_to_highd adds none)."""
+    from xtrack.pipeline.sim.convert import observation_noise
+
+    veh = np.repeat(np.array(["a", "b"]), 20000)
+    cfg = SimConfig(frame_rate_hz=10, seed=4, obs_noise_lon_m=0.2, obs_noise_lat_m=0.05, obs_noise_hz=1.0)
+    nx, ny = observation_noise(veh, cfg)
+    assert nx.std() == pytest.approx(0.2, rel=0.1) and ny.std() == pytest.approx(0.05, rel=0.1)
+    a = nx[:20000]
+    assert np.corrcoef(a[:-1], a[1:])[0, 1] > 0.8  # 0.1 s apart: the same wander
+    assert abs(np.corrcoef(a[:-30], a[30:])[0, 1]) < 0.2  # 3 s apart: nearly independent
+    assert abs(np.corrcoef(nx[:20000], nx[20000:])[0, 1]) < 0.05
+    nx2, _ = observation_noise(veh, cfg)
+    assert np.array_equal(nx, nx2)
+    assert not np.array_equal(nx, observation_noise(veh, replace(cfg, seed=5))[0])
+    with pytest.raises(InputError, match="observation noise"):
+        replace(cfg, obs_noise_hz=5.0).validate()

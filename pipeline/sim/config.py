@@ -77,6 +77,9 @@ class SimConfig:
     ``max_speed_lat_scale`` multiplies :data:`VTYPES`' maxSpeedLat (m/s), ``lc_accel_lat_mps2`` is
     lcAccelLat (the lateral acceleration, m/s^2: below ~0.7 the lateral speed profile is a bell, not a
     plateau), ``lc_sigma`` lcSigma (lateral driving imperfection, 0 = none).
+    Measurement: ``obs_noise_lon_m`` / ``obs_noise_lat_m`` (m, std along / across the road) and
+    ``obs_noise_hz`` (corner frequency) of the noise added to the recorded centres, as a video tracker's
+    (``convert.observation_noise``); SUMO's own positions are exact.
     """
 
     minutes: float = 2.0
@@ -123,6 +126,10 @@ class SimConfig:
     max_speed_lat_scale: float = 1.0
     lc_accel_lat_mps2: float = 1.0
     lc_sigma: float = 0.0
+    # measurement noise of the recorded positions (``convert.observation_noise``; 0 = exact positions)
+    obs_noise_lon_m: float = 0.0
+    obs_noise_lat_m: float = 0.0
+    obs_noise_hz: float = 1.0
 
     def __post_init__(self) -> None:
         # one type per field (15 and 15.0 are the same config and must write the same NN_simulation.json)
@@ -163,6 +170,9 @@ class SimConfig:
                 raise InputError(
                     None, "a lane drop must leave a lane and lie after the ramps, inside the road"
                 )
+        if not (self.obs_noise_lon_m >= 0 and self.obs_noise_lat_m >= 0
+                and 0 < self.obs_noise_hz < self.frame_rate_hz / 2):
+            raise InputError(None, "observation noise must be >= 0 m with a corner frequency in (0, rate / 2) Hz")
         if not 0 <= self.exit_share < 1:
             raise InputError(None, f"exit share must be in [0, 1), got {self.exit_share}")
 

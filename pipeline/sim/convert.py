@@ -101,6 +101,35 @@ def lane_ids(y_img: np.ndarray, geom: Geometry) -> np.ndarray:
     return (np.searchsorted(marks, y_img, side="right") + 1).astype(np.int32)
 
 
+#: samples of noise drawn and dropped before each vehicle's first one (the filter's start-up transient)
+NOISE_BURN_IN = 64
+
+
+def observation_noise(vehicle: np.ndarray, cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Position noise (m) of rows sorted by (vehicle, frame): ``(along x (n,), along y (n,))``, image axes.
+
+    Real trajectories are measured, not known: the US-101 scenes' positions wander around the smooth path
+    by centimetres at ~1 Hz (their derived a_lon swings by +-1-2 m/s^2 within a second, with an
+    autocorrelation of 0.3 at 0.5 s and -0.16 at 1 s; a SUMO vehicle's is smooth). Each vehicle's noise is
+    white Gaussian noise through a 2nd-order Butterworth low-pass at ``cfg.obs_noise_hz``, scaled to
+    standard deviation ``cfg.obs_noise_lon_m`` along the road (image x) and ``cfg.obs_noise_lat_m`` across
+    it (image y), drawn from a generator seeded with ``cfg.seed`` in vehicle order (deterministic)."""
+    from scipy.signal import butter, sosfilt
+
+    sos = butter(2, cfg.obs_noise_hz, fs=cfg.frame_rate_hz, output="sos")
+    impulse = sosfilt(sos, np.r_[1.0, np.zeros(4 * NOISE_BURN_IN * cfg.frame_rate_hz)])
+    gain = float(np.sqrt((impulse**2).sum()))  # std of the filtered unit white noise
+    rng = np.random.Generator(np.random.PCG64([cfg.seed, 28]))
+    n = vehicle.shape[0]
+    starts = np.flatnonzero(np.r_[True, vehicle[1:] != vehicle[:-1]]) if n else np.zeros(0, dtype=np.int64)
+    ends = np.r_[starts[1:], n]
+    out = np.empty((2, n))
+    for a, b in zip(starts, ends):
+        w = rng.standard_normal((2, b - a + NOISE_BURN_IN))
+        out[:, a:b] = sosfilt(sos, w, axis=1)[:, NOISE_BURN_IN:] / gain
+    return out[0] * cfg.obs_noise_lon_m, out[1] * cfg.obs_noise_lat_m
+
+
 def fcd_to_highd(fcd: pl.DataFrame, cfg: SimConfig) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
     """Convert SUMO FCD rows to highD ``(tracks, tracksMeta, recordingMeta)`` frames (columns HIGHD_*).
 
@@ -147,9 +176,12 @@ def fcd_to_highd(fcd: pl.DataFrame, cfg: SimConfig) -> tuple[pl.DataFrame, pl.Da
                 H_YA: -pl.col(_ACC) * hy,
             },
         )
-        .filter(pl.col("cx").is_between(0.0, lx))
         .sort(_VID, H_FRAME)
     )
+    if cfg.obs_noise_lon_m > 0 or cfg.obs_noise_lat_m > 0:
+        nx, ny = observation_noise(d.get_column(_VID).to_numpy(), cfg)
+        d = d.with_columns(pl.col("cx") + nx, pl.col("cy") + ny)
+    d = d.filter(pl.col("cx").is_between(0.0, lx))
     d = d.with_columns(pl.Series(H_LANE, lane_ids(d.get_column("cy").to_numpy(), geom)))
 
     # Split SUMO vehicles into contiguous pieces (left and re-entered, teleported): frame gap or jump.
