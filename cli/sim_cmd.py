@@ -46,6 +46,11 @@ def simulate_cmd(
             "--workers", "-j", min=1, help="recordings simulated in parallel with --hours (default 1)"
         ),
     ] = None,
+    corpus_spec: Annotated[
+        str | None,
+        typer.Option("--corpus", help="with --hours: the draws (v2: calibrated on US-101, the default; v1: "
+                     "the first corpus)"),
+    ] = None,
     config: Annotated[
         Path | None, typer.Option("--config", help="rebuild a recording from its NN_simulation.json")
     ] = None,
@@ -64,7 +69,8 @@ def simulate_cmd(
     from xtrack.pipeline.sim import SimConfig, read_simulation, simulate
 
     given = {k: v for k, v in {"--minutes": minutes, "--seed": seed, "--lanes": lanes, "--frame-rate": frame_rate,
-                               "--hours": hours, "--workers": workers}.items() if v is not None}  # fmt: skip
+                               "--hours": hours, "--workers": workers, "--corpus": corpus_spec}.items()
+             if v is not None}  # fmt: skip
     if config is not None:
         if given:
             raise InputError(config, f"--config rebuilds the recording as recorded; drop {next(iter(given))}")
@@ -74,13 +80,13 @@ def simulate_cmd(
 
         for opt in ("--lanes",):
             if opt in given:
-                raise InputError(None, f"{opt} is drawn per seed with --hours (2-4 lanes); drop it")
+                raise InputError(None, f"{opt} is drawn per seed with --hours; drop it")
         if fmt != "highd":
             raise InputError(None, "--hours writes highD recordings only (drop --format)")
         corpus = CorpusConfig(
             hours=hours,
             **{k: v for k, v in {"minutes": minutes, "seed": seed, "workers": workers,
-                                 "frame_rate_hz": frame_rate}.items() if v is not None},
+                                 "frame_rate_hz": frame_rate, "spec": corpus_spec}.items() if v is not None},
         )  # fmt: skip
         t = time.perf_counter()
         paths = simulate_corpus(corpus, out)
@@ -92,8 +98,9 @@ def simulate_cmd(
         )
         return
     else:
-        if "--workers" in given:
-            raise InputError(None, "--workers runs recordings in parallel: use it with --hours")
+        for opt in ("--workers", "--corpus"):
+            if opt in given:
+                raise InputError(None, f"{opt} is an option of a corpus: use it with --hours")
         cfg = SimConfig(
             **{k: v for k, v in {"minutes": minutes, "seed": seed, "lanes": lanes,
                                  "frame_rate_hz": frame_rate}.items() if v is not None}

@@ -2,12 +2,14 @@
 
     python docs/compare_runs.py --windows W.parquet --cv CV.parquet \
         --run real=A_seed0.parquet,A_seed1.parquet --run sim2real=C_seed0.parquet,C_seed1.parquet \
-        [--run sim=B.parquet] [--reference real]
+        [--run sim=B.parquet] [--reference real] [--recordings REGEX | --not-recordings REGEX]
 
 Per window, each run's ADE / FDE is the mean over its prediction files (training seeds); the table gives
 each run's mean, its ratio to CV on the same windows (both with 95 % intervals), and the paired difference to ``--reference``
 (another run) with a 95 % percentile bootstrap interval over windows (``model.metrics.paired_interval``,
-2000 resamples, seed 0). Mode 0 of multi-modal files is used. Prints a markdown table.
+2000 resamples, seed 0). Mode 0 of multi-modal files is used. ``--recordings`` / ``--not-recordings`` keep
+the windows of some recordings only (e.g. ``--not-recordings US101-22_``: US-101's maps other than 22).
+Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -45,8 +47,17 @@ def main() -> None:
     ap.add_argument("--run", action="append", required=True, help="NAME=pred1.parquet[,pred2.parquet...]")
     ap.add_argument("--reference", default=None, help="run NAME the paired differences are taken to")
     ap.add_argument("--split", default="test")
+    ap.add_argument("--recordings", default=None, help="only windows whose recording id matches this regex")
+    ap.add_argument("--not-recordings", default=None, help="only windows whose recording id does not match it")
     a = ap.parse_args()
     batch, index, _ = load_windows(a.windows, a.split)
+    keep = torch.ones(index.height, dtype=torch.bool)
+    for pattern, want in ((a.recordings, True), (a.not_recordings, False)):
+        if pattern is not None:
+            keep &= torch.from_numpy(index[schema.RECORDING_ID].str.contains(pattern).to_numpy() == want)
+    if not keep.all():
+        index = index.filter(pl.Series(keep.numpy()))
+        batch = batch.index(keep.nonzero().squeeze(1))
     cv = errors(a.cv, index, batch.fut_xy)
     runs = {}
     for spec in a.run:
