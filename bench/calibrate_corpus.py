@@ -102,6 +102,23 @@ C1_LAYOUTS = (("straight", False, False, 0.15), ("on-ramp", True, False, 0.25), 
               ("weaving", True, True, 0.45))
 _candidate(CorpusSpec("c1", C1_RANGES, 0.4, (1200.0, 2000.0), C1_LAYOUTS))
 
+# c2, from c1's figures (seeds 100-105, 6 x 10 min; docs/benchmarks.md): a_lon, time headway's shape and the
+# lateral speed now match; still off:
+# - speed (W1 3.7 m/s): 100 km/h recordings flow freely at 22-25 m/s: limits 50-80 km/h, so free flow is
+#   at US-101's upper speeds and queues at its lower ones;
+# - keep-lane windows are too easy for CV (median FDE 2.1 vs 4.3 m): real drivers in dense traffic swing in
+#   speed; SUMO drivers decide every 0.1 s and dawdle little: a reaction time (actionStepLength 0.3-1.0 s)
+#   and a larger Krauss sigma (0.3-0.7);
+# - lane changes now too quick (core 1.5 vs 2.1 s): maxSpeedLat x 1.0-1.7, lcAccelLat 0.5-1.3 m/s^2;
+# - lane width: US-101's lanes are mostly 3.3-3.4 m (deciles 3.27 ... 3.65 m): 3.3-3.55 m;
+# - time headway's tails (p10 0.89 vs 0.70 s, p90 3.5 vs 3.1 s): tau 0.5-1.3 s.
+C2_CHANGES = {"speed_limit_mps": (50, 80), "sigma": (0.3, 0.7), "tau_s": (0.5, 1.3), "lane_width_m": (3.3, 3.55),
+              "max_speed_lat_scale": (1.0, 1.7), "lc_accel_lat_mps2": (0.5, 1.3), "lc_speed_gain": (1.0, 3.0)}
+C2_RANGES = tuple(replace(r, low=C2_CHANGES[r.field][0], high=C2_CHANGES[r.field][1]) if r.field in C2_CHANGES
+                  else r for r in C1_RANGES) + (
+    Range("action_step_s", 0.3, 1.0, "s", "SUMO actionStepLength: how often a driver decides (reaction)", digits=1),)
+_candidate(CorpusSpec("c2", C2_RANGES, 0.4, (1200.0, 2000.0), C1_LAYOUTS))
+
 
 def spec_named(name: str) -> CorpusSpec:
     if name in SPECS:

@@ -10,8 +10,10 @@ Each is a weighted sample (values, weights) over a whole derived table (``xtrack
 ``thw_s``           s       time headway of every frame with a preceding vehicle: bumper-to-bumper gap
                             along the road / own speed, at speeds >= ``thw_min_speed_mps``, up to
                             ``thw_max_s``; weighted by duration
-``lc_rate_per_km``  1/km    lane changes per vehicle-km of each recording, recordings weighted by their
-                            vehicle-km (so the weighted mean is the set's own rate)
+``lc_rate_per_km``  1/km    lane changes per vehicle-km of each stretch of traffic: a recording cut in
+                            time order into pieces of ``lc_rate_km`` vehicle-km (US-101's scenes hold
+                            about that much each), pieces weighted by their vehicle-km (so the weighted mean
+                            is the set's own rate and the spread is that of equal exposures)
 ``lc_lat_speed_mps`` m/s    peak lateral speed in each lane change's core (:func:`lane_change_episodes`)
 ``lc_duration_s``   s       duration of each lane change's core: the time it takes to move from
                             ``lc_band_m`` one side of where it crosses the marking to ``lc_band_m`` the other
@@ -64,7 +66,7 @@ STATISTICS: tuple[Statistic, ...] = (
     Statistic("speed_mps", "m/s", "speed per frame"),
     Statistic("a_lon_mps2", "m/s^2", "longitudinal acceleration per frame"),
     Statistic("thw_s", "s", "time headway to the preceding vehicle per frame"),
-    Statistic("lc_rate_per_km", "1/km", "lane changes per vehicle-km per recording"),
+    Statistic("lc_rate_per_km", "1/km", "lane changes per vehicle-km per stretch of traffic"),
     Statistic("lc_lat_speed_mps", "m/s", "peak lateral speed per lane change"),
     Statistic("lc_duration_s", "s", "duration per lane change"),
     Statistic("lane_width_m", "m", "width of the occupied lane per frame"),
@@ -84,7 +86,10 @@ class RegimeConfig:
     lateral extent of a lane change's core (:func:`lane_change_episodes`: a band, not a lateral-speed
     threshold, because NGSIM's lateral speeds are noisy: US-101's median |lateral speed| is 0.13 m/s and
     its 95th percentile 0.58 m/s over all frames). max_episode_s: how far from the crossing a lane change is
-    followed. cv_stride_s / history_s / future_s: the candidate windows of ``cv_fde_m`` (balance's)."""
+    followed. cv_stride_s / history_s / future_s: the candidate windows of ``cv_fde_m`` (balance's).
+    lc_rate_km: the vehicle-km of one stretch of ``lc_rate_per_km`` (US-101's 34 distinct scenes hold 1.6
+    km each on average: a per-recording rate of a long simulated recording would have a far narrower
+    spread for the same rate)."""
 
     thw_min_speed_mps: float = 2.0
     thw_max_s: float = 10.0
@@ -93,6 +98,7 @@ class RegimeConfig:
     cv_stride_s: float = 1.0
     history_s: float = 3.0
     future_s: float = 5.0
+    lc_rate_km: float = 1.5
 
 
 @dataclass
@@ -117,13 +123,11 @@ def lateral_speed(df: pl.DataFrame) -> np.ndarray:
     return v * np.sin(h - d)
 
 
-def lateral_offsets(df: pl.DataFrame, rows: np.ndarray, ref: int) -> np.ndarray:
-    """(len(rows),) m lateral position of ``rows`` relative to row ``ref``, across the road's direction of
-    travel at ``ref`` (the sign is the source frame's; straight roads: the US-101 maps, the simulator's)."""
-    x, y = df[schema.X_M].to_numpy()[rows], df[schema.Y_M].to_numpy()[rows]
-    d = float(df[schema.DRIVING_DIR_RAD][int(ref)])
-    x0, y0 = float(df[schema.X_M][int(ref)]), float(df[schema.Y_M][int(ref)])
-    return -(x - x0) * math.sin(d) + (y - y0) * math.cos(d)
+def lateral_offsets(x: np.ndarray, y: np.ndarray, ref_xy: tuple[float, float], dir_rad: float) -> np.ndarray:
+    """(n,) m lateral position of the points ``x, y`` (n,) relative to ``ref_xy``, across the road's
+    direction of travel ``dir_rad`` there (the sign is the source frame's; straight roads: the US-101
+    maps, the simulator's)."""
+    return -(x - ref_xy[0]) * math.sin(dir_rad) + (y - ref_xy[1]) * math.cos(dir_rad)
 
 
 def lane_change_episodes(df: pl.DataFrame, rate_hz: float, cfg: RegimeConfig,
@@ -150,6 +154,8 @@ def lane_change_episodes(df: pl.DataFrame, rate_hz: float, cfg: RegimeConfig,
     pos = np.arange(n) - seg_start
     cross = np.flatnonzero((pos > 0) & np.r_[False, lane[1:] != lane[:-1]])
     v_lat = np.abs(lateral_speed(df))
+    x, y = df[schema.X_M].to_numpy(), df[schema.Y_M].to_numpy()
+    d = df[schema.DRIVING_DIR_RAD].to_numpy()
     reach = int(round(cfg.max_episode_s * rate_hz))
     rows, durs, peaks = [], [], []
     core_end = -1  # last row of the previous lane change's core in this segment (n: runs to the end)
@@ -158,7 +164,7 @@ def lane_change_episodes(df: pl.DataFrame, rate_hz: float, cfg: RegimeConfig,
         if c <= core_end and core_end >= s0:
             continue  # inside the previous lane change's core
         lo, hi = max(s0, c - reach), min(s1, c + reach)
-        lat = lateral_offsets(df, np.arange(lo, hi + 1), c)
+        lat = lateral_offsets(x[lo : hi + 1], y[lo : hi + 1], (x[c], y[c]), float(d[c]))
         out = np.abs(lat) >= cfg.lc_band_m
         before = np.flatnonzero(out[: c - lo])  # rows lo .. c-1
         after = np.flatnonzero(out[c - lo :])  # rows c .. hi
@@ -231,6 +237,26 @@ def time_headways(df: pl.DataFrame) -> np.ndarray:
         return np.where(v > 0, gap / v, np.nan)
 
 
+def stretch_rates(frame: np.ndarray, step_km: np.ndarray, cross_frame: np.ndarray,
+                  stretch_km: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lane changes per vehicle-km of consecutive stretches of a recording: ``(rate 1/km (m,), km (m,))``.
+
+    frame (n,): each row's frame; step_km (n,): the vehicle-km each row covers; cross_frame (c,): the frame
+    of each lane change. Frames are taken in time order and cut whenever ``stretch_km`` vehicle-km have
+    accumulated since the last cut (a frame is never split); the last stretch keeps what is left. Stretches
+    without travel are dropped."""
+    frames, inv = np.unique(frame, return_inverse=True)
+    km = np.bincount(inv, weights=step_km, minlength=frames.size)  # per frame, time order
+    cum = np.cumsum(km)
+    piece = np.floor(cum / stretch_km - 1e-12).astype(np.int64)  # the stretch each frame belongs to
+    piece = np.minimum(piece, piece.max() if piece.size else 0)
+    n = int(piece.max()) + 1 if piece.size else 0
+    km_piece = np.bincount(piece, weights=km, minlength=n)
+    lc = np.bincount(piece[np.searchsorted(frames, cross_frame)], minlength=n) if cross_frame.size else np.zeros(n)
+    keep = km_piece > 0
+    return lc[keep] / km_piece[keep], km_piece[keep]
+
+
 def cv_errors(df: pl.DataFrame, rec: dict, cfg: RegimeConfig) -> tuple[np.ndarray, np.ndarray]:
     """CV's displacement error (m) at ``future_s`` of every balance candidate (anchors every ``cv_stride_s``
     with a full history and future) and the candidates' maneuver labels: ``(fde (m,), maneuver (m,) str)``.
@@ -269,7 +295,9 @@ def recording_stats(df: pl.DataFrame, rec: dict, cfg: RegimeConfig = RegimeConfi
     cross, dur, peak = lane_change_episodes(df, rate, cfg, (seg_start, seg_len))
     width = lane_widths(df, rec)
     fde, man = cv_errors(df, rec, cfg)
-    km = float(np.nansum(np.where(has_speed, speed, 0.0)) * dt / 1000.0)
+    step_km = np.where(has_speed, np.nan_to_num(speed), 0.0) * dt / 1000.0
+    km = float(step_km.sum())
+    rate, rate_km = stretch_rates(frame, step_km, frame[cross], cfg.lc_rate_km)
     done = ~np.isnan(dur)
     return {
         "speed_mps": speed[has_speed],
@@ -283,6 +311,8 @@ def recording_stats(df: pl.DataFrame, rec: dict, cfg: RegimeConfig = RegimeConfi
         "dt": dt,
         "vehicle_km": km,
         "lane_changes": int(cross.size),
+        "lc_rate_per_km": rate,
+        "lc_rate_km": rate_km,
         "frames": int(df.height),
     }
 
@@ -291,18 +321,16 @@ def combine(parts: list[dict]) -> RegimeSample:
     """One :class:`RegimeSample` from :func:`recording_stats` results (weights module docstring)."""
     vals: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    def cat(key: str, weight) -> tuple[np.ndarray, np.ndarray]:
+    def cat(key: str, weight, weight_key: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         v = [p[key] for p in parts]
-        w = [np.full(p[key].size, weight(p)) for p in parts]
+        w = [p[weight_key] if weight_key else np.full(p[key].size, weight(p)) for p in parts]
         return (np.concatenate(v) if v else np.zeros(0)), (np.concatenate(w) if w else np.zeros(0))
 
     for k in ("speed_mps", "a_lon_mps2", "thw_s", "lane_width_m"):
         vals[k] = cat(k, lambda p: p["dt"])
     for k in ("lc_lat_speed_mps", "lc_duration_s"):
         vals[k] = cat(k, lambda p: 1.0)
-    moving = [p for p in parts if p["vehicle_km"] > 0]
-    vals["lc_rate_per_km"] = (np.array([p["lane_changes"] / p["vehicle_km"] for p in moving]),
-                              np.array([p["vehicle_km"] for p in moving]))
+    vals["lc_rate_per_km"] = cat("lc_rate_per_km", None, "lc_rate_km")
     fde = np.concatenate([p["cv_fde_m"] for p in parts]) if parts else np.zeros(0)
     man = np.concatenate([p["cv_maneuver"] for p in parts]) if parts else np.zeros(0, dtype=str)
     w = np.zeros(fde.size)

@@ -100,8 +100,12 @@ def test_regime_stats_weights_and_repeated_scenes(derived):
     assert np.median(speed) == pytest.approx(20.0, abs=1e-6)
     km = one.totals["vehicle_km"]
     assert km == pytest.approx(4 * 20 * 20 / 1000, rel=2e-3)  # four tracks, 20 s at ~20 m/s
+    # 1.5 vehicle-km stretches: the lane change (frame 88, 8.8 s in) lies in the first, 0.1 km are left
     rate, rate_w = one.values["lc_rate_per_km"]
-    assert rate.tolist() == pytest.approx([1 / km]) and rate_w.tolist() == pytest.approx([km])
+    assert rate_w.sum() == pytest.approx(km) and rate_w[0] == pytest.approx(1.5, abs=0.01)
+    assert rate.tolist() == pytest.approx([1 / rate_w[0], 0.0])
+    whole = regime.regime_stats(derived, regime.RegimeConfig(lc_rate_km=10.0), recordings=["a"])
+    assert whole.values["lc_rate_per_km"][0].tolist() == pytest.approx([1 / km])
     assert one.values["lc_duration_s"][0].tolist() == pytest.approx([3.2])
     assert np.allclose(one.values["thw_s"][0], 1.275) and np.allclose(one.values["lane_width_m"][0], 3.5)
     # every class present gets the same total weight (what a balanced set holds)
@@ -114,6 +118,15 @@ def test_regime_stats_weights_and_repeated_scenes(derived):
     assert all(v["w1"] == pytest.approx(0, abs=1e-9) and v["ks"] == pytest.approx(0, abs=1e-9) for v in d.values())
     table = regime.markdown_table(one, {"twice": s}, "one")
     assert all(f"`{st.name}`" in table for st in regime.STATISTICS)
+
+
+def test_stretch_rates_by_hand():
+    # 4 frames of 0.5 vehicle-km each, stretches of 1 km: frames 0-1 and 2-3; one lane change at frame 2
+    frame = np.repeat([0, 1, 2, 3], 2)
+    rate, km = regime.stretch_rates(frame, np.full(8, 0.25), np.array([2]), 1.0)
+    assert rate.tolist() == [0.0, 1.0] and km.tolist() == [1.0, 1.0]
+    rate, km = regime.stretch_rates(frame, np.full(8, 0.25), np.array([2, 3]), 0.75)  # 0.5 + 1.0 + 0.5 km
+    assert km.tolist() == [0.5, 1.0, 0.5] and rate.tolist() == [0.0, 1.0, 2.0]
 
 
 def test_distances_against_scipy_and_by_hand():

@@ -73,7 +73,9 @@ class SimConfig:
     Drivers (SUMO vType attributes, cars; trucks derived): Krauss ``sigma`` (imperfection 0..1), ``tau_s``
     (desired headway, s), ``min_gap_m``; ``accel_scale`` / ``decel_scale`` multiply :data:`VTYPES`' values;
     ``speed_factor_dev`` the cars' desired-speed spread; SL2015 ``lc_assertive``, ``lc_speed_gain``,
-    ``lc_cooperative``, ``lc_keep_right``. Lateral motion of a lane change (SL2015 sublane model):
+    ``lc_cooperative``, ``lc_keep_right``; ``action_step_s``: SUMO's actionStepLength, how often a driver
+    decides (s; a human's reaction time gives the speed swings of real congested traffic; 0 = every
+    simulation step). Lateral motion of a lane change (SL2015 sublane model):
     ``max_speed_lat_scale`` multiplies :data:`VTYPES`' maxSpeedLat (m/s), ``lc_accel_lat_mps2`` is
     lcAccelLat (the lateral acceleration, m/s^2: below ~0.7 the lateral speed profile is a bell, not a
     plateau), ``lc_sigma`` lcSigma (lateral driving imperfection, 0 = none).
@@ -122,6 +124,8 @@ class SimConfig:
     lc_speed_gain: float = 1.5
     lc_cooperative: float = 1.0
     lc_keep_right: float = 1.0
+    # reaction: drivers decide every action_step_s (0 = every simulation step, SUMO's default; not written)
+    action_step_s: float = 0.0
     # lateral dynamics of a lane change (SL2015); the defaults are SUMO's own and are not written
     max_speed_lat_scale: float = 1.0
     lc_accel_lat_mps2: float = 1.0
@@ -170,6 +174,8 @@ class SimConfig:
                 raise InputError(
                     None, "a lane drop must leave a lane and lie after the ramps, inside the road"
                 )
+        if not 0 <= self.action_step_s <= 5:
+            raise InputError(None, f"action step must be in [0, 5] s, got {self.action_step_s}")
         if not (self.obs_noise_lon_m >= 0 and self.obs_noise_lat_m >= 0
                 and 0 < self.obs_noise_hz < self.frame_rate_hz / 2):
             raise InputError(None, "observation noise must be >= 0 m with a corner frequency in (0, rate / 2) Hz")

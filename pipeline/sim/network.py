@@ -192,14 +192,16 @@ def _g(v: float) -> str:
 
 
 def _lateral(cfg: SimConfig) -> str:
-    """SL2015 lateral-dynamics attributes that differ from SUMO's defaults (so a default config writes the
-    vType lines it always wrote)."""
+    """vType attributes of the newer settings (SL2015 lateral dynamics, action step) where they differ
+    from SUMO's defaults (so a default config writes the vType lines it always wrote)."""
     base = SimConfig()
     out = ""
     if cfg.lc_accel_lat_mps2 != base.lc_accel_lat_mps2:
         out += f' lcAccelLat="{_g(cfg.lc_accel_lat_mps2)}"'
     if cfg.lc_sigma != base.lc_sigma:
         out += f' lcSigma="{_g(cfg.lc_sigma)}"'
+    if cfg.action_step_s != base.action_step_s:
+        out += f' actionStepLength="{_g(cfg.action_step_s)}"'
     return out
 
 
