@@ -285,3 +285,37 @@ def test_observation_noise_scale_spectrum_and_determinism():
     assert not np.array_equal(nx, observation_noise(veh, replace(cfg, seed=5))[0])
     with pytest.raises(InputError, match="observation noise"):
         replace(cfg, obs_noise_hz=5.0).validate()
+
+
+#: recording 01 of `xtrack simulate --hours 5 --workers 2 --seed 0 --frame-rate 10` as drawn before corpus
+#: specs existed (its NN_simulation.json): the v1 corpus, on which the first shipped model was trained
+V1_SEED0 = {"accel_scale": 0.8, "aux_length_m": 250.0, "aux_start_m": 400.0, "decel_scale": 1.14, "drop_at_m": 859.0,
+            "drop_lanes": 1, "exit_share": 0.0, "flow_per_lane_veh_h": 1623.0, "frame_rate_hz": 10,
+            "lane_width_m": 3.5, "lanes": 4, "lateral_resolution_m": 0.8, "lc_assertive": 1.65,
+            "lc_cooperative": 0.9, "lc_keep_right": 1.22, "lc_speed_gain": 0.94, "location_id": 0,
+            "max_jump_m": 5.0, "median_m": 4.5, "min_gap_m": 2.72, "minutes": 15.0, "observed_length_m": 400.0,
+            "observed_start_m": 300.0, "off_ramp": False, "on_ramp": False, "ramp_flow_veh_h": 0.0,
+            "ramp_length_m": 250.0, "recording_id": 1, "road_length_m": 1000.0, "seed": 0, "sigma": 0.53,
+            "speed_factor_dev": 0.06, "speed_limit_mps": 30.5556, "tau_s": 1.55, "top_margin_m": 8.0,
+            "truck_share": 0.01, "warmup_s": 60.0}
+
+
+def test_v1_draws_are_unchanged_and_v2_draws_stay_in_its_ranges():
+    from xtrack.pipeline.sim.corpus import SPECS, V1
+
+    assert draw_config(0, 15.0, recording_id=1, spec=V1) == SimConfig.from_json(V1_SEED0)
+    assert CorpusConfig(hours=5, spec="v1").configs()[0] == SimConfig.from_json(V1_SEED0)
+    v2 = SPECS["v2"]
+    cfgs = [draw_config(s, 15.0, spec=v2) for s in range(200)]
+    for r in v2.ranges:
+        if r.field in ("flow_per_lane_veh_h", "ramp_flow_veh_h", "exit_share", "aux_start_m", "aux_length_m",
+                       "drop_at_m"):
+            continue  # conditional fields: checked for v1's draws above
+        v = np.array([getattr(c, r.field) for c in cfgs], dtype=float)
+        tol = 0.5 * 10.0**-r.digits
+        assert (v >= r.low * r.scale - tol).all() and (v <= r.high * r.scale + tol).all(), r.field
+    assert all(c.obs_noise_lon_m > 0 and c.action_step_s > 0 for c in cfgs)
+    for c in cfgs[:20]:
+        c.validate()
+    with pytest.raises(InputError, match="--corpus"):
+        CorpusConfig(hours=1, spec="v9").validate()
