@@ -269,20 +269,25 @@ def test_corpus_is_independent_of_workers_and_rebuilds_from_its_record(tmp_path)
 def test_observation_noise_scale_spectrum_and_determinism():
     """Each vehicle's position noise: the configured std along / across the road, low-pass (correlated
     over a tenth of a second, not beyond a few seconds), the same for the same seed, independent between
-    vehicles; a config without noise writes exact positions (fcd_to_highd adds none)."""
+    vehicles, none at a standstill."""
     from xtrack.pipeline.sim.convert import observation_noise
 
     veh = np.repeat(np.array(["a", "b"]), 20000)
+    speed = np.full(veh.size, 20.0)
     cfg = SimConfig(frame_rate_hz=10, seed=4, obs_noise_lon_m=0.2, obs_noise_lat_m=0.05, obs_noise_hz=1.0)
-    nx, ny = observation_noise(veh, cfg)
+    nx, ny = observation_noise(veh, speed, cfg)
     assert nx.std() == pytest.approx(0.2, rel=0.1) and ny.std() == pytest.approx(0.05, rel=0.1)
     a = nx[:20000]
     assert np.corrcoef(a[:-1], a[1:])[0, 1] > 0.8  # 0.1 s apart: the same wander
     assert abs(np.corrcoef(a[:-30], a[30:])[0, 1]) < 0.2  # 3 s apart: nearly independent
     assert abs(np.corrcoef(nx[:20000], nx[20000:])[0, 1]) < 0.05
-    nx2, _ = observation_noise(veh, cfg)
+    nx2, _ = observation_noise(veh, speed, cfg)
     assert np.array_equal(nx, nx2)
-    assert not np.array_equal(nx, observation_noise(veh, replace(cfg, seed=5))[0])
+    assert not np.array_equal(nx, observation_noise(veh, speed, replace(cfg, seed=5))[0])
+    # a stopped vehicle is still; the noise grows to its full size by 1.5 m/s
+    slow = np.r_[np.zeros(100), np.full(100, 0.75), np.full(veh.size - 200, 20.0)]
+    sx, _ = observation_noise(veh, slow, cfg)
+    assert (sx[:100] == 0).all() and np.allclose(sx[100:200], 0.5 * nx[100:200]) and np.array_equal(sx[200:], nx[200:])
     with pytest.raises(InputError, match="observation noise"):
         replace(cfg, obs_noise_hz=5.0).validate()
 

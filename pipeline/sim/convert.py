@@ -103,17 +103,23 @@ def lane_ids(y_img: np.ndarray, geom: Geometry) -> np.ndarray:
 
 #: samples of noise drawn and dropped before each vehicle's first one (the filter's start-up transient)
 NOISE_BURN_IN = 64
+#: speed (m/s) from which the measurement noise has its full size; below it the noise shrinks linearly to
+#: 0 at a standstill (US-101's stopped vehicles are still: |a_lon| p90 0.23 m/s^2 below 0.5 m/s, against
+#: +-1.6 m/s^2 already at 0.5-2 m/s)
+NOISE_FULL_SPEED_MPS = 1.5
 
 
-def observation_noise(vehicle: np.ndarray, cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Position noise (m) of rows sorted by (vehicle, frame): ``(along x (n,), along y (n,))``, image axes.
+def observation_noise(vehicle: np.ndarray, speed: np.ndarray, cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Position noise (m) of rows sorted by (vehicle, frame): ``(along x (n,), along y (n,))``, image axes;
+    ``speed`` (n,) m/s of each row.
 
     Real trajectories are measured, not known: the US-101 scenes' positions wander around the smooth path
     by centimetres at ~1 Hz (their derived a_lon swings by +-1-2 m/s^2 within a second, with an
-    autocorrelation of 0.3 at 0.5 s and -0.16 at 1 s; a SUMO vehicle's is smooth). Each vehicle's noise is
-    white Gaussian noise through a 2nd-order Butterworth low-pass at ``cfg.obs_noise_hz``, scaled to
-    standard deviation ``cfg.obs_noise_lon_m`` along the road (image x) and ``cfg.obs_noise_lat_m`` across
-    it (image y), drawn from a generator seeded with ``cfg.seed`` in vehicle order (deterministic)."""
+    autocorrelation of 0.3 at 0.5 s and -0.16 at 1 s; a SUMO vehicle's is smooth), while stopped vehicles
+    stay put. Each vehicle's noise is white Gaussian noise through a 2nd-order Butterworth low-pass at
+    ``cfg.obs_noise_hz``, scaled to standard deviation ``cfg.obs_noise_lon_m`` along the road (image x) and
+    ``cfg.obs_noise_lat_m`` across it (image y), times ``min(1, speed / NOISE_FULL_SPEED_MPS)``; drawn from
+    a generator seeded with ``cfg.seed`` in vehicle order (deterministic)."""
     from scipy.signal import butter, sosfilt
 
     sos = butter(2, cfg.obs_noise_hz, fs=cfg.frame_rate_hz, output="sos")
@@ -127,7 +133,8 @@ def observation_noise(vehicle: np.ndarray, cfg: SimConfig) -> tuple[np.ndarray, 
     for a, b in zip(starts, ends):
         w = rng.standard_normal((2, b - a + NOISE_BURN_IN))
         out[:, a:b] = sosfilt(sos, w, axis=1)[:, NOISE_BURN_IN:] / gain
-    return out[0] * cfg.obs_noise_lon_m, out[1] * cfg.obs_noise_lat_m
+    moving = np.clip(np.asarray(speed, dtype=float) / NOISE_FULL_SPEED_MPS, 0.0, 1.0)
+    return out[0] * cfg.obs_noise_lon_m * moving, out[1] * cfg.obs_noise_lat_m * moving
 
 
 def fcd_to_highd(fcd: pl.DataFrame, cfg: SimConfig) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
@@ -179,7 +186,7 @@ def fcd_to_highd(fcd: pl.DataFrame, cfg: SimConfig) -> tuple[pl.DataFrame, pl.Da
         .sort(_VID, H_FRAME)
     )
     if cfg.obs_noise_lon_m > 0 or cfg.obs_noise_lat_m > 0:
-        nx, ny = observation_noise(d.get_column(_VID).to_numpy(), cfg)
+        nx, ny = observation_noise(d.get_column(_VID).to_numpy(), d.get_column(_SPEED).to_numpy(), cfg)
         d = d.with_columns(pl.col("cx") + nx, pl.col("cy") + ny)
     d = d.filter(pl.col("cx").is_between(0.0, lx))
     d = d.with_columns(pl.Series(H_LANE, lane_ids(d.get_column("cy").to_numpy(), geom)))
