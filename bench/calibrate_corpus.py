@@ -119,6 +119,24 @@ C2_RANGES = tuple(replace(r, low=C2_CHANGES[r.field][0], high=C2_CHANGES[r.field
     Range("action_step_s", 0.3, 1.0, "s", "SUMO actionStepLength: how often a driver decides (reaction)", digits=1),)
 _candidate(CorpusSpec("c2", C2_RANGES, 0.4, (1200.0, 2000.0), C1_LAYOUTS))
 
+# c3, from c2's figures (seeds 100-105, 6 x 10 min): lane changes (rate, lateral speed, duration), a_lon and
+# the time headway's shape now match, but
+# - two of the six recordings jammed (median speed 0.5 m/s: 5 lanes x 1,600 veh/h into a weaving section;
+#   2.5 m/s: 1,780 veh/h/lane at a lane drop), 17 % of all frames below 0.5 m/s against US-101's 3.3 %; the
+#   recordings at 1,200-1,700 veh/h/lane and 50-80 km/h without a jam had US-101's median speeds (11-13
+#   m/s): demand 800-1,600 veh/h/lane (1,000-1,600 before a lane drop, in 30 % of the recordings), ramps
+#   200-800 veh/h, exits 5-15 %;
+# - measurement noise: US-101's yaw rate stays below 0.03 rad/s (median) at every speed and its stopped
+#   vehicles are still; c2's lateral noise (5-15 cm) gave 0.5 rad/s at 0.5-2 m/s: the noise now vanishes at
+#   a standstill (convert.NOISE_FULL_SPEED_MPS) and is 1-3 cm across the road;
+# - lane width: c2's recordings drew 3.45-3.53 m; US-101's deciles are 3.27-3.51 m with a tail to 3.65: 3.3-3.5 m;
+# - time headway's low tail (p10 0.96 vs 0.70 s): tau 0.4-1.2 s.
+C3_CHANGES = {"flow_per_lane_veh_h": (800, 1600), "ramp_flow_veh_h": (200, 800), "exit_share": (0.05, 0.15),
+              "tau_s": (0.4, 1.2), "lane_width_m": (3.3, 3.5), "obs_noise_lat_m": (0.01, 0.03)}
+C3_RANGES = tuple(replace(r, low=C3_CHANGES[r.field][0], high=C3_CHANGES[r.field][1]) if r.field in C3_CHANGES
+                  else r for r in C2_RANGES)
+_candidate(CorpusSpec("c3", C3_RANGES, 0.3, (1000.0, 1600.0), C1_LAYOUTS))
+
 
 def spec_named(name: str) -> CorpusSpec:
     if name in SPECS:

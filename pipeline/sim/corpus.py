@@ -115,7 +115,7 @@ V1 = CorpusSpec("v1", RANGES_V1, BOTTLENECK_SHARE_V1, BOTTLENECK_FLOW_V1, LAYOUT
                 doc="free flow to stop-and-go on 2-4 lanes (the first shipped model's corpus)")
 
 #: the draws calibrated on the shared US-101 scenes' traffic statistics (``pipeline.regime``; the steps and
-#: their reasons: ``bench/calibrate_corpus.py``, candidate c2; the distances: docs/benchmarks.md): dense,
+#: their reasons: ``bench/calibrate_corpus.py``, candidate c3; the distances: docs/benchmarks.md): dense,
 #: mostly moving traffic on 3-5 lanes with merges and weaving, drivers with a reaction time, lane changes
 #: as fast as US-101's, US-101's narrower lanes, and the position noise of measured trajectories.
 # fmt: off
@@ -123,16 +123,16 @@ RANGES_V2: tuple[Range, ...] = (
     Range("lanes", 3, 5, "lanes", "main lanes per carriageway", step=1),
     Range("speed_limit_mps", 50, 80, "km/h", "speed limit (trucks stay capped at 90 km/h)", step=10,
           scale=1 / 3.6, digits=4),
-    Range("flow_per_lane_veh_h", 1000, 2000, "veh/h/lane",
+    Range("flow_per_lane_veh_h", 800, 1600, "veh/h/lane",
           "main-road demand per lane and carriageway (without a lane drop)", digits=0),
     Range("truck_share", 0.0, 0.06, "", "share of trucks (10 m rigid, 16.5 m semi)"),
-    Range("ramp_flow_veh_h", 300, 1200, "veh/h", "on-ramp demand per carriageway", digits=0),
-    Range("exit_share", 0.05, 0.2, "", "share of main-road vehicles leaving at the off-ramp"),
+    Range("ramp_flow_veh_h", 200, 800, "veh/h", "on-ramp demand per carriageway", digits=0),
+    Range("exit_share", 0.05, 0.15, "", "share of main-road vehicles leaving at the off-ramp"),
     Range("aux_start_m", 320, 420, "m", "start of the auxiliary lane (observed section: 300-700 m)", digits=0),
     Range("aux_length_m", 150, 260, "m", "acceleration / deceleration / weaving lane length", digits=0),
     Range("drop_at_m", 750, 900, "m", "where a lane drop (if any) ends the rightmost lane", digits=0),
     Range("sigma", 0.3, 0.7, "", "Krauss driver imperfection (random deceleration: stop-and-go)", digits=2),
-    Range("tau_s", 0.5, 1.3, "s", "desired time headway", digits=2),
+    Range("tau_s", 0.4, 1.2, "s", "desired time headway", digits=2),
     Range("min_gap_m", 1.0, 2.5, "m", "standstill gap", digits=2),
     Range("accel_scale", 0.8, 1.3, "", "x each type's acceleration (cars 2.6-2.8, trucks 1.0-1.2 m/s^2)",
           digits=2),
@@ -143,12 +143,12 @@ RANGES_V2: tuple[Range, ...] = (
           digits=2),
     Range("lc_cooperative", 0.3, 1.0, "", "SL2015 lcCooperative: makes room for merging vehicles", digits=2),
     Range("lc_keep_right", 0.1, 1.0, "", "SL2015 lcKeepRight (cars; trucks 2x): returns right", digits=2),
-    Range("lane_width_m", 3.3, 3.55, "m", "lane width", digits=2),
+    Range("lane_width_m", 3.3, 3.5, "m", "lane width", digits=2),
     Range("max_speed_lat_scale", 1.0, 1.7, "", "x each type's maxSpeedLat (cars 1.0, trucks 0.6 m/s)", digits=2),
     Range("lc_accel_lat_mps2", 0.5, 1.3, "m/s^2", "SL2015 lcAccelLat: lateral acceleration of a lane change",
           digits=2),
     Range("obs_noise_lon_m", 0.08, 0.2, "m", "position measurement noise along the road (std)", digits=3),
-    Range("obs_noise_lat_m", 0.05, 0.15, "m", "position measurement noise across the road (std)", digits=3),
+    Range("obs_noise_lat_m", 0.01, 0.03, "m", "position measurement noise across the road (std)", digits=3),
     Range("obs_noise_hz", 0.7, 1.0, "Hz", "corner frequency of the measurement noise", digits=2),
     Range("action_step_s", 0.3, 1.0, "s", "SUMO actionStepLength: how often a driver decides (reaction)", digits=1),
 )
@@ -159,7 +159,7 @@ LAYOUTS_V2: tuple[tuple[str, bool, bool, float], ...] = (
     ("off-ramp", False, True, 0.15),
     ("weaving", True, True, 0.45),
 )
-V2 = CorpusSpec("v2", RANGES_V2, 0.4, (1200.0, 2000.0), LAYOUTS_V2,
+V2 = CorpusSpec("v2", RANGES_V2, 0.3, (1000.0, 1600.0), LAYOUTS_V2,
                 doc="calibrated on the shared US-101 scenes: dense traffic on 3-5 lanes, measured positions")
 SPECS: dict[str, CorpusSpec] = {s.name: s for s in (V1, V2)}
 DEFAULT_SPEC = "v1"
