@@ -161,7 +161,13 @@ HEAD_PREFIXES = ("head.", "mode_head.")
 def heads_differ_only(model_cfg, src_cfg: dict) -> bool:
     """Whether model config ``model_cfg`` equals the checkpoint's (``src_cfg``, asdict) but for
     :data:`HEAD_FIELDS` (and differs in one of them)."""
+    from xtrack.model.registry import config_from_dict
+
     mine = json.loads(json.dumps(asdict(model_cfg)))
+    try:  # the checkpoint's config as its model sees it: fields added since it was saved take their defaults
+        src_cfg = json.loads(json.dumps(asdict(config_from_dict(dict(src_cfg)))))
+    except (KeyError, ValueError, TypeError):
+        return False
     if set(mine) != set(src_cfg) or not any(f in mine for f in HEAD_FIELDS):
         return False
     return all(mine[k] == src_cfg[k] for k in mine if k not in HEAD_FIELDS) and \
