@@ -2,8 +2,8 @@
 # Rebuild the shipped pretrained model (pipeline/pretrained/) from nothing but SUMO:
 #   bench/build_pretrained.sh WORKDIR [FROM_STAGE]
 # The corpus: HOURS (5) of simulated highway, recordings of MINUTES (15) at 10 Hz, seeds SEED.. (0..19),
-# drawn from the corpus spec CORPUS (v2: calibrated on the shared US-101 scenes, README "A varied simulated
-# corpus"; v1 rebuilds the first shipped model's corpus), the default chain with anchors every second, and
+# drawn from the corpus spec CORPUS (v1, the shipped model's corpus; v2: the candidate calibrated on the
+# shared US-101 scenes, which did not beat v1 on them, docs/results.md), the default chain with anchors every second, and
 # x-track-ctx trained on it from a random start for EPOCHS (10) epochs, its recipe otherwise (TRAIN_ARGS:
 # further `xtrack train` options, e.g. for a short test run).
 # FROM_STAGE (simulate | ingest | derive | balance | window | train) resumes the chain at that stage; the
@@ -16,7 +16,7 @@ W=${1:?usage: bench/build_pretrained.sh WORKDIR [FROM_STAGE]}
 FROM=${2:-simulate}
 HOURS=${HOURS:-5}
 MINUTES=${MINUTES:-15}
-CORPUS=${CORPUS:-v2}
+CORPUS=${CORPUS:-v1}
 SEED=${SEED:-0}
 EPOCHS=${EPOCHS:-10}
 WORKERS=${WORKERS:-2}

@@ -48,8 +48,8 @@ def simulate_cmd(
     ] = None,
     corpus_spec: Annotated[
         str | None,
-        typer.Option("--corpus", help="with --hours: the draws (v2: calibrated on US-101, the default; v1: "
-                     "the first corpus)"),
+        typer.Option("--corpus", help="with --hours: the draws (v1: the shipped model's corpus, the default; "
+                     "v2: the candidate calibrated on US-101's regime)"),
     ] = None,
     config: Annotated[
         Path | None, typer.Option("--config", help="rebuild a recording from its NN_simulation.json")
