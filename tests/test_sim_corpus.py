@@ -264,3 +264,63 @@ def test_corpus_is_independent_of_workers_and_rebuilds_from_its_record(tmp_path)
     with pytest.raises(InputError, match="simulation folder"):
         simulate_corpus(corpus, tmp_path / "w3")
     assert (tmp_path / "w3" / "01_tracks.csv").read_text() == "mine\n"
+
+
+def test_observation_noise_scale_spectrum_and_determinism():
+    """Each vehicle's position noise: the configured std along / across the road, low-pass (correlated
+    over a tenth of a second, not beyond a few seconds), the same for the same seed, independent between
+    vehicles, none at a standstill."""
+    from xtrack.pipeline.sim.convert import observation_noise
+
+    veh = np.repeat(np.array(["a", "b"]), 20000)
+    speed = np.full(veh.size, 20.0)
+    cfg = SimConfig(frame_rate_hz=10, seed=4, obs_noise_lon_m=0.2, obs_noise_lat_m=0.05, obs_noise_hz=1.0)
+    nx, ny = observation_noise(veh, speed, cfg)
+    assert nx.std() == pytest.approx(0.2, rel=0.1) and ny.std() == pytest.approx(0.05, rel=0.1)
+    a = nx[:20000]
+    assert np.corrcoef(a[:-1], a[1:])[0, 1] > 0.8  # 0.1 s apart: the same wander
+    assert abs(np.corrcoef(a[:-30], a[30:])[0, 1]) < 0.2  # 3 s apart: nearly independent
+    assert abs(np.corrcoef(nx[:20000], nx[20000:])[0, 1]) < 0.05
+    nx2, _ = observation_noise(veh, speed, cfg)
+    assert np.array_equal(nx, nx2)
+    assert not np.array_equal(nx, observation_noise(veh, speed, replace(cfg, seed=5))[0])
+    # a stopped vehicle is still; the noise grows to its full size by 1.5 m/s
+    slow = np.r_[np.zeros(100), np.full(100, 0.75), np.full(veh.size - 200, 20.0)]
+    sx, _ = observation_noise(veh, slow, cfg)
+    assert (sx[:100] == 0).all() and np.allclose(sx[100:200], 0.5 * nx[100:200]) and np.array_equal(sx[200:], nx[200:])
+    with pytest.raises(InputError, match="observation noise"):
+        replace(cfg, obs_noise_hz=5.0).validate()
+
+
+#: recording 01 of `xtrack simulate --hours 5 --workers 2 --seed 0 --frame-rate 10` as drawn before corpus
+#: specs existed (its NN_simulation.json): the v1 corpus, on which the first shipped model was trained
+V1_SEED0 = {"accel_scale": 0.8, "aux_length_m": 250.0, "aux_start_m": 400.0, "decel_scale": 1.14, "drop_at_m": 859.0,
+            "drop_lanes": 1, "exit_share": 0.0, "flow_per_lane_veh_h": 1623.0, "frame_rate_hz": 10,
+            "lane_width_m": 3.5, "lanes": 4, "lateral_resolution_m": 0.8, "lc_assertive": 1.65,
+            "lc_cooperative": 0.9, "lc_keep_right": 1.22, "lc_speed_gain": 0.94, "location_id": 0,
+            "max_jump_m": 5.0, "median_m": 4.5, "min_gap_m": 2.72, "minutes": 15.0, "observed_length_m": 400.0,
+            "observed_start_m": 300.0, "off_ramp": False, "on_ramp": False, "ramp_flow_veh_h": 0.0,
+            "ramp_length_m": 250.0, "recording_id": 1, "road_length_m": 1000.0, "seed": 0, "sigma": 0.53,
+            "speed_factor_dev": 0.06, "speed_limit_mps": 30.5556, "tau_s": 1.55, "top_margin_m": 8.0,
+            "truck_share": 0.01, "warmup_s": 60.0}
+
+
+def test_v1_draws_are_unchanged_and_v2_draws_stay_in_its_ranges():
+    from xtrack.pipeline.sim.corpus import SPECS, V1
+
+    assert draw_config(0, 15.0, recording_id=1, spec=V1) == SimConfig.from_json(V1_SEED0)
+    assert CorpusConfig(hours=5, spec="v1").configs()[0] == SimConfig.from_json(V1_SEED0)
+    v2 = SPECS["v2"]
+    cfgs = [draw_config(s, 15.0, spec=v2) for s in range(200)]
+    for r in v2.ranges:
+        if r.field in ("flow_per_lane_veh_h", "ramp_flow_veh_h", "exit_share", "aux_start_m", "aux_length_m",
+                       "drop_at_m"):
+            continue  # conditional fields: checked for v1's draws above
+        v = np.array([getattr(c, r.field) for c in cfgs], dtype=float)
+        tol = 0.5 * 10.0**-r.digits
+        assert (v >= r.low * r.scale - tol).all() and (v <= r.high * r.scale + tol).all(), r.field
+    assert all(c.obs_noise_lon_m > 0 and c.action_step_s > 0 for c in cfgs)
+    for c in cfgs[:20]:
+        c.validate()
+    with pytest.raises(InputError, match="--corpus"):
+        CorpusConfig(hours=1, spec="v9").validate()

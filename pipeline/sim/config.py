@@ -96,7 +96,15 @@ class SimConfig:
     Drivers (SUMO vType attributes, cars; trucks derived): Krauss ``sigma`` (imperfection 0..1), ``tau_s``
     (desired headway, s), ``min_gap_m``; ``accel_scale`` / ``decel_scale`` multiply :data:`VTYPES`' values;
     ``speed_factor_dev`` the cars' desired-speed spread; SL2015 ``lc_assertive``, ``lc_speed_gain``,
-    ``lc_cooperative``, ``lc_keep_right``.
+    ``lc_cooperative``, ``lc_keep_right``; ``action_step_s``: SUMO's actionStepLength, how often a driver
+    decides (s; a human's reaction time gives the speed swings of real congested traffic; 0 = every
+    simulation step). Lateral motion of a lane change (SL2015 sublane model):
+    ``max_speed_lat_scale`` multiplies :data:`VTYPES`' maxSpeedLat (m/s), ``lc_accel_lat_mps2`` is
+    lcAccelLat (the lateral acceleration, m/s^2: below ~0.7 the lateral speed profile is a bell, not a
+    plateau), ``lc_sigma`` lcSigma (lateral driving imperfection, 0 = none).
+    Measurement: ``obs_noise_lon_m`` / ``obs_noise_lat_m`` (m, std along / across the road) and
+    ``obs_noise_hz`` (corner frequency) of the noise added to the recorded centres, as a video tracker's
+    (``convert.observation_noise``); SUMO's own positions are exact.
     """
 
     minutes: float = 2.0
@@ -139,6 +147,16 @@ class SimConfig:
     lc_speed_gain: float = 1.5
     lc_cooperative: float = 1.0
     lc_keep_right: float = 1.0
+    # reaction: drivers decide every action_step_s (0 = every simulation step, SUMO's default; not written)
+    action_step_s: float = 0.0
+    # lateral dynamics of a lane change (SL2015); the defaults are SUMO's own and are not written
+    max_speed_lat_scale: float = 1.0
+    lc_accel_lat_mps2: float = 1.0
+    lc_sigma: float = 0.0
+    # measurement noise of the recorded positions (``convert.observation_noise``; 0 = exact positions)
+    obs_noise_lon_m: float = 0.0
+    obs_noise_lat_m: float = 0.0
+    obs_noise_hz: float = 1.0
 
     def __post_init__(self) -> None:
         # one type per field (15 and 15.0 are the same config and must write the same NN_simulation.json)
@@ -188,6 +206,11 @@ class SimConfig:
                 raise InputError(
                     path, "a lane drop must leave a lane and lie after the ramps, inside the road"
                 )
+        if not 0 <= self.action_step_s <= 5:
+            raise InputError(None, f"action step must be in [0, 5] s, got {self.action_step_s}")
+        if not (self.obs_noise_lon_m >= 0 and self.obs_noise_lat_m >= 0
+                and 0 < self.obs_noise_hz < self.frame_rate_hz / 2):
+            raise InputError(None, "observation noise must be >= 0 m with a corner frequency in (0, rate / 2) Hz")
         if not 0 <= self.exit_share < 1:
             raise InputError(path, f"exit share must be in [0, 1), got {self.exit_share}")
 
