@@ -140,9 +140,10 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
     ck = load_checkpoint(path)
     src_model = (ck.get("train_config") or {}).get("model")
     info = {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
-    if src_model is not None and cfg.model != src_model and ("model" in given or named_by_recipe) \
-            and heads_differ_only(cfg.model_config(), ck.get("config") or {}):
-        # another head on the same network (a multi-modal preset from the single-mode shipped weights)
+    heads = "model" in given or named_by_recipe or bool({"modes", "mode_kind"} & given) \
+        or (cfg.modes, cfg.mode_kind) != (None, None)
+    if src_model is not None and heads and heads_differ_only(cfg.model_config(), ck.get("config") or {}):
+        # another head on the same network (a multi-modal preset, or --modes, from the single-mode weights)
         return cfg, ck, {**info, "init_shared": True}
     if "model" in given and src_model is not None and cfg.model != src_model:
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")

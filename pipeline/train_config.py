@@ -64,8 +64,8 @@ class TrainConfig:
         except ValueError as e:
             raise InputError("--model", str(e)) from None
         over = {f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None}
-        if self.init is None and (self.modes, self.mode_kind) != (None, None):
-            over["init"] = NO_INIT  # the preset's starting weights are for its own (single-mode) head
+        # --modes / --mode-kind keep the preset's starting weights: a multi-modal head starts new on the
+        # single-mode network's encoder, interaction and decoder (``pipeline.train.shared_init``)
         try:
             return replace(base, **over)
         except ValueError as e:  # TrainRecipe names the field first: "optimizer 'sgd': expected one of ..."

@@ -73,8 +73,8 @@ def test_fine_tune_from_pretrained_and_export_weights(us101_windows, tmp_path):
 
 def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_path):
     """x-track-ctx's recipe starts from the shipped model: `xtrack train` with neither --model nor --init
-    fine-tunes it; `--init none`, every other preset and the recommended preset with another head (--modes)
-    start from random weights."""
+    fine-tunes it (with another head, --modes, its network with new heads); `--init none` and every other
+    preset start from random weights."""
     from xtrack.pipeline.train import TrainConfig, _init_source
 
     shipped_hash = io.hash_file(PRETRAINED_DIR / "best.pt")
@@ -82,10 +82,13 @@ def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_p
     assert cfg.init == "pretrained" and info == {"init": "pretrained", "init_checkpoint": shipped_hash}
     ref, got = load_model("pretrained").state_dict(), model_from_checkpoint(ck).state_dict()
     assert ref.keys() == got.keys() and all(torch.equal(v, got[k]) for k, v in ref.items())
-    for c in (TrainConfig(init="none"), TrainConfig(model="x-track"), TrainConfig(model="x-track-ctx-gat"),
-              TrainConfig(modes=6), TrainConfig(mode_kind="maneuver", modes=6)):
+    for c in (TrainConfig(init="none"), TrainConfig(model="x-track"), TrainConfig(model="x-track-ctx-gat")):
         c2, ck2, info2 = _init_source(c, set())
         assert (c2.init, ck2, info2) == ("none", None, {}), c
+    # another head (--modes, as the -mm / -man presets): the shipped network with new heads
+    for c in (TrainConfig(modes=6), TrainConfig(mode_kind="maneuver", modes=6)):
+        c2, ck2, info2 = _init_source(c, set())
+        assert c2.init == "pretrained" and ck2 is not None and info2["init_shared"] is True, c
     run, scratch = tmp_path / "run", tmp_path / "scratch"
     res = RUNNER.invoke(app, ["train", str(us101_windows), "--epochs", "1", "--out", str(run)])
     assert res.exit_code == 0, res.output
