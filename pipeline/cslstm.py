@@ -375,8 +375,12 @@ def split_group(rec: dict) -> str:
 
 
 def read_job(path: str | Path, job: Job, columns: list[str]) -> pl.DataFrame:
+    """The rows of a job's recordings (``columns``); a NaN / inf (a table edited after xtrack wrote it) is
+    refused naming the file, the column and the row, for balance and export-mat alike."""
     parts = [read_recording(path, r, columns) for r in job.recordings]
-    return pl.concat(parts) if len(parts) > 1 else parts[0]
+    df = pl.concat(parts) if len(parts) > 1 else parts[0]
+    io.refuse_non_finite(df, path, ident=(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME))
+    return df
 
 
 def split_rules(path: Path, recs: dict[str, dict], shares: tuple[float, float, float]) -> dict[str, object]:

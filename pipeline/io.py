@@ -835,14 +835,14 @@ def manifest_first(folder: str | Path, stage: str, files) -> Iterator[Path]:
     old = man.read_bytes() if man.is_file() and not man.is_symlink() else None
     before = {f: _node_identity(folder / f) for f in files}
     folder.mkdir(parents=True, exist_ok=True)
-    write_manifest(folder, stage, files)
     try:
+        write_manifest(folder, stage, files)  # (it too may fail: an input changed, a full disk)
         yield folder
     except BaseException:
         if all(_node_identity(folder / f) == before[f] for f in files):  # nothing of ours was written
             with contextlib.suppress(OSError):
                 if old is None:
-                    man.unlink()
+                    man.unlink(missing_ok=True)
                 else:
                     with atomic_path(man) as tmp:
                         tmp.write_bytes(old)

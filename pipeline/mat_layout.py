@@ -238,6 +238,7 @@ def read(path: str | Path) -> MatFile:
     import scipy.io
 
     path = Path(path)
+    _check_expanded_size(path)
     try:
         d = scipy.io.loadmat(path)
     except NotImplementedError:
@@ -260,6 +261,8 @@ def read(path: str | Path) -> MatFile:
     ints = traj[:, [DS, VEH, FRAME, LANE, LAT, LON, *range(GRID0, N_COLS)]]
     if (ints != np.round(ints)).any():
         raise InputError(path, "traj ids, frames, lanes, maneuvers and grid ids must be whole numbers")
+    if (np.abs(ints) > ID_MAX).any():
+        raise InputError(path, f"traj ids, frames, lanes and grid ids must be below 2^31 (found {np.abs(ints).max():.3g})")
     if traj.size and ((traj[:, [DS, VEH]] < 1).any() or (traj[:, GRID0:] < 0).any()):
         raise InputError(path, "traj dsId / vehicle ids must be >= 1 and grid ids >= 0")
     if not np.isin(traj[:, LAT], (1, 2, 3)).all():
@@ -269,21 +272,108 @@ def read(path: str | Path) -> MatFile:
     tracks = _cells(path, d[TRACKS], TRACKS, 3)
     for k, a in tracks.items():
         f = a[:, 0]
-        if (f != np.round(f)).any() or (f < 0).any():
-            raise InputError(path, f"tracks{{{k[0]},{k[1]}}}: frames must be whole numbers >= 0")
+        if (f != np.round(f)).any() or (f < 0).any() or (f > ID_MAX).any():
+            raise InputError(path, f"tracks{{{k[0]},{k[1]}}}: frames must be whole numbers from 0 to 2^31 - 1")
     _check_samples(path, traj, tracks)
-    meta = {}
-    if META in d:
-        try:
-            meta = json.loads(str(np.asarray(d[META]).reshape(-1)[0]))
-        except (ValueError, IndexError):
-            raise InputError(path, "'xtrack' is not the JSON xtrack writes") from None
+    meta = _checked_meta(path, d[META]) if META in d else {}
     extra = _cells(path, d[EXTRA_TRACKS], EXTRA_TRACKS, EXTRA_ROWS) if EXTRA_TRACKS in d else {}
     for k, a in extra.items():
         if k not in tracks or len(a) != len(tracks[k]):
             raise InputError(path, f"xtrack_tracks{{{k[0]},{k[1]}}} does not match tracks")
-    vehicles = np.asarray(d[VEHICLES], np.float64).reshape(-1, 4) if VEHICLES in d else None
+        lane = a[:, 0]
+        if (lane != np.round(lane)).any() or (np.abs(lane) > ID_MAX).any():
+            raise InputError(path, f"xtrack_tracks{{{k[0]},{k[1]}}}: lane ids must be whole numbers below 2^31")
+    vehicles = _checked_vehicles(path, d[VEHICLES]) if VEHICLES in d else None
     return MatFile(traj, tracks, extra, vehicles, meta)
+
+
+#: the largest id, frame or lane a file may hold: they become Int32 / Int64 columns and index arrays, and a
+#: float64 cast to an integer past its range wraps silently
+ID_MAX = 2**31 - 1
+
+
+def _checked_meta(path: Path, raw) -> dict:
+    """The ``xtrack`` variable's JSON, the fields the reader uses checked (a file is input: anyone can make
+    one)."""
+    try:
+        meta = json.loads(str(np.asarray(raw).reshape(-1)[0]))
+    except (ValueError, IndexError):
+        raise InputError(path, "'xtrack' is not the JSON xtrack writes") from None
+    rate = meta.get("rate_hz", 1.0) if isinstance(meta, dict) else None
+    datasets = meta.get("datasets", []) if isinstance(meta, dict) else None
+    ok = (isinstance(rate, (int, float)) and not isinstance(rate, bool) and isinstance(datasets, list)
+          and all(isinstance(x, dict) and isinstance(x.get("ds_id"), int) and not isinstance(x["ds_id"], bool)
+                  and 1 <= x["ds_id"] <= ID_MAX for x in datasets))
+    if not ok:
+        raise InputError(path, "'xtrack' is not the JSON xtrack writes (an object with a numeric rate_hz and "
+                               "datasets with whole ds_id)")
+    return meta
+
+
+def _checked_vehicles(path: Path, raw) -> np.ndarray:
+    """``xtrack_vehicles`` (V, 4) float64: dsId, vehicle id >= 1, source track id, class index, all whole."""
+    from xtrack.pipeline.schema import VEHICLE_CLASSES
+
+    a = np.asarray(raw)
+    if a.dtype.kind not in "fiu" or a.ndim != 2 or (a.size and a.shape[1] != 4):
+        raise InputError(path, "'xtrack_vehicles' is not a V x 4 numeric matrix (dsId, vehicle id, track id, class)")
+    a = a.astype(np.float64).reshape(-1, 4)
+    if not np.isfinite(a).all() or (a != np.round(a)).any() or (np.abs(a) > ID_MAX).any():
+        raise InputError(path, "'xtrack_vehicles' must hold whole numbers below 2^31")
+    if (a[:, :2] < 1).any() or (a[:, 3] < 0).any() or (a[:, 3] >= len(VEHICLE_CLASSES)).any():
+        raise InputError(path, f"'xtrack_vehicles': dsId and vehicle ids must be >= 1 and classes 0 to "
+                               f"{len(VEHICLE_CLASSES) - 1}")
+    return a
+
+
+_MI_COMPRESSED = 15
+#: memory a loaded file takes per byte of its variables: scipy's arrays, their float64 copies and the frames
+_LOAD_FACTOR = 3
+
+
+def _check_expanded_size(path: Path) -> None:
+    """Refuse (InputError, before anything is allocated) a level-5 file whose variables expand to more than
+    the memory available for reading it: a compressed variable can expand a thousandfold (a 26 MB file
+    standing for 25 GB), and scipy inflates each whole. The compressed variables are inflated here in
+    bounded pieces, counted and thrown away, stopping as soon as the count passes the bound. Files of other
+    versions (v4, v7.3) are left to scipy (v4 is never compressed; v7.3 is refused by ``read``)."""
+    import zlib
+
+    from xtrack.pipeline import io
+
+    cap = io.memory_available() / _LOAD_FACTOR
+    total = 0
+    try:
+        with open(path, "rb") as f:
+            head = f.read(128)
+            if len(head) < 128 or head[126:128] not in (b"IM", b"MI") or head[124:126] not in (b"\x00\x01", b"\x01\x00"):
+                return
+            order = "<" if head[126:128] == b"IM" else ">"
+            while (tag := f.read(8)) and len(tag) == 8:
+                kind, n = struct.unpack(order + "II", tag)
+                if kind != _MI_COMPRESSED:
+                    total += n
+                    f.seek(n + (-n % 8), 1)
+                else:
+                    z, left = zlib.decompressobj(), n
+                    while left > 0 and total <= cap:
+                        buf = f.read(min(1 << 20, left))
+                        if not buf:
+                            break
+                        left -= len(buf)
+                        while buf and total <= cap:
+                            total += len(z.decompress(buf, 1 << 24))
+                            buf = z.unconsumed_tail
+                        if z.eof:
+                            break
+                    f.seek(left, 1)
+                if total > cap:
+                    break
+    except (OSError, zlib.error, struct.error):
+        return  # damaged: scipy says how, below
+    if total > cap:
+        io.check_memory(path, total * _LOAD_FACTOR, "reading this .mat file (its variables expand to at least "
+                                                    f"{total / 2**30:.1f} GiB)")
 
 
 def _check_samples(path: Path, traj: np.ndarray, tracks: dict[tuple[int, int], np.ndarray]) -> None:

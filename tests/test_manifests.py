@@ -162,18 +162,21 @@ def test_a_file_output_that_is_not_ours_is_not_removed(tmp_path, capsys):
 
 
 def test_stage_names_match_their_manifest_rules():
-    """Every file name the stages list in their manifests is one of their own by ``io.MANIFEST_RULES``."""
+    """Every file name the stages list in their manifests is one of their own by ``io.MANIFEST_RULES``, and
+    every directory-writing stage has rules."""
     from xtrack.pipeline.evaluate import REPORT_FILES
+    from xtrack.pipeline.export.mat import OUT_FILES as MAT_FILES
     from xtrack.pipeline.sim.config import SimConfig
     from xtrack.pipeline.sim.run import output_paths
     from xtrack.pipeline.train import RUN_FILES as TRAIN_FILES
 
-    names = {"train": list(TRAIN_FILES), "evaluate": list(REPORT_FILES),
+    names = {"train": list(TRAIN_FILES), "evaluate": list(REPORT_FILES), "export-mat": list(MAT_FILES),
              "simulate": [p.name for fmt in ("highd", "sumo") for d in (2, 3)
                           for p in output_paths(SimConfig(recording_id=7), Path("x"), fmt, d)]}
     for stage, files in names.items():
         for f in files:
             assert io.name_problem(f) is None and io._rule(stage, f) is not None, (stage, f)
+    assert set(names) == set(io.MANIFEST_RULES)
 
 
 def test_crafted_report_manifest_is_refused_and_deletes_nothing(stage_artifacts, tmp_path):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -144,22 +145,49 @@ def _finish(w: MatWriter, region, split: str, parts: list[tuple[np.ndarray, np.n
     return {"samples": region.n_rows, "vehicles": len(vehicles), "datasets": int(np.unique(vehicles[:, 0]).size)}
 
 
+def _sample_set(scenarios: Path, smeta: dict) -> tuple[dict, dict]:
+    """(protocol, config) of a cslstm scenarios table's metadata, each field export-mat reads checked: the
+    metadata is input (a file edited elsewhere may hold anything there), so a wrong one is one line."""
+    proto = smeta.get("protocol")
+    if smeta.get("stage") != "balance" or not isinstance(proto, dict) or proto.get("name") != schema.PROTOCOL_CSLSTM:
+        raise InputError(scenarios, "not a cslstm sample set: make it with `xtrack balance TABLE --protocol cslstm`")
+    cfg = smeta.get("config") or {}
+
+    def number(v, lo: float, whole: bool = False) -> bool:
+        return (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= lo
+                and (not whole or v == int(v)) and abs(v) < 1 << 31)
+
+    def dataset(d) -> bool:
+        return (isinstance(d, dict) and number(d.get("ds_id"), 1, True) and number(d.get("carriageway"), 0, True)
+                and isinstance(d.get("recordings"), list) and all(isinstance(r, str) for r in d["recordings"]))
+
+    checks = (("protocol rate_hz", number(proto.get("rate_hz"), 1e-9)),
+              ("protocol datasets", isinstance(proto.get("datasets"), list) and all(map(dataset, proto["datasets"]))),
+              ("config history_s", number(cfg.get("history_s"), 1e-9)),
+              ("config future_s", number(cfg.get("future_s"), 1e-9)),
+              ("config max_lane", number(cfg.get("max_lane", 0), 0, True)),
+              ("config split", isinstance(cfg.get("split"), list) and len(cfg["split"]) == 3
+               and all(number(v, 0) for v in cfg["split"])))
+    for what, ok in checks:
+        if not ok:
+            raise InputError(scenarios, f"its xtrack metadata {what} is missing or not what balance --protocol "
+                                        "cslstm writes (damaged, or edited)")
+    return proto, cfg
+
+
 def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, workers: int = 1) -> dict:
     """Write ``out``/{TrainSet,ValSet,TestSet}.mat from a cslstm sample set; returns {split: counts} and the
     loader arguments. ``out`` must be absent, empty or an earlier export (``io.MANIFEST``)."""
     table, scenarios, out = Path(table), Path(scenarios), Path(out)
     io.check_output(out, STAGE, "export folder", kind="dir", files=OUT_FILES, inputs=[table, scenarios])
     smeta = io.read_meta(scenarios)
-    proto = smeta.get("protocol") or {}
-    if smeta.get("stage") != "balance" or proto.get("name") != schema.PROTOCOL_CSLSTM:
-        raise InputError(scenarios, "not a cslstm sample set: make it with `xtrack balance TABLE --protocol cslstm`")
+    proto, cfg = _sample_set(scenarios, smeta)
     scen, _ = io.read_parquet(scenarios, required=_SCEN_COLS, what="cslstm scenarios table")
     if smeta.get("inputs", {}).get("derived") != io.hash_file(table):
         raise InputError(table, f"not the table {scenarios.name} was made from (content hash differs)")
     meta = io.read_meta(table)
     recs = meta.get("recordings") or {}
     io.check_columns(table, [*NEEDED, schema.WIDTH_M, schema.VEHICLE_CLASS], "tracks / derived table")
-    cfg = smeta["config"]
     st = Steps.at(float(proto["rate_hz"]), cfg["history_s"], cfg["future_s"], scenarios)
     jobs = jobs_of(recs, table)
     ds_by = {(tuple(d["recordings"]), d["carriageway"]): d["ds_id"] for d in proto["datasets"]}
@@ -175,10 +203,10 @@ def export_mat(table: str | Path, scenarios: str | Path, out: str | Path, worker
                           "of the travel direction in the source frame)",
                  "datasets": proto["datasets"], "max_lane": int(cfg.get("max_lane", 0))}
     n_split = {s: scen.filter(pl.col(schema.SPLIT) == s).height for s in FILES}
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_manifest(out, STAGE, OUT_FILES)
     counts = {}
-    with contextlib.ExitStack() as stack:
+    # the manifest first (created with the folder), taken back with the folder when the export fails before
+    # a file was renamed into place: exit 2 leaves nothing written
+    with io.manifest_first(out, STAGE, OUT_FILES), contextlib.ExitStack() as stack:
         # the three files at once: each job's samples go straight to their rows of each file's traj (column-major,
         # so a job's block is one run per column); only the tracks (3 numbers per row) wait for the end
         writers, regions, rows_done = {}, {}, dict.fromkeys(FILES, 0)
