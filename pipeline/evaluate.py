@@ -639,17 +639,16 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
               "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
               file=sys.stderr)
     md = render_markdown(report)
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_manifest(out, STAGE, REPORT_FILES)
-    with io.atomic_path(out / METRICS_JSON) as tmp:
-        tmp.write_text(json.dumps(report, indent=2) + "\n")
-    with io.atomic_path(out / METRICS_MD) as tmp:
-        tmp.write_text(md)
-    with io.atomic_path(out / PLOT) as tmp:
-        plot_rmse(report, tmp)
-    if any(m.get("reliability") for m in report["models"]):
-        with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
-            plot_reliability(report, tmp)
-    else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
-        (out / RELIABILITY_PLOT).unlink(missing_ok=True)
+    with io.manifest_first(out, STAGE, REPORT_FILES):  # a failure before the first file: no folder left
+        with io.atomic_path(out / METRICS_JSON) as tmp:
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+        with io.atomic_path(out / METRICS_MD) as tmp:
+            tmp.write_text(md)
+        with io.atomic_path(out / PLOT) as tmp:
+            plot_rmse(report, tmp)
+        if any(m.get("reliability") for m in report["models"]):
+            with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
+                plot_reliability(report, tmp)
+        else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
+            (out / RELIABILITY_PLOT).unlink(missing_ok=True)
     return report, md

@@ -224,3 +224,13 @@ def test_export_folder_manifest_entries_outside_or_foreign_are_refused(cs, tmp_p
     io.remove_written(out)
     assert (victims / "rel.txt").read_text() == "relative\n" and (victims / "abs.txt").read_text() == "absolute\n"
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]  # the three .mat files and the manifest went
+
+
+# ----------------------------------------------------------------------------------------------------
+# 13. same inputs, same bytes, whatever the number of workers
+def test_export_mat_writes_the_same_bytes_with_two_workers(cs, tmp_path):
+    out = tmp_path / "mat"
+    res = runner.invoke(app, ["export-mat", str(cs["derived"]), str(cs["scen"]), "--out", str(out), "-j", "2"])
+    assert res.exit_code == 0, res.output
+    for name in ("TrainSet.mat", "ValSet.mat", "TestSet.mat"):
+        assert (out / name).read_bytes() == (cs["mat"] / name).read_bytes(), name

@@ -205,11 +205,30 @@ def _backwards_mcap(tmp: Path) -> Path:
     return out
 
 
+def _backwards_mat(tmp: Path) -> Path:
+    """A CS-LSTM .mat (issue 25's reader) whose second vehicle lists frames 0..39 with 20 and 21 swapped."""
+    import numpy as np
+    import scipy.io
+
+    row = np.zeros((1, 47))
+    row[0, :8] = [1, 1, 31, 6, 100, 1, 1, 1]
+    f = np.arange(40.0)
+    back = f.copy()
+    back[[20, 21]] = back[[21, 20]]
+    cells = np.empty((1, 2), dtype=object)
+    cells[0, 0] = np.stack([f, np.full(40, 6.0), 4 * f])
+    cells[0, 1] = np.stack([back, np.full(40, 18.0), 4 * back])
+    p = tmp / "TrainSet.mat"
+    scipy.io.savemat(p, {"traj": row, "tracks": cells})
+    return p
+
+
 @pytest.mark.parametrize("fmt,make", [
     ("highd", _backwards_highd), ("ngsim", lambda t: _backwards_ngsim(t, False)),
     ("ngsim", lambda t: _backwards_ngsim(t, True)), ("sumo", lambda t: _backwards_sumo(t, False)),
     ("sumo", lambda t: _backwards_sumo(t, True)), ("commonroad", _backwards_commonroad), ("mcap", _backwards_mcap),
-], ids=["highd", "ngsim_text", "ngsim_csv", "sumo_xml", "sumo_parquet", "commonroad", "mcap"])
+    ("cslstm-mat", _backwards_mat),
+], ids=["highd", "ngsim_text", "ngsim_csv", "sumo_xml", "sumo_parquet", "commonroad", "mcap", "cslstm_mat"])
 def test_frames_that_go_backwards_are_refused_by_every_reader(fmt, make, tmp_path):
     src = make(tmp_path)
     out = tmp_path / "tracks.parquet"
@@ -484,6 +503,8 @@ def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artif
     assert any(g in problem for g in gone) if how == "delete" else "changed" in problem, line
     written = [] if not out.exists() else [p.name for p in out.iterdir()] if out.is_dir() else [out.name]
     assert not [w for w in written if w in ("out.parquet", "best.pt", "last.pt", "metrics.json", "metrics.md")]
+    if stage != "train":  # (train's run directory holds its config from the start: what a resume reads)
+        assert not out.exists(), written
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -106,11 +106,6 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
         raise InputError(unit, f"xtrack metadata gives a frame rate of {rate}")
     datasets = {int(d["ds_id"]): d for d in mf.meta.get("datasets", [])}
     vehicles = {} if mf.vehicles is None else {(int(r[0]), int(r[1])): r for r in mf.vehicles}
-    for k, a in mf.tracks.items():
-        if a.shape[0] > 1 and (np.diff(a[:, 0]) <= 0).any():
-            i = int(np.flatnonzero(np.diff(a[:, 0]) <= 0)[0])
-            raise InputError(unit, f"tracks{{{k[0]},{k[1]}}}: frame {int(a[i + 1, 0])} follows frame {int(a[i, 0])} "
-                                   "(frames must increase)")
     for ds in sorted({k[0] for k in mf.tracks}):
         keys = sorted(k for k in mf.tracks if k[0] == ds)
         geo = np.concatenate([mf.tracks[k] for k in keys])  # (R, 3) frame, X, Y
@@ -142,7 +137,7 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
         }).with_columns(
             *(pl.lit(None, dtype=pl.Float64).alias(c) for c in (S.VX_MPS, S.VY_MPS, S.AX_MPS2, S.AY_MPS2)),
             pl.lit(math.pi / 2).alias(S.DRIVING_DIR_RAD),
-        ).sort(S.TRACK_ID, S.FRAME)
+        )  # in file order (each cell's frames as the file lists them): the dispatcher's check sees them so
         df = find_neighbours(df.with_columns(pl.col(S.Y_M).alias(LON_M), pl.col(S.LANE_ID).alias(LANE_RANK),
                                              pl.lit(0).alias(CARRIAGEWAY)))
         attrs = {"ds_id": ds, "split": split, "file": unit.name}
