@@ -1058,3 +1058,28 @@ def test_crafted_stage_metadata_numbers_are_one_line(which, key, value, stage_ar
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output
     _one_line(res.stderr)
+
+
+def test_every_numeric_simulation_setting_is_bounded(tmp_path):
+    """Property over SimConfig's fields (a field added later included): every number has bounds in
+    ``config.BOUNDS``, and a ``--config`` giving any of them a value above, below, NaN, inf, a word or null is
+    refused before anything runs, naming the setting."""
+    import dataclasses
+    import math
+
+    from xtrack.pipeline.sim.config import BOUNDS, SimConfig
+
+    numeric = [f.name for f in dataclasses.fields(SimConfig) if f.type in ("int", "float", int, float)]
+    assert sorted(numeric) == sorted(BOUNDS)
+    rng = random.Random(27)
+    for k, (name, (lo, hi)) in enumerate(sorted(BOUNDS.items())):
+        above = hi + max(1, abs(hi)) if isinstance(hi, int) else hi * 10 + 1
+        below = lo - max(1, abs(lo)) if isinstance(lo, int) else lo - abs(lo) - 1
+        for value in rng.sample([above, below, float("nan"), math.inf, "fast", None], 2):
+            d = tmp_path / f"{k}_{value}"
+            d.mkdir()
+            cfg = _sim_record(d, **{name: value})
+            res = runner.invoke(app, ["simulate", "--config", str(cfg), "--out", str(d / "sim")])
+            assert res.exit_code == 2, (name, value, res.output)
+            assert name in _one_line(res.stderr), (name, value)
+            assert not (d / "sim").exists()

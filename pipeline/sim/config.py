@@ -235,11 +235,16 @@ class SimConfig:
         extra = sorted(set(d) - set(known))
         if extra:
             raise InputError(path, f"unknown simulation setting {extra[0]!r}")
+        typed = {}
+        for k, v in d.items():
+            try:
+                typed[k] = _typed(known[k], v)
+            except (TypeError, ValueError, OverflowError):
+                raise InputError(path, f"simulation setting {k} must be a {known[k]}, got {v!r}") from None
         try:
-            cfg = cls(**{k: _typed(known[k], v) for k, v in d.items()})
+            return cls(**typed)
         except (TypeError, ValueError) as e:
             raise InputError(path, f"bad simulation setting: {e}") from None
-        return cfg
 
 
 def _typed(type_name: str, value):
