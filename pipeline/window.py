@@ -83,6 +83,9 @@ OPTIONAL = [schema.LANE_OFFSET_M]
 SCEN_NEEDED = [schema.SCENARIO_ID, schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MANEUVER,
                schema.SPLIT]
 CHUNK = 8192  # scenarios per vectorised block: bounds memory at ~100 MB per block
+#: bytes a block holds at least per value of its windows' arrays (one float64 copy; the check it serves
+#: refuses geometry that is off by orders of magnitude, so it errs low rather than refuse a real run)
+_BLOCK_BYTES_PER_VALUE = 8
 
 
 @dataclass(frozen=True)
@@ -354,6 +357,12 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
         raise InputError(scenarios, f"scenarios reference recording(s) not in {derived.name}: "
                                     f"{', '.join(missing[:5])}")
     t_hist, t_fut = steps(bcfg["history_s"], bcfg["future_s"], cfg.rate_hz)
+    # a block of windows in memory at a time (per worker): refuse geometry that cannot fit (a scenarios
+    # table whose metadata asks for 1e300 s of history) before any array is made
+    per_window = sum(math.prod(s) for s in array_shapes(t_hist, t_fut).values()) * _BLOCK_BYTES_PER_VALUE
+    block = min(CHUNK, sc.group_by(schema.RECORDING_ID).len()["len"].max() or 0)
+    io.check_memory(scenarios, per_window * block * max(1, workers),
+                    f"windows of {t_hist:.3g} history and {t_fut:.3g} future steps (history_s / future_s)")
     protocol = bcfg.get("protocol", schema.PROTOCOL_PAPER)
     short = protocol == schema.PROTOCOL_CSLSTM
     sc = sc.sort(schema.SCENARIO_ID)

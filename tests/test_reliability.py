@@ -1083,3 +1083,24 @@ def test_every_numeric_simulation_setting_is_bounded(tmp_path):
             assert res.exit_code == 2, (name, value, res.output)
             assert name in _one_line(res.stderr), (name, value)
             assert not (d / "sim").exists()
+
+
+@pytest.mark.parametrize("key,value", [("config.history_s", 1e300), ("config.future_s", 1e300),
+                                       ("config.history_s", 1e7)])
+def test_window_refuses_a_geometry_beyond_memory_before_making_arrays(key, value, stage_artifacts, tmp_path):
+    """A scenarios table whose metadata asks for absurd horizons: one line (the memory estimate), no file."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    src = stage_artifacts["scenarios"]
+    md = dict(pq.read_metadata(src).metadata)
+    m = json.loads(md[b"xtrack"])
+    m["config"][key.split(".")[1]] = value
+    md[b"xtrack"] = json.dumps(m).encode()
+    scen = tmp_path / "scenarios.parquet"
+    pq.write_table(pq.read_table(src).replace_schema_metadata(md), scen)
+    out = tmp_path / "w.parquet"
+    res = runner.invoke(app, ["window", str(stage_artifacts["derived"]), str(scen), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "needs about" in _one_line(res.stderr) and not out.exists()
