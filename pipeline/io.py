@@ -440,11 +440,16 @@ def read_meta(path: str | Path) -> dict:
     return _checked_meta(path, raw)
 
 
-#: numbers the stages read back from an artifact's metadata (or its ``config``): (type, lower bound)
-_META_NUMBERS: dict[str, tuple[type | tuple[type, ...], float]] = {
-    "t_hist": (int, 1), "t_fut": (int, 1), "layers": (int, 1), "heads": (int, 1), "slots": (int, 1),
-    "dt_s": ((int, float), 1e-9), "rate_hz": ((int, float), 1e-9), "history_s": ((int, float), 1e-9),
-    "future_s": ((int, float), 1e-9), "stride_s": ((int, float), 1e-9), "segment_s": ((int, float), 1e-9),
+_RATE_LO, _RATE_HI = schema.FRAME_RATE_RANGE_HZ
+#: numbers the stages read back from an artifact's metadata (or its ``config``): (type, lower bound, upper
+#: bound); a model step's rate and duration within the frame rates every source is held to
+_META_NUMBERS: dict[str, tuple[type | tuple[type, ...], float, float]] = {
+    "t_hist": (int, 1, math.inf), "t_fut": (int, 1, math.inf), "layers": (int, 1, math.inf),
+    "heads": (int, 1, math.inf), "slots": (int, 1, math.inf),
+    "dt_s": ((int, float), (1 - 1e-9) / _RATE_HI, (1 + 1e-9) / _RATE_LO),
+    "rate_hz": ((int, float), _RATE_LO * (1 - 1e-9), _RATE_HI * (1 + 1e-9)),
+    "history_s": ((int, float), 1e-9, math.inf), "future_s": ((int, float), 1e-9, math.inf),
+    "stride_s": ((int, float), 1e-9, math.inf), "segment_s": ((int, float), 1e-9, math.inf),
 }
 
 
@@ -463,17 +468,19 @@ def _checked_meta(path: Path, raw: bytes) -> dict:
             raise InputError(path, f"its xtrack metadata {key!r} is a {type(meta[key]).__name__}, expected a "
                                    f"{types.__name__} (damaged, or not written by xtrack)")
     for where, d in (("", meta), ("config ", meta.get("config") or {})):
-        for key, (kind, lo) in _META_NUMBERS.items():
+        for key, (kind, lo, hi) in _META_NUMBERS.items():
             if key not in d:
                 continue
             v = d[key]
-            ok = not isinstance(v, bool) and isinstance(v, kind) and (kind is int or math.isfinite(v)) and v >= lo
+            ok = (not isinstance(v, bool) and isinstance(v, kind) and (kind is int or math.isfinite(v))
+                  and lo <= v <= hi)
             if not ok:
+                within = f">= {lo:g}" if hi == math.inf else f"in {lo:.4g}..{hi:.4g}"
                 raise InputError(path, f"its xtrack metadata {where}{key!r} is {v!r}, expected a "
-                                       f"{'whole' if kind is int else 'finite'} number >= {lo:g} (damaged, or not "
+                                       f"{'whole' if kind is int else 'finite'} number {within} (damaged, or not "
                                        "written by xtrack)")
     shapes = meta.get("array_shapes")
-    if shapes is not None and not (isinstance(shapes, dict) and all(
+    if "array_shapes" in meta and not (isinstance(shapes, dict) and all(
             isinstance(v, list) and all(isinstance(n, int) and not isinstance(n, bool) and 0 < n < 1 << 31 for n in v)
             for v in shapes.values())):
         raise InputError(path, "its xtrack metadata 'array_shapes' is not a map of shapes (damaged, or not written "

@@ -1035,6 +1035,8 @@ def test_huge_durations_and_rates_are_one_line(args, opt, stage_artifacts, tmp_p
 @pytest.mark.parametrize("which,key,value", [("scenarios", "config.history_s", "3"), ("scenarios", "config.future_s", None),
                                              ("windows", "t_fut", "25"), ("windows", "dt_s", float("nan")),
                                              ("windows", "array_shapes", {"hist_traj": ["S", 16]}),
+                                             ("windows", "array_shapes", None), ("windows", "dt_s", 1e300),
+                                             ("windows", "rate_hz", 0.001), ("cv", "dt_s", 3600.0),
                                              ("cv", "t_fut", -4)])
 def test_crafted_stage_metadata_numbers_are_one_line(which, key, value, stage_artifacts, tmp_path):
     import json
