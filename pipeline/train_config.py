@@ -15,6 +15,9 @@ DEFAULT_MODEL = "x-track-ctx"
 RECIPE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrainRecipe))
 #: the most modes a multi-modal head may have (each is a full kinematic rollout)
 MAX_MODES = 64
+#: the largest learning rate, weight decay or gradient clip accepted (orders beyond any useful value, far
+#: inside float32: 1e300 overflowed into a torch RuntimeError)
+OPTIMISER_MAX = 1e6
 
 
 @dataclass(frozen=True)
@@ -124,10 +127,14 @@ class TrainConfig:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
         check_int(c.seed, "--seed", 0, SEED_MAX)
+        # the optimiser's numbers become float32 state: finite and far inside its range (3.4e38)
+        for opt, val in (("--lr", c.lr), ("--weight-decay", c.weight_decay), ("--grad-clip", c.grad_clip)):
+            check_at_most(val, opt, OPTIMISER_MAX)
         if c.max_minutes is not None:
             check_at_most(c.max_minutes, "--max-minutes", 1e7, " min")
         for opt, val in (("--epochs", c.epochs), ("--batch-size", c.batch_size), ("--patience", c.patience),
-                         ("--min-val-windows", c.min_val_windows), ("--min-epoch-steps", c.min_epoch_steps)):
+                         ("--min-val-windows", c.min_val_windows), ("--min-epoch-steps", c.min_epoch_steps),
+                         ("--epoch-steps", c.epoch_steps)):
             check_int(val, opt, 0, COUNT_MAX)
         if c.modes is not None:
             check_int(c.modes, "--modes", 1, MAX_MODES)
