@@ -18,6 +18,8 @@ MAX_MODES = 64
 #: the largest learning rate, weight decay or gradient clip accepted (orders beyond any useful value, far
 #: inside float32: 1e300 overflowed into a torch RuntimeError)
 OPTIMISER_MAX = 1e6
+#: the most processes `train --nproc` starts on one machine (2^70 was accepted and never started)
+MAX_NPROC = 1024
 
 
 @dataclass(frozen=True)
@@ -161,6 +163,7 @@ class TrainRuntime:
             raise InputError("--precision", f"{self.precision!r}: expected one of {', '.join(PRECISIONS)}")
         if self.nproc < 1:
             raise InputError("--nproc", f"out of range: {self.nproc}")
+        check_int(self.nproc, "--nproc", 1, MAX_NPROC)
         return self
 
 

@@ -368,6 +368,7 @@ def test_huge_seeds_and_unknown_optimiser_are_one_line(stage_artifacts, tmp_path
         (["train", a["windows"], "--weight-decay", "1e300", "--out", str(tmp_path / "r5")], "--weight-decay"),
         (["train", a["windows"], "--grad-clip", "1e39", "--out", str(tmp_path / "r6")], "--grad-clip"),
         (["train", a["windows"], "--epoch-steps", HUGE, "--out", str(tmp_path / "r7")], "--epoch-steps"),
+        (["train", a["windows"], "--nproc", HUGE, "--out", str(tmp_path / "r8")], "--nproc"),
         (["balance", a["derived"], "--seed", HUGE, "--out", str(tmp_path / "s.parquet")], "--seed"),
         (["balance", a["derived"], "--folds", HUGE, "--out", str(tmp_path / "s.parquet")], "--folds"),
         (["simulate", "--seed", str(2**31), "--out", str(tmp_path / "sim")], "--seed"),
