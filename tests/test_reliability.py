@@ -205,11 +205,30 @@ def _backwards_mcap(tmp: Path) -> Path:
     return out
 
 
+def _backwards_mat(tmp: Path) -> Path:
+    """A CS-LSTM .mat (issue 25's reader) whose second vehicle lists frames 0..39 with 20 and 21 swapped."""
+    import numpy as np
+    import scipy.io
+
+    row = np.zeros((1, 47))
+    row[0, :8] = [1, 1, 31, 6, 100, 1, 1, 1]
+    f = np.arange(40.0)
+    back = f.copy()
+    back[[20, 21]] = back[[21, 20]]
+    cells = np.empty((1, 2), dtype=object)
+    cells[0, 0] = np.stack([f, np.full(40, 6.0), 4 * f])
+    cells[0, 1] = np.stack([back, np.full(40, 18.0), 4 * back])
+    p = tmp / "TrainSet.mat"
+    scipy.io.savemat(p, {"traj": row, "tracks": cells})
+    return p
+
+
 @pytest.mark.parametrize("fmt,make", [
     ("highd", _backwards_highd), ("ngsim", lambda t: _backwards_ngsim(t, False)),
     ("ngsim", lambda t: _backwards_ngsim(t, True)), ("sumo", lambda t: _backwards_sumo(t, False)),
     ("sumo", lambda t: _backwards_sumo(t, True)), ("commonroad", _backwards_commonroad), ("mcap", _backwards_mcap),
-], ids=["highd", "ngsim_text", "ngsim_csv", "sumo_xml", "sumo_parquet", "commonroad", "mcap"])
+    ("cslstm-mat", _backwards_mat),
+], ids=["highd", "ngsim_text", "ngsim_csv", "sumo_xml", "sumo_parquet", "commonroad", "mcap", "cslstm_mat"])
 def test_frames_that_go_backwards_are_refused_by_every_reader(fmt, make, tmp_path):
     src = make(tmp_path)
     out = tmp_path / "tracks.parquet"
@@ -345,6 +364,11 @@ def test_huge_seeds_and_unknown_optimiser_are_one_line(stage_artifacts, tmp_path
         (["train", a["windows"], "--seed", HUGE, "--out", str(tmp_path / "r1")], "--seed"),
         (["train", a["windows"], "--optimizer", "sgd", "--out", str(tmp_path / "r2")], "--optimizer"),
         (["train", a["windows"], "--epochs", HUGE, "--out", str(tmp_path / "r3")], "--epochs"),
+        (["train", a["windows"], "--lr", "1e300", "--out", str(tmp_path / "r4")], "--lr"),
+        (["train", a["windows"], "--weight-decay", "1e300", "--out", str(tmp_path / "r5")], "--weight-decay"),
+        (["train", a["windows"], "--grad-clip", "1e39", "--out", str(tmp_path / "r6")], "--grad-clip"),
+        (["train", a["windows"], "--epoch-steps", HUGE, "--out", str(tmp_path / "r7")], "--epoch-steps"),
+        (["train", a["windows"], "--nproc", HUGE, "--out", str(tmp_path / "r8")], "--nproc"),
         (["balance", a["derived"], "--seed", HUGE, "--out", str(tmp_path / "s.parquet")], "--seed"),
         (["balance", a["derived"], "--folds", HUGE, "--out", str(tmp_path / "s.parquet")], "--folds"),
         (["simulate", "--seed", str(2**31), "--out", str(tmp_path / "sim")], "--seed"),
@@ -484,6 +508,8 @@ def test_input_changed_while_a_stage_runs_writes_nothing(stage, how, stage_artif
     assert any(g in problem for g in gone) if how == "delete" else "changed" in problem, line
     written = [] if not out.exists() else [p.name for p in out.iterdir()] if out.is_dir() else [out.name]
     assert not [w for w in written if w in ("out.parquet", "best.pt", "last.pt", "metrics.json", "metrics.md")]
+    if stage != "train":  # (train's run directory holds its config from the start: what a resume reads)
+        assert not out.exists(), written
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1014,6 +1040,8 @@ def test_huge_durations_and_rates_are_one_line(args, opt, stage_artifacts, tmp_p
 @pytest.mark.parametrize("which,key,value", [("scenarios", "config.history_s", "3"), ("scenarios", "config.future_s", None),
                                              ("windows", "t_fut", "25"), ("windows", "dt_s", float("nan")),
                                              ("windows", "array_shapes", {"hist_traj": ["S", 16]}),
+                                             ("windows", "array_shapes", None), ("windows", "dt_s", 1e300),
+                                             ("windows", "rate_hz", 0.001), ("cv", "dt_s", 3600.0),
                                              ("cv", "t_fut", -4)])
 def test_crafted_stage_metadata_numbers_are_one_line(which, key, value, stage_artifacts, tmp_path):
     import json
@@ -1037,3 +1065,49 @@ def test_crafted_stage_metadata_numbers_are_one_line(which, key, value, stage_ar
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output
     _one_line(res.stderr)
+
+
+def test_every_numeric_simulation_setting_is_bounded(tmp_path):
+    """Property over SimConfig's fields (a field added later included): every number has bounds in
+    ``config.BOUNDS``, and a ``--config`` giving any of them a value above, below, NaN, inf, a word or null is
+    refused before anything runs, naming the setting."""
+    import dataclasses
+    import math
+
+    from xtrack.pipeline.sim.config import BOUNDS, SimConfig
+
+    numeric = [f.name for f in dataclasses.fields(SimConfig) if f.type in ("int", "float", int, float)]
+    assert sorted(numeric) == sorted(BOUNDS)
+    rng = random.Random(27)
+    for k, (name, (lo, hi)) in enumerate(sorted(BOUNDS.items())):
+        above = hi + max(1, abs(hi)) if isinstance(hi, int) else hi * 10 + 1
+        below = lo - max(1, abs(lo)) if isinstance(lo, int) else lo - abs(lo) - 1
+        for value in rng.sample([above, below, float("nan"), math.inf, "fast", None], 2):
+            d = tmp_path / f"{k}_{value}"
+            d.mkdir()
+            cfg = _sim_record(d, **{name: value})
+            res = runner.invoke(app, ["simulate", "--config", str(cfg), "--out", str(d / "sim")])
+            assert res.exit_code == 2, (name, value, res.output)
+            assert name in _one_line(res.stderr), (name, value)
+            assert not (d / "sim").exists()
+
+
+@pytest.mark.parametrize("key,value", [("config.history_s", 1e300), ("config.future_s", 1e300),
+                                       ("config.history_s", 1e7)])
+def test_window_refuses_a_geometry_beyond_memory_before_making_arrays(key, value, stage_artifacts, tmp_path):
+    """A scenarios table whose metadata asks for absurd horizons: one line (the memory estimate), no file."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    src = stage_artifacts["scenarios"]
+    md = dict(pq.read_metadata(src).metadata)
+    m = json.loads(md[b"xtrack"])
+    m["config"][key.split(".")[1]] = value
+    md[b"xtrack"] = json.dumps(m).encode()
+    scen = tmp_path / "scenarios.parquet"
+    pq.write_table(pq.read_table(src).replace_schema_metadata(md), scen)
+    out = tmp_path / "w.parquet"
+    res = runner.invoke(app, ["window", str(stage_artifacts["derived"]), str(scen), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "needs about" in _one_line(res.stderr) and not out.exists()
