@@ -11,11 +11,12 @@ Invalid slots have no edges: they get exactly 0 attention and cannot influence t
 Layer 1 updates every node; layer 2 is only needed at the targets, so it runs bipartite (all nodes ->
 targets). Then ``Linear + LeakyReLU(0.1)`` gives the interaction feature of the target.
 
-Two numerically identical paths:
-    * ``torch_geometric.nn.GATConv`` message passing (used whenever gradients are recorded: training);
-    * a dense (B, S) star attention reading the same GATConv parameters (used under no_grad /
-      inference_mode, where PyG's scatter overhead dominates small batches). ``tests/test_interaction.py``
-      checks they agree.
+Two numerically identical paths over the same ``GATConv`` parameters:
+    * a dense (B, S) star attention (the default, for training and inference: on star graphs of at most 9
+      nodes PyG's edge gathers and scatters cost more than the dense products; measured 3.3 -> 1.x ms for a
+      training step's forward and backward at batch 32, see docs/benchmarks.md);
+    * ``torch_geometric.nn.GATConv`` message passing (``dense=False``), the reference.
+``tests/test_interaction.py`` checks that outputs, attention and gradients agree.
 """
 
 from __future__ import annotations
@@ -42,28 +43,32 @@ def star_edges(slot_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, in
     return e1, e2, int(src_t.numel())
 
 
-def _dense_star(conv: GATConv, xs: torch.Tensor, xd: torch.Tensor, valid: torch.Tensor):
-    """GATConv restricted to star graphs, dense. xs (B, S, F) source nodes (slot 0 = self loop), xd (B, F)
-    the targets, valid (B, S). Returns (target out (B, H*C), alpha (B, S, H), transformed sources (B, S, H, C))."""
+def _dense_star(conv: GATConv, xs: torch.Tensor, valid: torch.Tensor):
+    """GATConv restricted to star graphs, dense. xs (B, S, F) source nodes (slot 0 = the target, its own
+    self loop), valid (B, S). Returns (target out (B, H*C), alpha (B, S, H), transformed sources (B, S, H, C)).
+
+    GATConv's ``lin`` has no bias, so the target's transform is the slot-0 row of the sources'; the
+    attention-weighted sum is a broadcast product and a sum over slots (cheaper than einsum's set-up at
+    these sizes)."""
     B, S, _ = xs.shape
     H, C = conv.heads, conv.out_channels
     ps = conv.lin(xs).view(B, S, H, C)
-    pd = conv.lin(xd).view(B, H, C)
     a_s = (ps * conv.att_src).sum(-1)  # (B, S, H)
-    a_d = (pd * conv.att_dst.view(1, H, C)).sum(-1)  # (B, H)
+    a_d = (ps[:, 0] * conv.att_dst.view(1, H, C)).sum(-1)  # (B, H)
     e = F.leaky_relu(a_s + a_d[:, None], conv.negative_slope)
     e = e.masked_fill(~valid[:, :, None], float("-inf"))
     alpha = torch.softmax(e, dim=1)
-    out = torch.einsum("bsh,bshc->bhc", alpha, ps).reshape(B, H * C) + conv.bias
+    out = (alpha[..., None] * ps).sum(1).reshape(B, H * C) + conv.bias
     return out, alpha, ps
 
 
 class StarGAT(nn.Module):
-    """forward(h (B, S, in_size) per-slot encodings, slot_valid (B, S), dense: bool | None) ->
+    """forward(h (B, S, in_size) per-slot encodings, slot_valid (B, S), dense: bool = True) ->
     (interaction feature of the target (B, out_size), [alpha_1 (B, S, H), alpha_2 (B, S, H)]).
 
     alpha_l[b, s, k] is head k's attention of target b on slot s in layer l (slot 0 = self loop, invalid
-    slots exactly 0); it sums to 1 over s. ``dense=None`` picks the dense path iff gradients are off.
+    slots exactly 0); it sums to 1 over s. ``dense=False`` runs torch-geometric's message passing instead
+    (the reference the dense path is tested against).
     """
 
     def __init__(self, in_size: int, channels: int = 16, heads: int = 4, out_size: int = 64,
@@ -74,9 +79,7 @@ class StarGAT(nn.Module):
         self.conv2 = GATConv(heads * channels, channels, heads=heads, concat=True, add_self_loops=False)
         self.out = nn.Linear(heads * channels, out_size)
 
-    def forward(self, h: torch.Tensor, slot_valid: torch.Tensor, dense: bool | None = None):
-        if dense is None:
-            dense = not torch.is_grad_enabled()
+    def forward(self, h: torch.Tensor, slot_valid: torch.Tensor, dense: bool = True):
         return self._forward_dense(h, slot_valid) if dense else self._forward_pyg(h, slot_valid)
 
     def _forward_pyg(self, h: torch.Tensor, slot_valid: torch.Tensor):
@@ -95,9 +98,9 @@ class StarGAT(nn.Module):
 
     def _forward_dense(self, h: torch.Tensor, slot_valid: torch.Tensor):
         B, S, _ = h.shape
-        t1, a1, p1 = _dense_star(self.conv1, h, h[:, 0], slot_valid)
+        t1, a1, p1 = _dense_star(self.conv1, h, slot_valid)
         # Neighbours only have their self loop (alpha = 1): output = own transform + bias. Slot 0 = target.
         y1 = torch.cat((t1[:, None], p1[:, 1:].reshape(B, S - 1, -1) + self.conv1.bias), 1)
         y1 = F.leaky_relu(y1, self.negative_slope)
-        t2, a2, _ = _dense_star(self.conv2, y1, y1[:, 0], slot_valid)
+        t2, a2, _ = _dense_star(self.conv2, y1, slot_valid)
         return F.leaky_relu(self.out(t2), self.negative_slope), [a1, a2]

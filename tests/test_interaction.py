@@ -70,12 +70,20 @@ def test_dense_equals_gatconv():
         gat.conv1.bias.normal_()
         gat.conv2.bias.normal_()
     h, valid = _scene(B=32, seed=3)
+    h.requires_grad_(True)
+    w = torch.randn(32, 16)
     out_p, att_p = gat(h, valid, dense=False)
     out_d, att_d = gat(h, valid, dense=True)
     assert (out_p - out_d).abs().max().item() < 1e-5
     for a, b in zip(att_p, att_d):
         assert (a - b).abs().max().item() < 1e-6
-    with torch.inference_mode():  # auto: dense under inference mode, same result
+    # training runs the dense path: its gradients are GATConv's (inputs and every parameter)
+    params = [h, *gat.parameters()]
+    g_p = torch.autograd.grad((out_p * w).sum() + att_p[1][:, 1:].sum(), params)
+    g_d = torch.autograd.grad((out_d * w).sum() + att_d[1][:, 1:].sum(), params)
+    for a, b in zip(g_p, g_d):
+        assert (a - b).abs().max().item() < 1e-5 * (1.0 + a.abs().max().item())
+    with torch.inference_mode():  # the default is the dense path, with or without gradients
         out_auto, _ = gat(h, valid)
     assert (out_auto - out_p).abs().max().item() < 1e-5
 

@@ -6,8 +6,9 @@ The weights do not come from torch's initialisers (they may change between torch
 parameter and buffer is filled from numpy's seeded generator (:func:`fill_weights`). The inputs are
 ``synthetic_batch`` windows. Recorded per preset:
 
-* eval-mode outputs (xy, controls, attention) of 12 windows together, of the first window alone (the
-  batch-1 path) and xy of every 5th of 160 windows (the large-batch inference paths: the fused sLSTM from 256 encoder
+* eval-mode outputs (xy, controls, attention; the controls and attention, not only positions dominated by
+  the constant-velocity start, are what makes the comparison sensitive) of 12 windows together, of the first window alone (the
+  batch-1 path) and xy and controls of every 5th of 160 windows (the large-batch inference paths: the fused sLSTM from 256 encoder
   rows, the decoder loop from 128 windows);
 * the training loss of 12 windows in train mode (dropout off) and, per parameter, its gradient's norm,
   its projection on a fixed random direction and its first 8 entries.
@@ -70,7 +71,7 @@ def record(name: str) -> dict[str, torch.Tensor]:
     with torch.inference_mode():
         rec |= {f"eval12.{k}": v for k, v in _outputs(model(small)).items()}
         rec |= {f"eval1.{k}": v for k, v in _outputs(model(small.index(slice(0, 1)))).items()}
-        rec["eval160.xy"] = model(big).xy[::5].clone()  # every 5th window: a smaller file
+        rec |= {f"eval160.{k}": v[::5] for k, v in _outputs(model(big)).items() if k in ("xy", "controls")}
     model.train()
     for m in model.modules():
         if isinstance(m, nn.Dropout):

@@ -131,3 +131,46 @@ def test_fused_inference_path_equals_the_training_path(forget_gate, sequence):
     assert torch.allclose(last, last_ref, atol=1e-5)
     if sequence:
         assert torch.allclose(seq, seq_ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("forget_gate", ["sigmoid", "exp"])
+@pytest.mark.parametrize(("steps", "sequence"), [(None, True), (None, False), (7, True), (7, False)])
+def test_training_path_gradients_equal_autograd_through_the_general_path(forget_gate, steps, sequence):
+    """Training (gradients on, CPU, float32) runs the hand-written backward of ``_NormalisedCPU``; outputs
+    and every gradient must be autograd's through the plain-op general path."""
+    torch.manual_seed(5)
+    cell = SLSTM(5, 16, num_heads=4, forget_gate=forget_gate)
+    with torch.no_grad():
+        for p in cell.parameters():
+            p.normal_(0.0, 0.7)
+    x = torch.randn(6, 1 if steps else 9, 5, requires_grad=True)
+    w_last = torch.randn(16)
+    outs = []
+    for run in (lambda: cell(x, steps=steps, sequence=sequence), lambda: cell._general(x, steps, sequence)):
+        seq, last = run()
+        loss = (last * w_last).sum() + (seq.square().sum() if sequence else 0.0)
+        outs.append((seq, last, torch.autograd.grad(loss, [x, *cell.parameters()])))
+    (seq_f, last_f, g_f), (seq_g, last_g, g_g) = outs
+    assert (last_f - last_g).abs().max().item() < 1e-6
+    if sequence:
+        assert (seq_f - seq_g).abs().max().item() < 1e-6
+    for a, b in zip(g_f, g_g):
+        assert (a - b).abs().max().item() < 1e-5 * (1.0 + b.abs().max().item())
+
+
+@pytest.mark.parametrize("forget_gate", ["sigmoid", "exp"])
+def test_training_path_passes_gradcheck_in_float64(forget_gate):
+    from xtrack.model.slstm import _NormalisedCPU
+
+    torch.manual_seed(6)
+    w = torch.randn(3, 2 * 4 * 4, dtype=torch.float64, requires_grad=True) * 0.7
+    b = torch.randn(2 * 4 * 4, dtype=torch.float64, requires_grad=True)
+    r = torch.randn(2, 4, 16, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(3, 4, 3, dtype=torch.float64, requires_grad=True)
+    x1 = torch.randn(3, 1, 3, dtype=torch.float64, requires_grad=True)
+    sig = forget_gate == "sigmoid"
+    for args, steps, seq in (((x, w, b, r), 4, True), ((x, w, b, r), 4, False), ((x1, w, b, r), 5, True)):
+        def f(*a, steps=steps, seq=seq):
+            return _NormalisedCPU.apply(*a, 2, sig, steps, seq)[0 if seq else 1]
+
+        assert torch.autograd.gradcheck(f, args, fast_mode=True)

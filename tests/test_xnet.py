@@ -115,7 +115,8 @@ def test_deterministic(batch):
 
 
 def test_inference_path_matches_training_path(batch):
-    """Under inference_mode the GAT runs its dense path; the prediction must not change."""
+    """Under inference_mode the encoders and decoders take their no-grad paths (fused sLSTM, decoder loop);
+    the prediction must not change."""
     torch.manual_seed(5)
     for name in ("x-track", "x-track-lstm-slstm"):
         model = build(PRESETS[name])
