@@ -1,9 +1,10 @@
 """One model-speed measurement of one source tree (run by ``bench/compare.py``; not meant to be run by hand).
 
 Runs in a fresh process whose import path holds only the tree under test (``--root``): the tree's own
-registry builds the preset, the batch comes from a file (the same tensors for every tree), and the training
-step is defined here, once, so that every tree is timed doing the same work:
-zero_grad, forward, the model's own loss, backward, optional gradient clipping, optimiser step.
+registry builds the preset and its ``make_optimizer`` the optimiser (plain Adam / AdamW for trees without
+one), the batch comes from a file (the same tensors for every tree), and the training step is defined
+here, once, so that every tree is timed doing the same work: zero_grad, forward, the model's own loss,
+backward, optional gradient clipping, optimiser step.
 
 Prints one JSON object: per measurement the best wall time and the best CPU time (process CPU seconds,
 all threads) over the timed repetitions, and the module file the registry came from (so the caller can
@@ -82,7 +83,10 @@ def main() -> None:
     model = registry.build_model(registry.preset(args.preset))
     train_b = rows(args.train_batch)
     model.fit_normalization(train_b)
-    opt = _optimizer(model, args.optimizer, args.lr, args.weight_decay)
+    # the tree's own optimiser construction where it has one (how ``xtrack train`` of that tree steps);
+    # trees from before model.training.make_optimizer trained with plain torch.optim.Adam
+    make = getattr(importlib.import_module(f"{pkg}.training"), "make_optimizer", _optimizer)
+    opt = make(model, args.optimizer, args.lr, args.weight_decay)
     params = [p for p in model.parameters() if p.requires_grad]
 
     def step():

@@ -122,3 +122,41 @@ def run_rnn(rnn: nn.RNNBase, x: torch.Tensor):
         with torch.autocast("cpu", enabled=False):
             return rnn(x.float())
     return rnn(x)
+
+
+#: from this many sequences on, :func:`lstm_repeated` runs its own loop under no_grad (measured faster than
+#: nn.LSTM, which recomputes the repeated input's projection at every step; below it nn.LSTM's oneDNN
+#: kernel wins on per-call overhead)
+REPEATED_LOOP_MIN_BATCH = 128
+
+
+def lstm_repeated(rnn: nn.LSTM, ctx: torch.Tensor, steps: int) -> torch.Tensor:
+    """``rnn`` (a one-layer batch-first ``nn.LSTM``) fed the same input ``ctx`` (B, C) at each of ``steps``
+    steps from a zero state: its output (B, steps, H).
+
+    Under no_grad with at least ``REPEATED_LOOP_MIN_BATCH`` rows (inputs of the weights' dtype, no autocast) the
+    input projection is computed once instead of at every step, and each step is one matmul, one sigmoid
+    over all four gates (the cell input's tanh as 2 sigmoid(2g) - 1, the factor 2 in a copy of the weights)
+    and three element-wise updates; otherwise nn.LSTM on the expanded input (``run_rnn``). Same weights,
+    same result to float rounding (tests/test_xnet.py)."""
+    if (torch.is_grad_enabled() or ctx.shape[0] < REPEATED_LOOP_MIN_BATCH
+            or ctx.dtype != rnn.weight_hh_l0.dtype or torch.is_autocast_enabled(ctx.device.type)):
+        return run_rnn(rnn, ctx[:, None, :].expand(-1, steps, -1))[0]
+    H = rnn.hidden_size
+    # gate rows (i, f, g, o) -> (i, f, o, 2g): one sigmoid call covers them all
+    order = torch.tensor((0, 1, 3, 2), device=ctx.device)
+    scale = ctx.new_tensor((1.0, 1.0, 1.0, 2.0)).view(4, 1, 1)
+    w_ih = (rnn.weight_ih_l0.view(4, H, -1).index_select(0, order) * scale).view(4 * H, -1)
+    w_hh = (rnn.weight_hh_l0.view(4, H, -1).index_select(0, order) * scale).view(4 * H, H)
+    bias = ((rnn.bias_ih_l0 + rnn.bias_hh_l0).view(4, H, 1).index_select(0, order) * scale).view(4 * H)
+    gx = torch.addmm(bias, ctx, w_ih.t())  # (B, 4H), the same at every step
+    w_hh_t = w_hh.t()
+    out = ctx.new_empty(ctx.shape[0], steps, H)
+    h = c = None
+    for t in range(steps):
+        s = torch.sigmoid(gx) if h is None else torch.addmm(gx, h, w_hh_t).sigmoid_()
+        i, f, o, g = s.split(H, 1)
+        g = g.mul_(2.0).sub_(1.0)  # tanh of the cell input
+        c = i * g if c is None else torch.addcmul(f * c, i, g)
+        h = torch.mul(o, torch.tanh(c), out=out[:, t])
+    return out

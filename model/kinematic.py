@@ -32,19 +32,21 @@ def rollout(controls: torch.Tensor, init_state: torch.Tensor, dt: float) -> tupl
     controls: (B, T_f, 2) a_lon m/s^2, yaw rate rad/s applied over each step.
     init_state: (B, 4) x m, y m, speed m/s, heading rad (local) at t0.
     returns xy (B, T_f, 2) m at steps 1..T_f, states (B, T_f, 2) speed m/s and heading rad at steps 1..T_f.
+
+    The update above regrouped, with P = v dt + a dt^2 / 2 and Q = psi_dot v dt^2 / 2 (the state at k-1):
+    dx = cos(psi) P - sin(psi) Q, dy = sin(psi) P + cos(psi) Q; speed and heading are one cumulative sum
+    of both controls. About half the element-wise ops of the term-by-term form (what a batch-1 forward
+    pass spends here is per-op overhead); the same values to float rounding.
     """
-    a, w = controls[..., 0], controls[..., 1]  # (B, T_f)
-    x0, y0, v0, psi0 = init_state.unbind(-1)
-    v = v0[:, None] + torch.cumsum(a, 1) * dt  # v_k
-    psi = psi0[:, None] + torch.cumsum(w, 1) * dt  # psi_k
-    v_prev = v - a * dt  # v_{k-1}: exclusive cumsum without a concat
-    psi_prev = psi - w * dt
+    a, w = controls.unbind(-1)  # (B, T_f)
+    states = init_state[:, None, 2:] + torch.cumsum(controls, 1) * dt  # (B, T_f, 2): v_k, psi_k
+    v_prev, psi_prev = (states - controls * dt).unbind(-1)  # the state at k-1: exclusive cumsum, no concat
     cos, sin = torch.cos(psi_prev), torch.sin(psi_prev)
     half_dt2 = 0.5 * dt * dt
-    dx = v_prev * cos * dt + (a * cos - w * v_prev * sin) * half_dt2
-    dy = v_prev * sin * dt + (a * sin + w * v_prev * cos) * half_dt2
-    xy = torch.stack((x0[:, None] + torch.cumsum(dx, 1), y0[:, None] + torch.cumsum(dy, 1)), -1)
-    return xy, torch.stack((v, psi), -1)
+    p = torch.add(v_prev * dt, a, alpha=half_dt2)
+    q = w * v_prev * half_dt2
+    d = torch.stack((torch.addcmul(cos * p, sin, q, value=-1.0), torch.addcmul(sin * p, cos, q)), -1)
+    return init_state[:, None, :2] + torch.cumsum(d, 1), states
 
 
 class KinematicLayer(nn.Module):

@@ -78,15 +78,21 @@ def epoch_order(maneuver: torch.Tensor, sampling: str, seed: int, epoch: int, pa
 
 def make_optimizer(model: torch.nn.Module, kind: str, lr: float, weight_decay: float) -> torch.optim.Optimizer:
     """Adam (L2 ``weight_decay``) or AdamW (decoupled); AdamW leaves biases and 1-d parameters (norm gains,
-    embeddings' scales) undecayed, as is usual."""
+    embeddings' scales) undecayed, as is usual.
+
+    The update runs as torch's fused kernel (one pass over all parameters; the same update as the
+    per-parameter loop to float rounding, deterministic): x-track's 21 parameter tensors 1.13 -> 0.32 ms
+    per step, x-track-ctx's 49 3.18 -> 0.71 ms (1 CPU thread, docs/benchmarks.md)."""
     params = [p for p in model.parameters() if p.requires_grad]
+    fused = {"fused": True} if params and all(p.device.type in ("cpu", "cuda") and p.is_floating_point()
+                                              for p in params) else {}
     if kind == "adam":
-        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, **fused)
     if kind == "adamw":
         decay = [p for p in params if p.ndim >= 2]
         rest = [p for p in params if p.ndim < 2]
         return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
-                                  {"params": rest, "weight_decay": 0.0}], lr=lr)
+                                  {"params": rest, "weight_decay": 0.0}], lr=lr, **fused)
     raise ValueError(f"optimizer {kind!r}: expected adam or adamw")
 
 

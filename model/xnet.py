@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, TrajectoryModel, run_rnn
+from xtrack.model.base import ModelOutput, TrajectoryModel, lstm_repeated, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
@@ -130,36 +130,12 @@ class _LSTM(nn.Module):
         super().__init__()
         self.rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
 
-    #: from this batch size on, inference with a repeated input uses the loop below (measured faster)
-    LOOP_MIN_BATCH = 128
-
     def forward(self, x: torch.Tensor, steps: int | None = None, sequence: bool = True):
-        if steps is not None and not torch.is_grad_enabled() and x.shape[0] >= self.LOOP_MIN_BATCH:
-            return self._repeated_loop(x[:, 0], steps)
-        if steps is not None:
-            x = x.expand(-1, steps, -1)
+        if steps is not None:  # the decoder's repeated context (its projection once, in no-grad batches)
+            h_seq = lstm_repeated(self.rnn, x[:, 0], steps)
+            return h_seq, h_seq[:, -1]
         h_seq, (h_n, _) = run_rnn(self.rnn, x)
         return h_seq, h_n[0]
-
-    def _repeated_loop(self, ctx: torch.Tensor, steps: int):
-        """Same LSTM (same weights, PyTorch gate order i, f, g, o) for an input repeated ``steps`` times,
-        ctx (B, F): the input projection is computed once instead of per step (nn.LSTM redoes it T times).
-        Used without autograd only; at B = 1024 it is 20-40 % faster than nn.LSTM on 2 CPU cores."""
-        rnn = self.rnn
-        H = rnn.hidden_size
-        gx = torch.addmm(rnn.bias_ih_l0 + rnn.bias_hh_l0, ctx, rnn.weight_ih_l0.t())  # (B, 4H)
-        whh = rnn.weight_hh_l0.t()
-        B = ctx.shape[0]
-        h = ctx.new_zeros(B, H)
-        c = ctx.new_zeros(B, H)
-        out = ctx.new_empty(B, steps, H)
-        for t in range(steps):
-            g = torch.addmm(gx, h, whh)
-            i_f = torch.sigmoid(g[:, : 2 * H])
-            c = torch.addcmul(i_f[:, H:] * c, i_f[:, :H], torch.tanh(g[:, 2 * H : 3 * H]))
-            h = torch.sigmoid(g[:, 3 * H :]) * torch.tanh(c)
-            out[:, t] = h
-        return out, h
 
 
 def _rnn(kind: str, input_size: int, hidden_size: int, cfg: XNetConfig) -> nn.Module:

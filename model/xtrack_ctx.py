@@ -56,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, TrajectoryModel, run_rnn
+from xtrack.model.base import ModelOutput, TrajectoryModel, lstm_repeated, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
@@ -143,20 +143,18 @@ RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
 
 def context_features(batch: WindowBatch) -> torch.Tensor:
     """(B, S, T_h, 15) scaled input features (module docstring), zero where ``hist_mask`` is False."""
-    m = batch.hist_mask  # (B, S, T_h)
-    x, y, v, a = batch.hist_traj.unbind(-1)  # (B, S, T_h) each
-    h = batch.hist_heading
-    vx, vy = v * torch.cos(h), v * torch.sin(h)
-    x0, y0 = batch.init_state[:, 0, None, None], batch.init_state[:, 1, None, None]
-    yaw = batch.hist_kin[..., 1]
-    known = batch.hist_lane_known.to(x.dtype)
-    size = batch.slot_size[:, :, None, :].expand(-1, -1, x.shape[2], -1)
-    feats = torch.stack([
-        x - x0, y - y0, x - x[:, :1], y - y[:, :1], vx, vy, vx - vx[:, :1], vy - vy[:, :1], a, yaw,
-        batch.hist_lane_offset * known, known, size[..., 0], size[..., 1], m.to(x.dtype),
+    traj = batch.hist_traj  # (B, S, T_h, 4): x, y, v, a_lon
+    m = batch.hist_mask[..., None].to(traj.dtype)  # (B, S, T_h, 1)
+    xy = traj[..., :2]
+    vxy = torch.view_as_real(torch.polar(traj[..., 2], batch.hist_heading))  # v (cos h, sin h)
+    known = batch.hist_lane_known[..., None].to(traj.dtype)
+    # feature pairs computed together (one op per pair: a batch-1 forward pays per op, not per element)
+    feats = torch.cat([
+        xy - batch.init_state[:, None, None, :2], xy - xy[:, :1], vxy, vxy - vxy[:, :1], traj[..., 3:],
+        batch.hist_kin[..., 1:], batch.hist_lane_offset[..., None] * known, known,
+        batch.slot_size[:, :, None, :].expand(-1, -1, traj.shape[2], -1), m,
     ], -1)
-    scales = feats.new_tensor(FEATURE_SCALES)
-    return feats / scales * m[..., None].to(x.dtype)
+    return feats / feats.new_tensor(FEATURE_SCALES) * m
 
 
 class _TargetAttention(nn.Module):
@@ -182,12 +180,15 @@ class _TargetAttention(nn.Module):
         B, S, Hs = kv.shape
         K, dk = self.heads, self.dk
         qh = self.q(q).view(B, K, dk)
-        kh = (self.k(kv) + self.edge_k(edge)).view(B, S, K, dk)
-        vh = (self.v(kv) + self.edge_v(edge)).view(B, S, K, dk)
-        logits = torch.einsum("bkd,bskd->bsk", qh, kh) / dk**0.5  # (B, S, K)
+        # keys and values, each = slot encoding + edge geometry, in one matmul over [kv ; edge]
+        w = torch.cat((torch.cat((self.k.weight, self.edge_k.weight), 1),
+                       torch.cat((self.v.weight, self.edge_v.weight), 1)))  # (2 Hs, Hs + E)
+        kvh = F.linear(torch.cat((kv, edge), -1), w, torch.cat((self.k.bias, self.v.bias))).view(B, S, 2, K, dk)
+        kh, vh = kvh.unbind(2)
+        logits = (kh * qh[:, None]).sum(-1) / dk**0.5  # (B, S, K)
         logits = logits.masked_fill(~keep[:, :, None], float("-inf"))
         alpha = torch.softmax(logits, dim=1)  # over slots; slot 0 is always kept
-        att = torch.einsum("bsk,bskd->bkd", alpha, vh).reshape(B, Hs)
+        att = (alpha[..., None] * vh).sum(1).reshape(B, Hs)
         q = self.norm(q + self.drop(self.out(att)))
         q = self.norm2(q + self.drop(self.ff(q)))
         return q, alpha
@@ -240,7 +241,8 @@ class XTrackCtx(TrajectoryModel):
         self.inp = nn.Linear(N_FEATURES, E)
         self.role = nn.Embedding(N_SLOTS, E)
         if cfg.encoder == "lstm":
-            self.encoder = nn.LSTM(E, H, batch_first=True)
+            # time-major (T_h, N, E): batch_first would make nn.LSTM transpose its input and output again
+            self.encoder = nn.LSTM(E, H)
         else:
             self.encoder = SLSTM(E, H, num_heads=4)
         n_layers = cfg.interaction_layers if cfg.interaction == "attention" else 0
@@ -265,13 +267,16 @@ class XTrackCtx(TrajectoryModel):
         feats = context_features(batch)
         present = batch.hist_mask.any(-1)  # (B, S)
         rows = present.reshape(B * S).nonzero().squeeze(1)
-        x = self.inp(feats.reshape(B * S, T_h, feats.shape[-1]).index_select(0, rows))
-        x = F.gelu(x + self.role.weight.repeat(B, 1).index_select(0, rows)[:, None, :])  # (N, T_h, E)
+        # time-major from the narrow features on (N_FEATURES columns are cheap to transpose); the slot's
+        # role embedding joins the projection's bias, so the (T_h, N, E) input is written once before GELU
+        xt = feats.reshape(B * S, T_h, feats.shape[-1]).index_select(0, rows).transpose(0, 1)  # (T_h, N, F)
+        bias = (self.inp.bias + self.role.weight.index_select(0, rows % S))[None]  # (1, N, E)
+        x = F.gelu(torch.baddbmm(bias, xt, self.inp.weight.t().expand(T_h, -1, -1)))  # (T_h, N, E)
         if isinstance(self.encoder, nn.LSTM):
             _, (h, _) = run_rnn(self.encoder, x)
             h = h[0]
         else:
-            _, h = self.encoder(x, sequence=False)
+            _, h = self.encoder(x.transpose(0, 1), sequence=False)
         enc = h.new_zeros(B * S, h.shape[1]).index_copy(0, rows, h).view(B, S, -1)
         return enc, feats
 
@@ -303,8 +308,9 @@ class XTrackCtx(TrajectoryModel):
 
     def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
         """ctx (B, C) -> (decoder states (B, T_f, D), raw controls (B, T_f, 2 * modes) in physical units)."""
-        dec, _ = run_rnn(self.decoder, ctx[:, None, :].expand(-1, t_fut, -1))
-        return dec, self.head(dec) * self.control_scale.repeat(self.cfg.modes)
+        dec = lstm_repeated(self.decoder, ctx, t_fut)
+        scale = self.control_scale if self.cfg.modes == 1 else self.control_scale.repeat(self.cfg.modes)
+        return dec, self.head(dec) * scale
 
     def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""

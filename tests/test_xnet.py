@@ -178,11 +178,12 @@ def test_state_dict_round_trip(batch):
 
 
 def test_lstm_decoder_loop_equals_nn_lstm():
+    from xtrack.model.base import REPEATED_LOOP_MIN_BATCH
     from xtrack.model.xnet import _LSTM
 
     torch.manual_seed(6)
     dec = _LSTM(12, 16)
-    ctx = torch.randn(_LSTM.LOOP_MIN_BATCH, 1, 12)
+    ctx = torch.randn(REPEATED_LOOP_MIN_BATCH, 1, 12)
     ref, ref_last = dec(ctx, steps=7)  # grad enabled: nn.LSTM
     with torch.no_grad():
         fast, fast_last = dec(ctx, steps=7)
