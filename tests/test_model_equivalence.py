@@ -113,6 +113,29 @@ def test_preset_computes_what_it_computed_before_the_speed_work(name, reference)
     _compare(record(name), reference[name], name)
 
 
+@pytest.mark.parametrize("name", ["x-track", "x-track-ctx"])
+def test_training_from_a_seed_is_bit_identical(name):
+    """The hand-written backward passes, fused kernels and the fused optimiser keep training deterministic:
+    two runs of 6 optimiser steps (the preset's recipe optimiser, dropout on) give identical weights."""
+    from xtrack.model.registry import recipe
+    from xtrack.model.training import make_optimizer, train_step
+
+    r = recipe(name)
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        model = build_model(preset(name))
+        batch = synthetic_batch(24, seed=4)
+        model.fit_normalization(batch)
+        opt = make_optimizer(model, r.optimizer, r.lr, r.weight_decay)
+        params = [p for p in model.parameters() if p.requires_grad]
+        model.train()
+        for k in range(6):
+            train_step(model, opt, batch.index(slice(4 * k, 4 * k + 16)), params, r.grad_clip)
+        runs.append(torch.cat([p.detach().flatten() for p in model.parameters()]))
+    assert torch.equal(runs[0], runs[1])
+
+
 def test_shipped_checkpoint_predicts_what_it_predicted_before(reference):
     from xtrack.pipeline.checkpoint import load_model
 
