@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -57,12 +56,12 @@ def ingest_cmd(
     sumo: SUMO FCD output (--fcd-output .xml or .parquet); vehicle sizes from --vtypes, lane directions from --net.
 
     mcap: mcap logs written by xtrack export-mcap.
+
+    cslstm-mat: CS-LSTM's TrainSet.mat / ValSet.mat / TestSet.mat (preprocess_data.m's or xtrack export-mat's), or
+    a directory of them; one recording per file and dsId, the file's split kept.
     """
     from xtrack.pipeline.ingest import ingest
 
     fmt = fmt.lower()
     stats = ingest(sources, fmt, out, workers=workers, location=location, vtypes=vtypes, net=net)
-    print(
-        f"ingest {fmt}: {stats['rows']} rows, {stats['tracks']} tracks, {stats['recordings']} recording(s) -> {out}",
-        file=sys.stderr,
-    )
+    typer.echo(f"{out}: {stats['rows']} rows, {stats['tracks']} tracks, {stats['recordings']} recording(s) ({fmt})")

@@ -35,7 +35,7 @@ def train_cmd(
     optimizer: Annotated[str | None, typer.Option(help=f"adam | adamw ({RECIPE})")] = None,
     weight_decay: Annotated[float | None, typer.Option(help=f"weight decay ({RECIPE})")] = None,
     grad_clip: Annotated[float | None, typer.Option(help=f"max gradient norm, 0 = off ({RECIPE})")] = None,
-    schedule: Annotated[str | None, typer.Option(help=f"constant | cosine learning rate ({RECIPE})")] = None,
+    schedule: Annotated[str | None, typer.Option(help=f"constant | cosine | exponential learning rate ({RECIPE})")] = None,
     warmup_frac: Annotated[float | None, typer.Option(help=f"share of steps of linear warm-up ({RECIPE})")] = None,
     mirror_p: Annotated[float | None, typer.Option(
         help=f"probability of mirroring a training window left<->right ({RECIPE})")] = None,
@@ -47,11 +47,18 @@ def train_cmd(
     min_epoch_steps: Annotated[int | None, typer.Option(
         help=f"optimiser steps an epoch has at least: a small train split is passed over several times per "
              f"epoch; 0 = one pass ({RECIPE})")] = None,
+    epoch_steps: Annotated[int | None, typer.Option(
+        help=f"optimiser steps of every epoch, whatever the train split's size (the budget is epochs x "
+             f"epoch-steps updates); 0 = an epoch is a pass ({RECIPE})")] = None,
+    lr_decay: Annotated[float | None, typer.Option(
+        help=f"learning-rate factor per epoch of --schedule exponential ({RECIPE})")] = None,
     ema_epochs: Annotated[float | None, typer.Option(
         help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
     device: Annotated[str | None, typer.Option(help=f"auto | cpu | cuda (default {TrainConfig.device})")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="stop cleanly after this many minutes")] = None,
+    max_minutes: Annotated[float | None, typer.Option(
+        help="wall-clock safety net: stop cleanly at a mini-batch boundary after this many minutes, say so and "
+             "record it in train_config.json (the result then depends on the machine's speed; --epochs does not)")] = None,
     precision: Annotated[str, typer.Option(
         help=f"{' | '.join(PRECISIONS)}: bf16 runs the forward pass under bfloat16 autocast")] = TrainRuntime.precision,
     nproc: Annotated[int, typer.Option(
@@ -71,7 +78,7 @@ def train_cmd(
                   "schedule": schedule, "warmup_frac": warmup_frac, "mirror_p": mirror_p, "sampling": sampling,
                   "seed": seed, "device": device, "patience": patience, "max_minutes": max_minutes,
                   "ema_epochs": ema_epochs, "min_val_windows": min_val_windows,
-                  "min_epoch_steps": min_epoch_steps}
+                  "min_epoch_steps": min_epoch_steps, "epoch_steps": epoch_steps, "lr_decay": lr_decay}
     given = {k for k, v in given_vals.items() if v is not None}
     # Unset options keep TrainConfig's own defaults (one place); ``given`` tells --resume what the user set.
     cfg = replace(TrainConfig(), **{k: given_vals[k] for k in given})
@@ -148,9 +155,13 @@ def evaluate_cmd(
     predictions: Annotated[list[Path], typer.Argument(help="one or more predictions.parquet files")],
     windows: Annotated[Path, typer.Option("--windows", help="windows.parquet with the ground truth")],
     out: Annotated[Path, typer.Option("--out", "-o", help="report directory")],
+    protocol: Annotated[str | None, typer.Option(
+        "--protocol", help="paper (the paper's tables) or cslstm (adds table L, the literature's: RMSE in m at "
+        "1..5 s over every test sample, missing future steps masked, NLL per horizon; needs windows of `balance "
+        "--protocol cslstm`) (default: the windows' own protocol)")] = None,
 ) -> None:
     """ADE, FDE and RMSE at 1..5 s (overall and per maneuver) and feasibility, one row per model."""
     from xtrack.pipeline.evaluate import evaluate
 
-    _, md = evaluate(predictions, windows, out)
+    _, md = evaluate(predictions, windows, out, protocol=None if protocol is None else protocol.lower())
     typer.echo(md)

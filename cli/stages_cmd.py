@@ -1,5 +1,7 @@
 """``xtrack derive``, ``xtrack balance``, ``xtrack window``: thin wrappers over ``pipeline.derive``,
-``pipeline.balance`` and ``pipeline.window`` (parse options, build the frozen config, call one function)."""
+``pipeline.balance`` and ``pipeline.window`` (parse options, build the frozen config, call one function).
+
+Like every command: the result (what was written) on stdout, progress and diagnostics on stderr."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import typer
 from xtrack.cli.app import app, guarded
 from xtrack.pipeline.balance import BalanceConfig, balance, parse_ratio
 from xtrack.pipeline.derive import DeriveConfig, derive
+from xtrack.pipeline.io import num_rows
 from xtrack.pipeline.window import WindowConfig, window
 
 _DERIVE, _BAL, _WIN = DeriveConfig(), BalanceConfig(), WindowConfig()
@@ -41,8 +44,9 @@ def derive_cmd(
     workers: Workers = 1,
 ) -> None:
     """Smooth positions per track segment (Savitzky-Golay) and add speed, heading, a_lon, yaw rate."""
-    derive(tracks, out, replace(_DERIVE, window_s=window_s, polyorder=polyorder, standstill_mps=standstill_mps),
-           workers=workers)
+    report = derive(tracks, out, replace(_DERIVE, window_s=window_s, polyorder=polyorder,
+                                         standstill_mps=standstill_mps), workers=workers)
+    typer.echo(f"{out}: {report['total']['rows']} rows, {report['total']['segments']} track segments")
 
 
 @app.command("balance")
@@ -66,15 +70,25 @@ def balance_cmd(
     fold: Annotated[int, typer.Option("--fold", help="With --folds: this fold is test, the next one val.")] = _BAL.fold,
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="Balance the train split too (paper) or keep every train candidate.")] = _BAL.balance_train,
+    protocol: Annotated[str, typer.Option(
+        "--protocol", help="Sample set: paper (balanced anchors, the options above) or cslstm (the literature's: "
+        "every frame with 3 s of history of every vehicle, split 70:10:20 by vehicle id (--split), CS-LSTM's "
+        "maneuver labels; for export-mat and evaluate --protocol cslstm).")] = _BAL.protocol,
+    max_lane: Annotated[int, typer.Option(
+        "--max-lane", help="cslstm: count lanes beyond this one as it (6 for NGSIM US-101, as preprocess_data.m; "
+        "0: off).")] = _BAL.max_lane,
     workers: Workers = 1,
 ) -> None:
-    """Label anchors (keep lane / lane change left / right), split leak-free by group, balance classes."""
+    """Label anchors (keep lane / lane change left / right), split leak-free by group, balance classes; or,
+    with --protocol cslstm, the literature's every-sample set."""
     cfg = BalanceConfig(
         seed=seed, stride_s=stride_s, history_s=history_s, future_s=future_s, segment_s=segment_s,
         ratio=parse_ratio(ratio, "--ratio"), balance=not no_balance, split=parse_ratio(split, "--split"),
-        folds=folds, fold=fold, balance_train=balance_train,
+        folds=folds, fold=fold, balance_train=balance_train, protocol=protocol.lower(), max_lane=max_lane,
     )
-    balance(derived, out, cfg, workers=workers)
+    counts = balance(derived, out, cfg, workers=workers)["counts"]
+    per_split = ", ".join(f"{s} {sum(counts[s].values())}" for s in counts)
+    typer.echo(f"{out}: {sum(sum(c.values()) for c in counts.values())} scenarios ({per_split})")
 
 
 class Neighbours(str, Enum):
@@ -96,3 +110,4 @@ def window_cmd(
 ) -> None:
     """Cut model-ready fixed-size windows (local frame, 9 slots, social grid) for every scenario."""
     window(derived, scenarios, out, WindowConfig(rate_hz=rate_hz, neighbours=neighbours.value), workers=workers)
+    typer.echo(f"{out}: {num_rows(out)} windows")

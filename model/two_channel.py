@@ -21,7 +21,8 @@ What the reference code does, and this module follows:
   * the loss (``maskedMSE``): mean over steps of 20 x (lateral error)^2 + 0.5 x (longitudinal error)^2 (the
     reference's x is NGSIM's lateral ``Local_X``);
   * training (``train.py``, single target): Adam lr 1e-3 (constant), batch 16, gradient norm clipped at 10,
-    50 epochs, the weights with the best validation error kept (``RECIPES["two-channel"]``).
+    50 epochs, the weights with the best validation error kept (``RECIPES["two-channel"]``: epochs of a
+    fixed number of optimiser steps).
 
 Where this code departs from the reference, and why:
   * the output parameterisation (``model.baseline_parts``): the reference's linear layer gives the
@@ -46,6 +47,7 @@ from torch_geometric.nn import GATConv
 from xtrack.model.base import ModelOutput, run_rnn
 from xtrack.model.baseline_parts import BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
+from xtrack.model.masking import masked_mean
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "two-channel"
@@ -71,9 +73,13 @@ class TwoChannelConfig:
 
 _REF = TwoChannelConfig()
 PRESETS: dict[str, TwoChannelConfig] = {ARCH: _REF, "two-channel-cv": replace(_REF, output="cv")}
-#: the reference ``train.py`` (single target): Adam lr 1e-3 constant, batch 16, clip 10, 50 epochs, best val
+#: the reference ``train.py`` (single target): Adam lr 1e-3 constant, batch 16, clip 10, 50 epochs, best val,
+#: with each epoch a fixed number of optimiser steps (``TrainRecipe.epoch_steps``): the reference's epochs
+#: pass over every frame within 13 s of a lane change of US-101's single-lane-change vehicles (its size is
+#: not published; 10^4-10^5 steps per epoch at batch 16); 40 per epoch is the 2,000 updates every learned
+#: baseline gets here (docs/results.md)
 _REF_RECIPE = TrainRecipe(epochs=50, batch_size=16, lr=1e-3, optimizer="adam", grad_clip=10.0,
-                          schedule="constant", patience=50)
+                          schedule="constant", patience=50, epoch_steps=40)
 RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _REF_RECIPE)
 
 
@@ -136,8 +142,9 @@ class TwoChannel(BaselineModel):
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """The reference's weighted MSE (m^2): mean over windows and steps of w_lon e_x^2 + w_lat e_y^2."""
         e2 = (out.xy - batch.fut_xy) ** 2
-        loss = (self.cfg.loss_weight_lon * e2[..., 0] + self.cfg.loss_weight_lat * e2[..., 1]).mean()
-        return loss, {"mse": float(e2.detach().sum(-1).mean()), "weighted_mse": float(loss.detach())}
+        m = batch.fut_mask
+        loss = masked_mean(self.cfg.loss_weight_lon * e2[..., 0] + self.cfg.loss_weight_lat * e2[..., 1], m)
+        return loss, {"mse": float(masked_mean(e2.detach().sum(-1), m)), "weighted_mse": float(loss.detach())}
 
 
 def build(cfg: TwoChannelConfig) -> TwoChannel:

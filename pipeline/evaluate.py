@@ -12,9 +12,17 @@ Report directory (written atomically)::
     metrics.md            one table per ``model.metrics.TABLES`` entry (A: RMSE at 1..5 s, B: ADE / FDE
                           overall and per maneuver, C: feasibility within / at the junction) and table D:
                           95 % bootstrap intervals and paired differences to CV
-    rmse_vs_horizon.png   RMSE against horizon, one line per model
+    rmse_vs_horizon.png   RMSE against horizon, one line per model (its palette colour, ``pipeline.palette``)
     reliability.png       reliability diagrams of the maneuver and mode probabilities (only when some model
                           gives them; the bins are in metrics.json under each model's "reliability")
+
+Protocols (``protocol``, default the windows' own): ``paper`` gives the tables above. ``cslstm`` (windows of
+``balance --protocol cslstm``: every sample, short futures masked) puts table L first, the literature's
+table as CS-LSTM's ``evaluate.py`` computes it: per horizon h = 1..5 s the RMSE over every sample whose
+step at h exists (sqrt of the masked sum of squared Euclidean errors over their count; in metres where the
+reference multiplies its feet by 0.3048), the number of those samples, and where a model gives scales the
+mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
+other table is then computed on the same windows with the missing steps left out (``model.metrics``).
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ from xtrack.model.metrics import (
     EvalInputs,
     aggregate,
     bootstrap_interval,
+    defined,
+    horizon_step,
     paired_interval,
     per_window_values,
     reliabilities,
@@ -61,6 +71,8 @@ PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MOD
 PROB_SUM_TOL = 1e-6
 #: the model every other is compared with (paired bootstrap differences)
 BASELINE_REFERENCE = "cv"
+#: below this many scored windows evaluate warns that its figures are mostly noise
+FEW_WINDOWS = 100
 #: seed of the bootstrap resampling (fixed: the same predictions give the same intervals)
 BOOTSTRAP_SEED = 0
 
@@ -75,6 +87,7 @@ def _read_predictions(paths: list[Path]) -> pl.DataFrame:
         have = set(df.columns)
         if df.height == 0:
             raise InputError(p, "predictions file has no rows")
+        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
         df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
                                              if c.name not in have]), cols + opt)
         frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
@@ -102,10 +115,13 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
                   maneuver: np.ndarray, dt_s: float, attention: torch.Tensor | None = None,
                   modes_xy: torch.Tensor | None = None, mode_prob: torch.Tensor | None = None,
                   modes_scale: torch.Tensor | None = None, maneuver_prob: torch.Tensor | None = None,
+                  fut_mask: torch.Tensor | None = None,
                   ) -> tuple[dict, dict[str, torch.Tensor]]:
     """Metrics of one model: pred_xy / true_xy (N, T_f, 2) local m (pred_xy: the most likely mode),
     init_state (N, 4), maneuver (N,) idx, attention (N, L, S, H) or None; a multi-modal model's modes_xy
-    (N, K, T_f, 2), mode_prob (N, K), modes_scale (N, K, T_f, 2) and maneuver_prob (N, C) where it gives them.
+    (N, K, T_f, 2), mode_prob (N, K), modes_scale (N, K, T_f, 2) and maneuver_prob (N, C) where it gives them;
+    fut_mask (N, T_f) the true step exists (None: every step does; else windows where a metric is undefined
+    are left out of its aggregate).
 
     Returns (the model's metrics.json entry: {"n_windows", one key path per ``model.metrics.METRICS``
     entry (e.g. "ade", "rmse": {"1s".."5s"}, "feasibility": {...}), "per_maneuver": {name: {"n", ...}},
@@ -113,21 +129,25 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
     values {metric name: (N,)} for intervals).
     """
     inputs = EvalInputs(pred_xy, true_xy, init_state, torch.as_tensor(maneuver), dt_s, attention, modes_xy,
-                        mode_prob, modes_scale, maneuver_prob)
+                        mode_prob, modes_scale, maneuver_prob, fut_mask)
     values = per_window_values(inputs)
+    skip = inputs.masked
     out: dict = {"n_windows": int(pred_xy.shape[0])}
     by_name = {m.name: m for m in METRICS}
     for name, v in values.items():
-        _set(out, by_name[name].key, aggregate(v, by_name[name].agg))
+        _set(out, by_name[name].key, aggregate(v, by_name[name].agg, skip))
     per: dict = {}
     for i, man in enumerate(schema.MANEUVERS):
         sel = torch.from_numpy(np.asarray(maneuver) == i)
         entry: dict = {"n": int(sel.sum())}
         for name, v in values.items():
             if by_name[name].per_maneuver:
-                _set(entry, by_name[name].key, aggregate(v[sel], by_name[name].agg))
+                _set(entry, by_name[name].key, aggregate(v[sel], by_name[name].agg, skip))
         per[man] = entry
     out["per_maneuver"] = per
+    if fut_mask is not None:  # samples whose step at each horizon exists (table L's counts)
+        out["n_at"] = {f"{h}s": int(fut_mask[:, horizon_step(h, dt_s)].sum()) for h in HORIZONS_S
+                       if 0 <= horizon_step(h, dt_s) < fut_mask.shape[1]}
     rel = reliabilities(inputs)
     if rel:
         out["reliability"] = rel
@@ -173,14 +193,17 @@ def _intervals(values: dict[str, dict[str, torch.Tensor]], rows: dict[str, np.nd
     for name, vals in values.items():
         entry: dict = {"intervals": {}}
         for m in METRICS:
-            if m.interval and m.name in vals:
-                entry["intervals"][m.name] = list(bootstrap_interval(vals[m.name], m.agg, seed))
+            if m.interval and m.name in vals:  # windows where the metric is undefined (a missing step) left out
+                entry["intervals"][m.name] = list(bootstrap_interval(defined(vals[m.name]), m.agg, seed))
         if ref is not None:
             common, ia, ib = np.intersect1d(rows[name], rows[ref], return_indices=True)
             entry["vs_cv"] = {}
             for m in METRICS:
                 if m.interval and m.name in vals and common.size:
                     a, b = vals[m.name][torch.from_numpy(ia)], values[ref][m.name][torch.from_numpy(ib)]
+                    both = ~(torch.isnan(a.double()) | torch.isnan(b.double()))
+                    if not bool(both.all()):  # the same truth: undefined on the same windows
+                        a, b = a[both], b[both]
                     d, lo, hi = paired_interval(a, b, m.agg, seed)
                     entry["vs_cv"][m.name] = {"diff": d, "ci": [lo, hi], "n": int(common.size)}
         out[name] = entry
@@ -197,6 +220,7 @@ def _attention(pred_path: Path, model: str, idx: pl.DataFrame, rows: np.ndarray)
     if not side.is_file():
         return None
     df, meta = read_attention(side)
+    io.refuse_non_finite(df, side, [schema.WEIGHT], ident=(*KEYS, schema.LAYER, schema.HEAD))
     if meta.get("predictions") not in (None, io.hash_file(pred_path)):
         print(f"warning: {side}: written with other predictions than {pred_path.name}; attention not evaluated",
               file=sys.stderr)
@@ -239,7 +263,37 @@ def _seed_spread(models: list[dict]) -> dict:
     return out
 
 
-def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
+def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
+    """The report's protocol: ``protocol``, or the windows' own; InputError for an unknown one, or cslstm on
+    windows of another sample set."""
+    own = meta.get("protocol", schema.PROTOCOL_PAPER)
+    protocol = own if protocol is None else protocol
+    if protocol not in schema.PROTOCOLS:
+        raise InputError("--protocol", f"unknown protocol {protocol!r}; expected one of {', '.join(schema.PROTOCOLS)}")
+    if protocol == schema.PROTOCOL_CSLSTM and own != schema.PROTOCOL_CSLSTM:
+        raise InputError(windows, "--protocol cslstm needs windows of the literature's sample set (xtrack balance "
+                                  "--protocol cslstm, then window); these are the paper's balanced windows")
+    return protocol
+
+
+def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
+    """{model: the ``time_cap`` record its run left} for the models whose training the wall-clock cap ended
+    (``pipeline.train``; carried in the predictions' metadata by ``predict``)."""
+    out = {}
+    for p in pred_paths:
+        meta = io.read_meta(p)
+        src = meta.get("source")
+        cap = src.get("time_cap") if isinstance(src, dict) else None
+        if cap and meta.get("model"):
+            out[str(meta["model"])] = cap
+    return out
+
+
+#: marks a model whose training the wall-clock cap ended, in every table of metrics.md
+TIME_CAP_MARK = " (time-capped)"
+
+
+def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
     from xtrack.pipeline.windows import load_windows
 
@@ -247,6 +301,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
     windows = Path(windows)
     if not pred_paths:
         raise InputError(None, "no predictions files given")
+    protocol = resolve_protocol(protocol, io.read_meta(windows), windows)
     preds = _read_predictions(pred_paths)
     batch, index, meta = load_windows(windows, None)
     dt_s = float(meta.get("dt_s", batch.dt_s))
@@ -300,11 +355,16 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
         modes = _mode_inputs(part, k, t_fut, path, name)
         m, values[name] = model_metrics(torch.from_numpy(xy[:, 0]).double(), batch.fut_xy[r].double(),
                                         batch.init_state[r].double(), maneuver_all[rows], dt_s, att,
-                                        modes_xy=torch.from_numpy(xy).double() if k > 1 else None, **modes)
+                                        modes_xy=torch.from_numpy(xy).double() if k > 1 else None,
+                                        fut_mask=None if batch.fut_mask is None else batch.fut_mask[r], **modes)
         models.append({"model": name, **m})
         window_sets[name] = rows
     for m in models:
         m.update(_intervals(values, window_sets, BOOTSTRAP_SEED)[m["model"]])
+    caps = _time_caps(pred_paths)
+    for m in models:
+        if m["model"] in caps:
+            m["time_cap"] = caps[m["model"]]
     spread = _seed_spread(models)
     sets = list(window_sets.values())
     same = all(len(s) == len(sets[0]) and np.array_equal(s, sets[0]) for s in sets)
@@ -313,7 +373,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path) -> dict:
         print(f"warning: models cover different window sets ({sizes}); each is evaluated on its own set, "
               "so the tables are not directly comparable", file=sys.stderr)
     return {"windows": {"file": windows.name, "hash": io.hash_file(windows)}, "dt_s": dt_s,
-            "horizons_s": list(HORIZONS_S), "same_window_set": same,
+            "horizons_s": list(HORIZONS_S), "same_window_set": same, "protocol": protocol,
             "bootstrap": {"samples": BOOTSTRAP_SAMPLES, "seed": BOOTSTRAP_SEED, "level": 0.95,
                           "reference": BASELINE_REFERENCE},
             "models": models, **({"seed_spread": spread} if spread else {})}
@@ -342,13 +402,52 @@ def _ci(v) -> str:
     return "-" if not v or any(x is None for x in v) else f"[{v[0]:.3f}, {v[1]:.3f}]"
 
 
+#: published NGSIM figures (US-101 + I-80, the standard test split of preprocess_data.m), RMSE in m at 1..5 s,
+#: quoted under table L as a reference for the CV sanity line; not computed here and not on these data
+PUBLISHED_NGSIM_RMSE_M = {
+    "cv (as re-listed by later papers)": (0.59, 1.59, 2.87, 4.44, 6.25),
+    "CS-LSTM (Deo & Trivedi 2018)": (0.61, 1.27, 2.08, 3.10, 4.37),
+}
+
+
+def render_literature(report: dict) -> str:
+    """Table L: the literature's protocol (module docstring), one row per model, CV first."""
+    ms = sorted(report["models"], key=lambda r: r["model"] != BASELINE_REFERENCE)
+    hs = report["horizons_s"]
+    nll = any(_get(r, ("nll_at", f"{h}s")) is not None for r in ms for h in hs)
+    head = ["Model", *[f"RMSE {h} s" for h in hs]] + ([f"NLL {h} s" for h in hs] if nll else [])
+    rows = []
+    for r in ms:
+        row = [r["model"], *[_fmt(_get(r, ("rmse", f"{h}s")), 2) for h in hs]]
+        if nll:
+            row += [_fmt(_get(r, ("nll_at", f"{h}s")), 2) for h in hs]
+        rows.append(row)
+    n = ms[0].get("n_at", {}) if ms else {}
+    counts = ", ".join(f"{h} s: {n[f'{h}s']}" for h in hs if f"{h}s" in n)
+    ref = "; ".join(f"{k} {' / '.join(f'{v:.2f}' for v in vals)}" for k, vals in PUBLISHED_NGSIM_RMSE_M.items())
+    title = ("## Table L: the literature's protocol (CS-LSTM / NGSIM): RMSE (m) over every sample, missing "
+             "future steps masked")
+    note = (f"Samples counted per horizon ({ms[0]['model'] if ms else '-'}): {counts or '-'}. NLL: nats of the "
+            f"position at that horizon (metres; models with scales). For reference, published on NGSIM (not "
+            f"these data): {ref}.")
+    tail = ("Tables below: the same windows, missing steps left out; the paper's own tables come from its "
+            "balanced windows (`xtrack balance` without --protocol).")
+    return f"{title}\n\n{md_table(head, rows)}\n\n{note}\n\n{tail}\n"
+
+
 def render_markdown(report: dict) -> str:
     """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
-    bootstrap intervals (table D) of the metrics that have them."""
-    ms = report["models"]
+    bootstrap intervals (table D) of the metrics that have them; under the cslstm protocol table L first."""
+    from xtrack.pipeline.train_config import time_cap_text
+
+    capped = [m for m in report["models"] if m.get("time_cap")]
+    ms = [dict(m, model=m["model"] + TIME_CAP_MARK) if m.get("time_cap") else m for m in report["models"]]
     names = [m["model"] for m in ms]
-    parts = []
+    literature = report.get("protocol") == schema.PROTOCOL_CSLSTM
+    parts = [render_literature(report)] if literature else []
     for tkey, (title, layout) in TABLES.items():
+        if tkey == "L":  # rendered by render_literature
+            continue
         mets = [m for m in METRICS if m.table == tkey and any(_get(r, m.key) is not None for r in ms)]
         if not mets:
             continue
@@ -399,30 +498,82 @@ def render_markdown(report: dict) -> str:
         parts.append(f"## Table F: spread over training seeds (each seed scored on the same windows)\n\n"
                      f"{md_table(head, rows)}\n")
     note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
+    note += "".join(f"\n**Warning:** {m['model']}{TIME_CAP_MARK}: {time_cap_text(m['time_cap'])}.\n" for m in capped)
     return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
 
 
-def plot_rmse(report: dict, path: Path) -> None:
+#: a model whose RMSE at the longest horizon exceeds this multiple of the median model's sets no axis:
+#: its points beyond the axis are drawn on its top edge as triangles, their values in the legend
+OUTLIER_FACTOR = 2.5
+
+
+def fitted_top(values: list[list[float]], factor: float = OUTLIER_FACTOR) -> float:
+    """Top of a y-axis from 0 that shows ``values`` (one list per series, NaN = none) without letting an
+    outlier series flatten the others: the largest value of the series whose last finite value is at most
+    ``factor`` x the median of those last values, plus 8 %."""
+    last = [next((v for v in reversed(vs) if np.isfinite(v)), np.nan) for vs in values]
+    finite = [v for v in last if np.isfinite(v)]
+    if not finite:
+        return 1.0
+    limit = factor * float(np.median(finite))
+    kept = [v for vs, e in zip(values, last) if np.isfinite(e) and e <= limit for v in vs if np.isfinite(v)]
+    return 1.08 * max(kept) if kept else 1.08 * max(finite)
+
+
+def plot_rmse(report: dict, path: Path, models: list[str] | None = None, title: str | None = None) -> dict:
+    """RMSE against horizon of ``models`` (default every model of the report, in its order), one line each in
+    its palette colour (``pipeline.palette``; physics baselines dashed), the legend outside the axes, the
+    y-axis fitted to the models (:func:`fitted_top`). Returns what was drawn: {"models", "colors", "ylim",
+    "beyond": {model: [(horizon s, RMSE m), ...]}} (for tests and the docs' figure script)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+    from xtrack.model.constants import PHYSICS_BASELINES
+    from xtrack.pipeline.palette import hex_color, model_colors
+
+    rows = {m["model"]: m for m in report["models"]}
+    names = [m for m in (models if models is not None else list(rows)) if m in rows]
+    colors = model_colors(names)
     hs = report["horizons_s"]
-    colors = plt.get_cmap("tab20").colors  # 20 distinct colours; line styles tell the physics baselines apart
-    for i, m in enumerate(report["models"]):
-        ys = [np.nan if m["rmse"][f"{h}s"] is None else m["rmse"][f"{h}s"] for h in hs]
-        style = "--" if m["model"] in ("cv", "ca", "ctra") else "-"
-        ax.plot(hs, ys, marker="o", ls=style, color=colors[(2 * i) % 20 + (2 * i) // 20 % 2], label=m["model"])
+    series = {n: [np.nan if rows[n]["rmse"].get(f"{h}s") is None else rows[n]["rmse"][f"{h}s"] for h in hs]
+              for n in names}
+    top = fitted_top(list(series.values()))
+    fig, ax = plt.subplots(figsize=(10, 4.8), dpi=100)
+    beyond: dict[str, list] = {}
+    for n in names:
+        ys = np.asarray(series[n], dtype=np.float64)
+        out = ys > top
+        label = n
+        if out.any():
+            beyond[n] = [(h, float(y)) for h, y, o in zip(hs, ys, out) if o]
+            label += f" ({beyond[n][-1][1]:.1f} m at {beyond[n][-1][0]} s)"
+        c = hex_color(colors[n])
+        ax.plot(hs, np.minimum(ys, top), ls="--" if n in PHYSICS_BASELINES else "-", color=c, lw=1.6,
+                marker="o", markevery=[i for i in range(len(hs)) if not out[i]], ms=4, label=label, clip_on=False)
+        if out.any():
+            ax.plot(np.asarray(hs)[out], np.full(int(out.sum()), top), ls="none", marker="^", ms=8, color=c,
+                    clip_on=False)
     ax.set_xlabel("prediction horizon (s)")
     ax.set_ylabel("RMSE (m)")
     ax.set_xticks(hs)
+    ax.set_xlim(hs[0] - 0.1, hs[-1] + 0.1)
+    ax.set_ylim(0, top)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
+    if title:
+        ax.set_title(title, fontsize=10)
+    handles, labels = ax.get_legend_handles_labels()
+    notes = [(Line2D([], [], color="0.4", ls="--"), "dashed: physics baselines (no learning)")]
+    if beyond:
+        notes.append((Line2D([], [], color="0.4", ls="none", marker="^"), "beyond the axis (last value in brackets)"))
+    ax.legend(handles + [h for h, _ in notes], labels + [t for _, t in notes], fontsize=8, loc="upper left",
+              bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, frameon=False)
     fig.tight_layout()
     fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
     plt.close(fig)
+    return {"models": names, "colors": colors, "ylim": (0.0, top), "beyond": beyond}
 
 
 #: (reliability entry, panel title) of the reliability diagrams
@@ -441,8 +592,10 @@ def plot_reliability(report: dict, path: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from xtrack.pipeline.palette import hex_color, model_colors
+
     fig, axes = plt.subplots(1, len(RELIABILITY_PANELS), figsize=(10, 4.5), dpi=100)
-    colors = plt.get_cmap("tab10").colors
+    colors = [hex_color(c) for c in model_colors(m["model"] for m in ms).values()]  # the models' own colours
     for ax, (key, title) in zip(axes, RELIABILITY_PANELS):
         ax.plot([0, 1], [0, 1], color="0.6", ls=":", lw=1)
         for i, m in enumerate(ms):
@@ -452,8 +605,8 @@ def plot_reliability(report: dict, path: Path) -> bool:
             pts = [(p, o, n) for p, o, n in zip(r["predicted"], r["observed"], r["n"]) if p is not None]
             p, o, n = (np.asarray(v, dtype=np.float64) for v in zip(*pts))
             ece = "-" if r["ece"] is None else f"{r['ece']:.3f}"
-            ax.plot(p, o, color=colors[i % 10], lw=1, label=f"{m['model']} (ECE {ece})")
-            ax.scatter(p, o, s=8 + 200 * n / n.sum(), color=colors[i % 10])
+            ax.plot(p, o, color=colors[i], lw=1, label=f"{m['model']} (ECE {ece})")
+            ax.scatter(p, o, s=8 + 200 * n / n.sum(), color=colors[i])
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
         ax.set_aspect("equal")
@@ -469,15 +622,22 @@ def plot_reliability(report: dict, path: Path) -> bool:
     return True
 
 
-def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path) -> tuple[dict, str]:
+def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
+             protocol: str | None = None) -> tuple[dict, str]:
     """Compute the report and write it into the directory ``out``. Returns (rounded report, markdown).
+    ``protocol``: "paper" or "cslstm" (module docstring; None: the windows' own).
 
     ``out`` must be absent, empty or an earlier report (its ``io.MANIFEST`` says so); only the report's own
     files are replaced, each atomically, and nothing else in the directory is touched."""
     out = Path(out)
     io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
                     inputs=[*map(Path, pred_paths), Path(windows)])
-    report = _round(compute(pred_paths, windows))
+    report = _round(compute(pred_paths, windows, protocol))
+    n = max((m["n_windows"] for m in report["models"]), default=0)
+    if n < FEW_WINDOWS:
+        print(f"warning: {windows}: the report scores {n} window(s); with fewer than {FEW_WINDOWS} its figures "
+              "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
+              file=sys.stderr)
     md = render_markdown(report)
     out.mkdir(parents=True, exist_ok=True)
     io.write_manifest(out, STAGE, REPORT_FILES)

@@ -26,7 +26,8 @@ Coordinate conventions
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import polars as pl
@@ -150,6 +151,11 @@ LANE_CHANGE_LEFT = "lane_change_left"
 LANE_CHANGE_RIGHT = "lane_change_right"
 assert MANEUVERS == (KEEP_LANE, LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT)  # label strings == model class order
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: sample-set protocols of the balance stage: the paper's balanced anchors, or the literature's every-frame
+#: sample set of CS-LSTM's ``preprocess_data.m`` (``pipeline.cslstm``)
+PROTOCOL_PAPER = "paper"
+PROTOCOL_CSLSTM = "cslstm"
+PROTOCOLS: tuple[str, ...] = (PROTOCOL_PAPER, PROTOCOL_CSLSTM)
 
 SCENARIOS: tuple[Column, ...] = (
     Column(SCENARIO_ID, pl.Int64, "", "stable id of the scenario within the file (0..N-1, sorted order)"),
@@ -160,6 +166,19 @@ SCENARIOS: tuple[Column, ...] = (
     Column(MANEUVER, pl.String, "", "keep_lane | lane_change_left | lane_change_right over the future horizon"),
     Column(SPLIT, pl.String, "", "train | val | test"),
     Column(SPLIT_GROUP, pl.String, "", "the leak-free group the scenario was split by"),
+)
+
+# the literature's protocol (``balance --protocol cslstm``, ``pipeline.cslstm``) adds, per scenario, what its
+# row of CS-LSTM's ``.mat`` layout holds besides the geometry (``pipeline.mat_layout``):
+DS_ID = "ds_id"
+VEH_ID = "veh_id"
+LAT_MANEUVER = "lat_maneuver"
+LON_MANEUVER = "lon_maneuver"
+CSLSTM_SCENARIOS: tuple[Column, ...] = (
+    Column(DS_ID, pl.Int64, "", "the .mat's dataset id (1-based): one per recording and carriageway"),
+    Column(VEH_ID, pl.Int64, "", "the .mat's vehicle id (the track id, or a 1-based renumbering of it)"),
+    Column(LAT_MANEUVER, pl.Int64, "", "1 keep lane, 2 left, 3 right: the lane 4 s before / after t0"),
+    Column(LON_MANEUVER, pl.Int64, "", "1 normal, 2 braking: mean speed over the next 5 s < 0.8 x the past 3 s"),
 )
 
 # ----------------------------------------------------------------------------------------------------
@@ -177,6 +196,7 @@ GRID_CELL = "grid_cell"  # (S,) int64: social-grid cell (row*3+col) holding the 
 FUT_XY = "fut_xy"  # (T_f, 2) float32: ground-truth future centre, local frame, m
 FUT_KIN = "fut_kin"  # (T_f, 2) float32: ground-truth a_lon_mps2, yaw_rate_rps (local sign)
 FUT_STATE = "fut_state"  # (T_f, 2) float32: ground-truth speed_mps, heading_rad (local)
+FUT_MASK = "fut_mask"  # (T_f,) bool: the future step exists (False: the track ended; fut_* hold zeros there)
 INIT_STATE = "init_state"  # (4,) float32: x_m, y_m, speed_mps, heading_rad (local) at t0
 ORIGIN_XY = "origin_xy"  # (2,) float64: source coordinates of the local origin
 ROT_RAD = "rot_rad"  # float64: driving_dir_rad at the origin (local x direction in source frame)
@@ -217,7 +237,10 @@ WINDOW_ARRAYS: dict[str, tuple[str, tuple]] = {
     GRID_TRACK_ID: ("int64", (GRID_CELLS,)),
     GRID_HIST: ("float32", (GRID_CELLS, "T_h", 4)),
     GRID_MASK: ("bool", (GRID_CELLS, "T_h")),
+    FUT_MASK: ("bool", ("T_f",)),
 }
+#: arrays a windows file may lack (written before they existed): fut_mask reads as "every step exists"
+WINDOW_ARRAYS_OPTIONAL: frozenset[str] = frozenset({FUT_MASK})
 #: scalar columns of windows.parquet besides the arrays
 WINDOW_SCALARS: tuple[Column, ...] = (
     Column(SCENARIO_ID, pl.Int64, "", "scenario id from scenarios.parquet"),
@@ -238,14 +261,14 @@ TRAIN_LOSS = "train_loss"
 VAL_ADE = "val_ade"
 VAL_FDE = "val_fde"
 LR = "lr"
-SECONDS = "seconds"
+#: No wall-clock column: the same seed and data give the same metrics.parquet (and checkpoints) byte for
+#: byte; an epoch's duration is shown by the progress bar on stderr.
 RUN_METRICS: tuple[Column, ...] = (
     Column(EPOCH, pl.Int64, "", "epoch number, 1-based"),
     Column(TRAIN_LOSS, pl.Float64, "", "mean training loss over the epoch (model's loss())"),
     Column(VAL_ADE, pl.Float64, "m", "validation ADE after the epoch"),
     Column(VAL_FDE, pl.Float64, "m", "validation FDE after the epoch"),
     Column(LR, pl.Float64, "", "learning rate"),
-    Column(SECONDS, pl.Float64, "s", "wall time of the epoch (training + validation)"),
 )
 
 # ----------------------------------------------------------------------------------------------------
@@ -372,4 +395,51 @@ class RecordingMeta:
 
     @classmethod
     def from_json(cls, d: dict) -> RecordingMeta:
+        """The meta of a JSON object; ValueError naming the problem for anything else (crafted metadata)."""
+        why = recording_meta_problem(d)
+        if why is not None:
+            raise ValueError(why)
         return cls(**d)
+
+    def problem(self) -> str | None:
+        """What is wrong with this meta (:func:`recording_meta_problem`), None when nothing is."""
+        return recording_meta_problem(self.to_json())
+
+
+#: frame rates (Hz) a recording may have: every source xtrack reads records at 10-30 Hz; outside this range
+#: a rate is a typo or a crafted file (1e-300 Hz makes times overflow, 0 divides by zero)
+FRAME_RATE_RANGE_HZ = (1.0, 1000.0)
+
+
+def frame_rate_problem(rate) -> str | None:
+    """Why ``rate`` is not a usable frame rate (a finite number in :data:`FRAME_RATE_RANGE_HZ`), or None."""
+    lo, hi = FRAME_RATE_RANGE_HZ
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)):
+        return f"frame rate {rate!r} is not a number"
+    if not (math.isfinite(rate) and lo <= rate <= hi):
+        return f"frame rate {rate:g} Hz is outside {lo:g}..{hi:g} Hz"
+    return None
+
+
+_META_TYPES = {"recording_id": (str,), "y_axis_up": (bool,), "source_format": (str,), "lane_geometry": (dict,),
+               "split_group": (str, type(None)), "source_path": (str,), "attributes": (dict,)}
+
+
+def recording_meta_problem(d) -> str | None:
+    """Why ``d`` is not the JSON of a :class:`RecordingMeta` (keys, types, a usable frame rate), or None."""
+    if not isinstance(d, dict):
+        return "recording metadata is not a JSON object"
+    known = {f.name for f in fields(RecordingMeta)}
+    extra = sorted(set(d) - known, key=str)
+    if extra:
+        return f"recording metadata has an unknown key {extra[0]!r}"
+    for k in ("recording_id", "frame_rate_hz", "y_axis_up", "source_format"):
+        if k not in d:
+            return f"recording metadata lacks {k!r}"
+    for k, types in _META_TYPES.items():
+        if k in d and not isinstance(d[k], types):
+            return f"recording metadata {k!r} is {type(d[k]).__name__}, expected {types[0].__name__}"
+    if not d["recording_id"]:
+        return "recording metadata has an empty recording_id"
+    why = frame_rate_problem(d["frame_rate_hz"])
+    return None if why is None else f"recording {d['recording_id']!r}: {why}"

@@ -33,7 +33,7 @@ from rich.progress import Progress
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.collective import any_rank
-from xtrack.model.recipe import NO_INIT, epoch_passes
+from xtrack.model.recipe import NO_INIT, epoch_passes, steps_per_epoch
 from xtrack.model.training import (
     epoch_order,
     evaluate_ade_fde,
@@ -42,6 +42,7 @@ from xtrack.model.training import (
     resolve_device,
     seed_everything,
     set_cuda_math,
+    stream_order,
     train_epoch,
 )
 from xtrack.pipeline import distributed, io
@@ -49,19 +50,23 @@ from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
     build,
+    check_geometry,
     load_checkpoint,
     model_from_checkpoint,
     resolve_run,
     save_checkpoint,
+    windows_geometry,
 )
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.runner import progress as progress_bar
-from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, SECONDS, TRAIN_LOSS, VAL_ADE, VAL_FDE
+from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, TRAIN_LOSS, VAL_ADE, VAL_FDE
 from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
     DEFAULT_MODEL,
     FIXED_ON_RESUME,
     TrainConfig,
     TrainRuntime,
+    time_cap,
+    time_cap_text,
 )
 
 METRICS_FILE = "metrics.parquet"
@@ -83,9 +88,10 @@ def _resolve_resume(out: Path, cfg: TrainConfig, given: set[str]) -> TrainConfig
         raise InputError(out, f"nothing to resume: {LAST} or {CONFIG_FILE} missing")
     try:
         saved_train = json.loads(cfg_path.read_text())["train"]
-        # runs saved before these recipe fields existed made one pass per epoch and, with init null,
-        # started from random weights
-        saved = TrainConfig(**{"min_epoch_steps": 0, **saved_train, "init": saved_train.get("init") or NO_INIT})
+        # runs saved before these recipe fields existed made one pass per epoch (epochs of no fixed step
+        # count, no exponential decay) and, with init null, started from random weights
+        saved = TrainConfig(**{"min_epoch_steps": 0, "epoch_steps": 0, "lr_decay": 1.0, **saved_train,
+                               "init": saved_train.get("init") or NO_INIT})
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(cfg_path, f"not a valid train config ({e})") from None
     for f in FIXED_ON_RESUME:
@@ -190,6 +196,8 @@ def train(
             raise InputError(windows, f"is not the windows file run {out} was trained on; pass "
                              "--allow-other-data to continue on it anyway")
 
+    if resume:  # a run continues on windows of its own geometry, even with --allow-other-data
+        check_geometry(load_checkpoint(out / LAST), out / LAST, io.read_meta(windows), windows)
     train_b = _load_split(windows, "train")
     if train_b.batch_size == 0:
         raise InputError(windows, "no windows in the train split")
@@ -202,13 +210,14 @@ def train(
         val_b, val_name = train_b, "train"
     select_last = val_b.batch_size < cfg.min_val_windows
     if select_last and rank == 0:
+        # (what this means, not what will happen: a wall-clock cap may still end the run early, and says so)
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
-              f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
+              f"pick an epoch: no early stopping, best.pt is the last epoch trained", file=sys.stderr)
     if from_recipe and init_ck is not None and rank == 0:
         print(f"{cfg.model}: starting from the weights of --init {cfg.init} (the preset's recipe; --init none "
               f"trains from a random start)", file=sys.stderr)
 
-    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
+    bar = progress_bar(extra=("loss {task.fields[loss]}",), enabled=progress and rank == 0, transient=False)
     with _kept_on_success(bar), distributed.process_group(worker, device):
         return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name, select_last,
                     init_ck, init_info, windows_hash, bar)
@@ -259,15 +268,20 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
+    geometry = windows_geometry(io.read_meta(windows), windows)  # recorded in every checkpoint (predict checks it)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
-    passes = epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
-    n_batches = math.ceil(passes * train_b.batch_size / cfg.batch_size)
-    if passes > 1 and writer:
+    passes = 1 if cfg.epoch_steps > 0 else epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
+    n_batches = steps_per_epoch(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps, cfg.epoch_steps)
+    if writer and cfg.epoch_steps > 0:
+        print(f"{windows}: {cfg.epochs} epochs x {cfg.epoch_steps} optimiser steps = {cfg.epochs * cfg.epoch_steps} "
+              f"updates of {cfg.batch_size} windows ({cfg.epoch_steps * cfg.batch_size / train_b.batch_size:.3g} passes "
+              f"over the {train_b.batch_size} train windows per epoch)", file=sys.stderr)
+    elif passes > 1 and writer:
         print(f"{windows}: {train_b.batch_size} train windows are {math.ceil(train_b.batch_size / cfg.batch_size)} "
               f"steps per pass (< min_epoch_steps {cfg.min_epoch_steps}): {passes} passes per epoch", file=sys.stderr)
     total_steps = n_batches * cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio))
+        opt, lr_lambda(cfg.schedule, total_steps, cfg.warmup_frac, cfg.min_lr_ratio, cfg.lr_decay, n_batches))
     ema = None
     if cfg.ema_epochs > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
@@ -283,7 +297,8 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         opt.load_state_dict(ck["optimizer"])
         if "scheduler" in ck:
             sched.load_state_dict(ck["scheduler"])
-        history = [dict(r) for r in ck["metrics"]]
+        # (rows of runs saved before RUN_METRICS lost its wall-clock column keep only the columns it has)
+        history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck["metrics"]]
         start_epoch, best_ade, best_epoch, bad = ck["epoch"], ck["best_val_ade"], ck["best_epoch"], ck["bad_epochs"]
         _set_rng_state(ck["rng"], device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
@@ -309,21 +324,21 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
     stop = "early_stopping" if bad >= cfg.patience else "epochs"
     epochs_run = 0
-    task = bar.add_task("train", total=n_batches, loss=float("nan"))
+    task = bar.add_task("train", total=n_batches, loss="-")  # "-" until the first mini-batch's loss
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
         if stop == "early_stopping":
             break
-        t_ep = time.monotonic()
         bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
 
         def on_step(i: int, lv: float) -> None:
-            bar.update(task, completed=i, loss=lv)
+            bar.update(task, completed=i, loss=f"{lv:.4f}")
 
         if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
             model.set_epoch(epoch - 1)
         if world > 1:
             distributed.seed_rank(cfg.seed, epoch, rank)
-        order = epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, passes)
+        order = (stream_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, cfg.epoch_steps, cfg.batch_size)
+                 if cfg.epoch_steps > 0 else epoch_order(train_b.maneuver, cfg.sampling, cfg.seed, epoch, passes))
         loss, _, timed_out = train_epoch(
             model, opt, train_dev, cfg.batch_size, order, deadline, on_step, scheduler=sched,
             grad_clip=cfg.grad_clip, mirror_p=cfg.mirror_p, aug_seed=(cfg.seed, epoch),
@@ -333,14 +348,15 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         v_ade, v_fde = evaluate_ade_fde(scored, val_dev, device, shard=(rank, world))
         epochs_run += 1
         history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
-                        LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
+                        LR: float(opt.param_groups[0]["lr"])})
         improved = v_ade < best_ade or select_last
         if improved:
             best_ade, best_epoch, bad = v_ade, epoch, 0
         else:
             bad += 1
-        if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
-            stop = "max_minutes"
+        if timed_out or (epoch < cfg.epochs and deadline is not None
+                         and any_rank(time.monotonic() > deadline, world)):
+            stop = "max_minutes"  # (a cap passed after the last epoch ended nothing)
         elif bad >= cfg.patience:
             stop = "early_stopping"
         if writer:
@@ -348,7 +364,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
                   "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
                   "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                  "rng": _rng_state(device),
+                  "rng": _rng_state(device), "window": geometry,
                   "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
             if ema is not None:
                 ck["train_state_dict"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}
@@ -358,6 +374,11 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             save_checkpoint(ck, out / LAST)
             _write_metrics(history, out, meta)
         if stop == "max_minutes":
+            if writer:
+                record["time_cap"] = time_cap(cfg, epoch, int(sched.last_epoch), total_steps)
+                _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
+                print(f"warning: {out}: {time_cap_text(record['time_cap'])}; best.pt is epoch {best_epoch}"
+                      + (" (the last trained)" if select_last else ""), file=sys.stderr)
             break
     return {"epochs_run": epochs_run, "epoch": history[-1][EPOCH] if history else start_epoch,
             "best_epoch": best_epoch, "best_val_ade": best_ade, "stop_reason": stop, "out": str(out)}

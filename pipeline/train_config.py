@@ -7,19 +7,22 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from xtrack.model.recipe import NO_INIT, OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_at_most, check_int
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
 #: X-TRACK this project recommends (the paper's presets stay available by name)
 DEFAULT_MODEL = "x-track-ctx"
 RECIPE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(TrainRecipe))
+#: the most modes a multi-modal head may have (each is a full kinematic rollout)
+MAX_MODES = 64
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """model: registry preset name. seed: seeds init, shuffling, augmentation. device: auto | cpu | cuda.
-    max_minutes: wall-clock budget of one invocation (None: none); the run stops cleanly at a mini-batch
-    boundary and keeps best/last. init: run directory, .pt file or "pretrained" to start from (fine-tune), or
+    max_minutes: wall-clock safety net of one invocation (None: none); a run it ends before its last epoch
+    stops cleanly at a mini-batch boundary, keeps best/last, says so on stderr and records ``time_cap``
+    (:func:`time_cap`) in train_config.json: its result depends on the machine's speed, unlike ``epochs``. init: run directory, .pt file or "pretrained" to start from (fine-tune), or
     "none" (random initialisation); None takes the preset's recipe (``TrainRecipe.init``; "none" whenever
     ``modes`` / ``mode_kind`` change the preset's head, which no shipped weights fit).
     modes / mode_kind: train a multi-modal variant of the preset (``model.modes``: K modes of kind "free" |
@@ -49,6 +52,8 @@ class TrainConfig:
     ema_epochs: float | None = None
     min_val_windows: int | None = None
     min_epoch_steps: int | None = None
+    epoch_steps: int | None = None
+    lr_decay: float | None = None
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""
@@ -61,7 +66,11 @@ class TrainConfig:
         over = {f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None}
         if self.init is None and (self.modes, self.mode_kind) != (None, None):
             over["init"] = NO_INIT  # the preset's starting weights are for its own (single-mode) head
-        return replace(base, **over)
+        try:
+            return replace(base, **over)
+        except ValueError as e:  # TrainRecipe names the field first: "optimizer 'sgd': expected one of ..."
+            field = str(e).split(" ", 1)[0]
+            raise InputError(f"--{field.replace('_', '-')}", str(e)) from None
 
     def model_config(self):
         """The preset's model config with ``modes`` / ``mode_kind`` applied (InputError for an unknown
@@ -105,6 +114,8 @@ class TrainConfig:
             ("--ema-epochs", c.ema_epochs >= 0, c.ema_epochs),
             ("--min-val-windows", c.min_val_windows >= 0, c.min_val_windows),
             ("--min-epoch-steps", c.min_epoch_steps >= 0, c.min_epoch_steps),
+            ("--epoch-steps", c.epoch_steps >= 0, c.epoch_steps),
+            ("--lr-decay", 0 < c.lr_decay <= 1, c.lr_decay),
             ("--seed", c.seed >= 0, c.seed),
             ("--modes", c.modes is None or c.modes >= 1, c.modes),
             ("--max-minutes", c.max_minutes is None or c.max_minutes >= 0, c.max_minutes),
@@ -112,6 +123,14 @@ class TrainConfig:
         for opt, ok, val in checks:
             if not ok:
                 raise InputError(opt, f"out of range: {val}")
+        check_int(c.seed, "--seed", 0, SEED_MAX)
+        if c.max_minutes is not None:
+            check_at_most(c.max_minutes, "--max-minutes", 1e7, " min")
+        for opt, val in (("--epochs", c.epochs), ("--batch-size", c.batch_size), ("--patience", c.patience),
+                         ("--min-val-windows", c.min_val_windows), ("--min-epoch-steps", c.min_epoch_steps)):
+            check_int(val, opt, 0, COUNT_MAX)
+        if c.modes is not None:
+            check_int(c.modes, "--modes", 1, MAX_MODES)
         if (c.modes, c.mode_kind) != (None, None) and c.init == NO_INIT:
             c.model_config()  # a preset without a multi-modal head, or an invalid kind / count
         for opt, val, allowed in (("--optimizer", c.optimizer, OPTIMIZERS), ("--schedule", c.schedule, SCHEDULES),
@@ -142,3 +161,15 @@ class TrainRuntime:
 FIXED_ON_RESUME = ("model", "seed", "modes", "mode_kind", *[f for f in RECIPE_FIELDS if f != "epochs"])
 
 
+def time_cap(cfg: TrainConfig, epoch: int, steps: int, planned_steps: int) -> dict:
+    """The ``time_cap`` record of ``train_config.json`` for a run the wall-clock cap ended in ``epoch`` after
+    ``steps`` optimiser steps in all (``cfg.epochs`` epochs, ``planned_steps`` steps planned)."""
+    return {"max_minutes": cfg.max_minutes, "epoch": epoch, "epochs": cfg.epochs, "steps": steps,
+            "planned_steps": planned_steps}
+
+
+def time_cap_text(cap: dict) -> str:
+    """One line on a ``time_cap`` record, e.g. for the run's warning and the report's footnote."""
+    return (f"the wall-clock cap (max_minutes {cap['max_minutes']:g}) stopped training at epoch {cap['epoch']} "
+            f"of {cap['epochs']} (step {cap['steps']} of {cap['planned_steps']}), so the result depends on "
+            "this machine's speed")

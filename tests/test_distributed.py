@@ -72,7 +72,8 @@ def _assert_same_curve(a: pl.DataFrame, b: pl.DataFrame) -> None:
 
 #: CS-LSTM: 1 step per epoch (shards of 13 and 12 rows), MSE pre-training for 5 epochs, then NLL + maneuver
 #: cross-entropy: its maneuver heads sit out the first 5 epochs (DDP must find them unused, then used)
-CS_LSTM = ["--model", "cs-lstm", "--batch-size", "25", "--patience", "1000", "--device", "cpu", "--seed", "3"]
+CS_LSTM = ["--model", "cs-lstm", "--batch-size", "25", "--epoch-steps", "1", "--patience", "1000", "--device", "cpu",
+           "--seed", "3"]
 
 
 @pytest.mark.parametrize(("recipe", "epochs"), [(RECIPE, 3), (CS_LSTM, 7)],
@@ -121,7 +122,7 @@ def test_killed_rank_ends_job_and_resume_continues(windows, tmp_path):
     assert r.returncode == 0, e
     assert f"2 epoch(s) run, now at epoch {target}" in o
     after = pl.read_parquet(out / METRICS_FILE)
-    assert after.head(done).drop("seconds").equals(before.drop("seconds"))
+    assert after.head(done).equals(before)
     # the interrupted + resumed data-parallel run follows the uninterrupted single-process one
     _assert_same_curve(_single(windows, tmp_path / "one", target), after)
 

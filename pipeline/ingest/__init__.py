@@ -35,7 +35,13 @@ import polars as pl
 import pyarrow as pa
 
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.ingest.validate import check_file, validate_tracks
+from xtrack.pipeline.ingest.validate import (
+    check_file,
+    sort_tracks,
+    validate_meta,
+    validate_tracks,
+    values_in_range,
+)
 from xtrack.pipeline.io import ParquetStreamWriter, check_output, hash_file
 from xtrack.pipeline.runner import map_ordered
 from xtrack.pipeline.schema import RECORDING_ID, TRACK_ID, RecordingMeta
@@ -69,6 +75,8 @@ FORMATS: dict[str, SourceFormat] = {
         ),
         SourceFormat("sumo", "xtrack.pipeline.ingest.sumo", "SUMO FCD output: --fcd-output .xml or .parquet"),
         SourceFormat("mcap", "xtrack.pipeline.ingest.mcap", "mcap log written by xtrack export-mcap"),
+        SourceFormat("cslstm-mat", "xtrack.pipeline.ingest.cslstm_mat",
+                     "CS-LSTM .mat files (TrainSet/ValSet/TestSet.mat, from preprocess_data.m or export-mat)"),
     )
 }
 
@@ -106,8 +114,10 @@ def _unit(fmt: str, unit: Path, opts: dict) -> tuple[dict[str, str], list[tuple[
     files = mod.input_files(unit, **opts) if hasattr(mod, "input_files") else [unit]
     hashes = {str(f): hash_file(check_file(f)) for f in files}
     out = []
-    for df, meta in mod.read(unit, **opts):
-        validate_tracks(df, unit)
+    for df, meta in values_in_range(unit, mod.read(unit, **opts)):
+        validate_meta(meta, unit)  # the frame rate, whatever the source
+        validate_tracks(df, unit)  # in source order (frames that go backwards), then sorted
+        df = sort_tracks(df)
         # validated rows are grouped by (recording, track): count the group starts (no hashing)
         new_track = (pl.col(RECORDING_ID) != pl.col(RECORDING_ID).shift(1)) | (
             pl.col(TRACK_ID) != pl.col(TRACK_ID).shift(1)

@@ -53,10 +53,13 @@ import polars as pl
 
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.ingest.validate import parse_xml
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
 from xtrack.pipeline.schema import RecordingMeta
 
 SOURCE_FORMAT = "commonroad"
+#: the ``commonRoadVersion`` values whose layout this reader knows (obstacle / dynamicObstacle, lanelets)
+VERSIONS = ("2018b", "2020a")
 
 #: CommonRoad ObstacleType -> schema.VEHICLE_CLASSES (anything else -> "other")
 _CLASS_OF_TYPE: dict[str, str] = {
@@ -133,6 +136,18 @@ def _parse_lanelets(root: ET.Element, path: Path) -> list[dict]:
         )
     if not out:
         raise InputError(path, "scenario has no lanelets")
+    ids = [ll["id"] for ll in out]
+    dup = next((i for i in ids if ids.count(i) > 1), None)
+    if dup is not None:
+        raise InputError(path, f"lanelet id {dup} is defined twice")
+    known = set(ids)
+    for ll in out:
+        for kind in ("successors", "predecessors", "adjacent_left", "adjacent_right"):
+            refs = ll[kind] if isinstance(ll[kind], list) else [] if ll[kind] is None else [ll[kind]]
+            missing = [r for r in refs if r not in known]
+            if missing:
+                raise InputError(path, f"lanelet {ll['id']}: its {kind.replace('_', ' ').rstrip('s')} {missing[0]} is "
+                                       "not a lanelet of the scenario")
     return out
 
 
@@ -236,11 +251,12 @@ def _parse_obstacles(root: ET.Element, path: Path) -> pl.DataFrame:
     obs = pl.DataFrame(meta, schema={"tid": pl.Int64, "len": pl.Float64, "wid": pl.Float64, "cls": pl.String})
     if obs["tid"].is_duplicated().any():
         raise InputError(path, "duplicate obstacle id")
-    states = states.with_columns(pl.col("step").cast(pl.Int64)).join(obs, on="tid", how="left")
+    states = states.with_columns(pl.col("step").cast(pl.Int64)).join(obs, on="tid", how="left",
+                                                                     maintain_order="left")
     dup = states.select(pl.struct("tid", "step").is_duplicated().any()).item()
     if dup:
         raise InputError(path, "an obstacle has two states at the same time step")
-    return states.sort("tid", "step")
+    return states  # in file order: the dispatcher checks the frame order, then sorts
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -396,18 +412,13 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
     unit = Path(unit)
     df, meta = parse_scenario(unit)
     df = find_neighbours(df).drop(_LON, _RANK, _CW)
-    yield S.conform(df, S.TRACKS).sort(S.RECORDING_ID, S.TRACK_ID, S.FRAME), meta
+    yield S.conform(df, S.TRACKS), meta
 
 
 def parse_scenario(path: Path) -> tuple[pl.DataFrame, RecordingMeta]:
     """Everything but the neighbour columns: TRACKS columns (without neighbours) + lon_m, lane_rank, carriageway."""
     path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise InputError(path, f"not a well-formed XML file ({e})") from None
-    except OSError as e:
-        raise InputError(path, f"cannot read ({e.strerror})") from None
+    root = parse_xml(path, "CommonRoad scenario")
     if root.tag != "commonRoad":
         raise InputError(path, f"not a CommonRoad scenario (root element <{root.tag}>)")
     rec_id = root.get("benchmarkID")
@@ -421,6 +432,10 @@ def parse_scenario(path: Path) -> tuple[pl.DataFrame, RecordingMeta]:
         raise InputError(path, f"commonRoad element needs a finite timeStepSize > 0 (seconds), got "
                                f"{root.get('timeStepSize')!r}")
 
+    version = root.get("commonRoadVersion")
+    if version is not None and version not in VERSIONS:  # (a scene that names none is read as 2018b)
+        raise InputError(path, f"CommonRoad version {version!r} is not one xtrack reads ({', '.join(VERSIONS)}): "
+                               "its elements may mean something else")
     lanelets = _parse_lanelets(root, path)
     for ll in lanelets:
         ll["centre"] = centreline(ll["left"], ll["right"])
