@@ -96,7 +96,7 @@ MAX_AUTO_WINDOW_S = 4.0
 
 def accel_noise_gain(w: int, polyorder: int, dt: float) -> float:
     """Std of the centred SG second derivative (m/s^2) per metre of white position noise."""
-    return float(np.sqrt((sg_matrices(w, polyorder, dt)[2, w // 2] ** 2).sum()))
+    return float(np.sqrt((sg_coeffs(w, polyorder, 2, dt, w // 2) ** 2).sum()))
 
 
 def window_for(rate_hz: float, cfg: DeriveConfig) -> int:
@@ -117,16 +117,27 @@ def min_window(polyorder: int) -> int:
     return m if m % 2 else m + 1
 
 
+def sg_coeffs(w: int, polyorder: int, deriv: int, dt: float, pos: int) -> np.ndarray:
+    """(w,) coefficients of the ``deriv``-th derivative at window position ``pos``: the computation of
+    ``scipy.signal.savgol_coeffs(w, polyorder, deriv, dt, pos, use="dot")`` (scipy 1.17) step by step, so
+    the same bits (tests/test_derive.py checks it), without importing ``scipy.signal`` (about 1.4 CPU s per
+    process, every pool worker: it pulls in ``scipy.stats``)."""
+    from scipy.linalg import lstsq
+
+    x = np.arange(-pos, w - pos, dtype=np.float64)
+    A = x ** np.arange(polyorder + 1, dtype=np.float64).reshape(-1, 1)  # (p+1, w) Vandermonde, transposed
+    y = np.zeros(polyorder + 1)
+    y[deriv] = float(math.factorial(deriv)) / (dt**deriv)
+    return lstsq(A, y, cond=np.finfo(np.float64).eps * max(A.shape))[0]
+
+
 @functools.lru_cache(maxsize=64)  # a handful of (w, polyorder, dt) per run; read-only results
 def sg_matrices(w: int, polyorder: int, dt: float) -> np.ndarray:
     """(3, w, w) coefficients: ``C[d, k, j]`` maps the window samples j=0..w-1 to the d-th derivative
     (units per s^d) of the least-squares polynomial evaluated at window position k (k = w//2 is the
-    centred filter; other k are the asymmetric edge fits). From ``scipy.signal.savgol_coeffs`` (``pos``
-    = k, ``use="dot"``: correlation order)."""
-    from scipy.signal import savgol_coeffs
-
-    C = np.stack([np.stack([savgol_coeffs(w, polyorder, deriv=d, delta=dt, pos=k, use="dot") for k in range(w)])
-                  for d in range(3)])
+    centred filter; other k are the asymmetric edge fits). :func:`sg_coeffs`, i.e. ``scipy.signal.savgol_coeffs``
+    (``pos`` = k, ``use="dot"``: correlation order)."""
+    C = np.stack([np.stack([sg_coeffs(w, polyorder, d, dt, k) for k in range(w)]) for d in range(3)])
     C.flags.writeable = False  # shared by the cache
     return C
 

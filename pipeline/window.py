@@ -180,14 +180,41 @@ def _hist_traj(feats, ih, origin, rot, ys):
     """History features of rows ``ih`` (B, K, T_h) (-1 = absent) in each window's local frame.
 
     Returns (traj (B, K, T_h, 4) local x, y (m), speed (m/s), a_lon (m/s^2), zero where masked; mask
-    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy (B, K, T_h, 2) unmasked).
+    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy of the last step of slot 0
+    (B, 2), unmasked). The arithmetic is ``frames.source_to_local``'s, term by term (the same bits), written
+    into one preallocated array instead of stacked copies.
     """
-    mask = (ih >= 0) & ~np.isnan(feats[schema.SPEED_MPS][np.maximum(ih, 0)])
     g = np.maximum(ih, 0)
-    xy = np.stack([feats[schema.X_M][g], feats[schema.Y_M][g]], axis=-1)
-    lxy = source_to_local(xy, origin[:, None, None, :], rot[:, None, None], ys)
-    traj = np.stack([lxy[..., 0], lxy[..., 1], feats[schema.SPEED_MPS][g], feats[schema.A_LON_MPS2][g]], axis=-1)
-    return np.where(mask[..., None], traj, 0.0), mask, lxy
+    speed = feats[schema.SPEED_MPS][g]
+    mask = (ih >= 0) & ~np.isnan(speed)
+    c, s = np.cos(rot)[:, None, None], np.sin(rot)[:, None, None]
+    dx = feats[schema.X_M][g] - origin[:, None, None, 0]
+    dy = feats[schema.Y_M][g] - origin[:, None, None, 1]
+    traj = np.empty(ih.shape + (4,))
+    np.add(c * dx, s * dy, out=traj[..., 0])
+    lx0 = traj[:, 0, -1, 0].copy()
+    np.multiply(ys, -s * dx + c * dy, out=traj[..., 1])
+    ly0 = traj[:, 0, -1, 1].copy()
+    traj[..., 2] = speed
+    traj[..., 3] = feats[schema.A_LON_MPS2][g]
+    traj[~mask] = 0.0
+    return traj, mask, np.stack([lx0, ly0], axis=1)
+
+
+def _grid_hist(rows: _Rows, grid_tid, hist_frames, origin, rot, ys):
+    """grid_hist (B, G, T_h, 4) / grid_mask (B, G, T_h) of the grid's vehicles, computed for the occupied
+    cells only (most of the 39 are empty: zeros and False, as an absent row gives). grid_hist is float32,
+    the stored dtype (the assignment rounds as ``astype`` does)."""
+    B, G = grid_tid.shape
+    t_hist = hist_frames.shape[1]
+    hist = np.zeros((B, G, t_hist, 4), np.float32)
+    mask = np.zeros((B, G, t_hist), bool)
+    bi, gi = np.nonzero(grid_tid >= 0)
+    if bi.size:
+        ig = _lookup(rows.track, rows.frame, grid_tid[bi, gi][:, None, None], hist_frames[bi][:, None, :])
+        h, m, _ = _hist_traj(rows.feats, ig, origin[bi], rot[bi], ys)
+        hist[bi, gi], mask[bi, gi] = h[:, 0], m[:, 0]
+    return hist, mask
 
 
 def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarray:
@@ -243,7 +270,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     origin = np.stack([feats[schema.X_M][ih[:, 0, 0]], feats[schema.Y_M][ih[:, 0, 0]]], axis=1)  # (B, 2)
     rot = feats[schema.DRIVING_DIR_RAD][ih[:, 0, 0]]  # (B,)
     # a real neighbour's sample with null kinematics (a too-short segment) counts as missing
-    hist_traj, mask, lxy = _hist_traj(feats, ih, origin, rot, ys)
+    hist_traj, mask, tgt_xy = _hist_traj(feats, ih, origin, rot, ys)
     g = np.maximum(ih, 0)
     a_lon = feats[schema.A_LON_MPS2][g]
     yaw = ys * feats[schema.YAW_RATE_RPS][g]
@@ -271,13 +298,12 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
 
     # social grid at t0 (last history step), from every vehicle in its extent
     ht = ih[:, 0, -1]  # target row at t0
-    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, lxy[:, 0, -1])
-    ig = _lookup(track, frame, grid_tid[:, :, None], hist_frames[:, None, :])  # (B, G, T_h)
-    grid_hist, grid_mask, _ = _hist_traj(feats, ig, origin, rot, ys)
+    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, tgt_xy)
+    grid_hist, grid_mask = _grid_hist(rows, grid_tid, hist_frames, origin, rot, ys)
     in_cell = (grid_tid[:, None, :] == slot_ids[:, 1:, None]) & real[:, 1:, None]  # (B, S-1, G)
     grid = np.concatenate([np.full((B, 1), -1), np.where(in_cell.any(-1), in_cell.argmax(-1), -1)], 1)
 
-    init_xy = lxy[:, 0, -1]
+    init_xy = tgt_xy
     init_h = heading_to_local(feats[schema.HEADING_RAD][ht], rot, ys)
     init_state = np.stack([init_xy[:, 0], init_xy[:, 1], feats[schema.SPEED_MPS][ht], init_h], axis=1)
     fxy = np.stack([feats[schema.X_M][i_f], feats[schema.Y_M][i_f]], axis=-1)
@@ -314,7 +340,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     out = schema.conform(scal, schema.WINDOW_SCALARS)
     cols = []
     for name, (dt, _) in schema.WINDOW_ARRAYS.items():
-        a = np.ascontiguousarray(arrays[name].astype(dt).reshape(B, -1))
+        a = np.ascontiguousarray(arrays[name].astype(dt, copy=False).reshape(B, -1))
         cols.append(pl.Series(name, a, dtype=pl.Array(_PL[dt], a.shape[1])))
     return out.with_columns(cols)
 

@@ -115,6 +115,18 @@ def test_sg_centre_row_matches_scipy_savgol_coeffs():
     np.testing.assert_allclose(C[1, 3], savgol_coeffs(7, 2, deriv=1, delta=0.04, use="dot"), atol=1e-9)
 
 
+@pytest.mark.parametrize("w,polyorder,dt", [(7, 2, 0.04), (13, 2, 0.04), (13, 3, 0.1), (25, 2, 0.04), (5, 2, 1 / 30)])
+def test_sg_matrices_are_scipy_savgol_coeffs_bit_for_bit(w, polyorder, dt):
+    """derive computes savgol_coeffs' least squares itself (no scipy.signal import): every row of every
+    derivative must be the same float64 bits, so derived tables do not change by a last digit."""
+    from scipy.signal import savgol_coeffs
+
+    C = sg_matrices(w, polyorder, dt)
+    for d in range(3):
+        for k in range(w):
+            assert np.array_equal(C[d, k], savgol_coeffs(w, polyorder, deriv=d, delta=dt, pos=k, use="dot")), (d, k)
+
+
 def test_edges_match_scipy_interp_mode():
     from scipy.signal import savgol_filter
 
