@@ -77,7 +77,9 @@ def main() -> None:
     full = batch_mod.WindowBatch(**{k: v for k, v in saved["tensors"].items() if k in names}, dt_s=saved["dt_s"])
 
     def rows(n: int):
-        return batch_mod.WindowBatch(**{k: getattr(full, k)[:n] for k in names}, dt_s=full.dt_s)
+        # optional fields (None in the synthetic windows, e.g. fut_mask) stay None
+        return batch_mod.WindowBatch(**{k: None if getattr(full, k) is None else getattr(full, k)[:n]
+                                        for k in names}, dt_s=full.dt_s)
 
     torch.manual_seed(0)
     model = registry.build_model(registry.preset(args.preset))
