@@ -150,7 +150,7 @@ def window_frame(
     """
     track = derived[schema.TRACK_ID].to_numpy()
     frame = derived[schema.FRAME].to_numpy()
-    feats = {c: derived[c].to_numpy().astype(np.float64) for c in (
+    feats = {c: derived[c].to_numpy().astype(np.float64, copy=False) for c in (
         schema.X_M, schema.Y_M, schema.SPEED_MPS, schema.HEADING_RAD, schema.A_LON_MPS2, schema.YAW_RATE_RPS,
         schema.DRIVING_DIR_RAD, schema.LENGTH_M, schema.WIDTH_M)}
     lane_off = (derived[schema.LANE_OFFSET_M] if schema.LANE_OFFSET_M in derived.columns
