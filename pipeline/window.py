@@ -156,7 +156,7 @@ def window_frame(
     lane_off = (derived[schema.LANE_OFFSET_M] if schema.LANE_OFFSET_M in derived.columns
                 else pl.Series(np.full(derived.height, np.nan)))
     feats[schema.LANE_OFFSET_M] = lane_off.cast(pl.Float64).fill_null(np.nan).to_numpy()
-    nb = np.stack([derived[c].fill_null(-1).to_numpy() for c in schema.NEIGHBOUR_COLUMNS], axis=1)  # (N, 8)
+    nb = derived.select(schema.NEIGHBOUR_COLUMNS)  # (N, 8) ids, gathered at the targets' t0 rows only
     lane = derived[schema.LANE_ID].fill_null(-(2**31)).to_numpy().astype(np.int64)
     by_frame = np.argsort(frame, kind="stable")  # the rows of every frame, for the social grid
     ys = y_sign_for(y_axis_up)
@@ -252,7 +252,8 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
         b = int(np.flatnonzero(i_t0 < 0)[0])
         raise InputError(path, f"scenario {sc[schema.SCENARIO_ID][b]} references track {tgt[b]} at frame "
                                f"{t0[b]}, which is not in the derived table")
-    slot_ids = np.concatenate([tgt[:, None], nb[i_t0]], axis=1)  # (B, S)
+    nb_t0 = np.stack([c.fill_null(-1).to_numpy() for c in nb[i_t0].get_columns()], axis=1)  # (B, 8)
+    slot_ids = np.concatenate([tgt[:, None], nb_t0], axis=1)  # (B, S)
     real = np.concatenate([np.ones((B, 1), bool), _lookup(track, frame, slot_ids[:, 1:], t0[:, None]) >= 0], 1)
     slot_ids = np.where(real, slot_ids, -1)
     ih = _lookup(track, frame, slot_ids[:, :, None], hist_frames[:, None, :])  # (B, S, T_h)
