@@ -10,7 +10,7 @@ imports and start-up), its functions with the largest own time (``--top``; proje
 module), then the project functions whose cumulative time differs most between the trees (same
 qualified name in both) and those only HEAD has. cProfile's per-call overhead inflates Python-heavy code
 (e.g. an import that parses docstrings) several times over; time such items without the profiler. The .prof files stay in
-``WORKDIR/profile/<sha>/`` for ``python -m pstats`` or snakeviz.
+``WORKDIR/profile/<corpus>/<sha>/`` for ``python -m pstats`` or snakeviz.
 """
 
 from __future__ import annotations
@@ -84,7 +84,9 @@ def main() -> None:
     corpus = build_corpus(work, args.recordings, args.minutes, args.seed)
     profs: dict[tuple[str, str], Path] = {}
     for tree in trees:
-        wd = work / "profile" / tree.sha
+        # one folder per corpus and tree: a stage whose input is already there is not rerun, so outputs
+        # of another corpus (an earlier --recordings) must never be taken as inputs
+        wd = work / "profile" / corpus.name / tree.sha
         wd.mkdir(parents=True, exist_ok=True)
         cmds = stage_commands(corpus, wd, 1)
         for s in STAGES:  # the stages before the first profiled one still need their outputs
