@@ -153,13 +153,13 @@ def window_frame(
     """
     track = derived[schema.TRACK_ID].to_numpy()
     frame = derived[schema.FRAME].to_numpy()
-    feats = {c: derived[c].to_numpy().astype(np.float64) for c in (
+    feats = {c: derived[c].to_numpy().astype(np.float64, copy=False) for c in (
         schema.X_M, schema.Y_M, schema.SPEED_MPS, schema.HEADING_RAD, schema.A_LON_MPS2, schema.YAW_RATE_RPS,
         schema.DRIVING_DIR_RAD, schema.LENGTH_M, schema.WIDTH_M)}
     lane_off = (derived[schema.LANE_OFFSET_M] if schema.LANE_OFFSET_M in derived.columns
                 else pl.Series(np.full(derived.height, np.nan)))
     feats[schema.LANE_OFFSET_M] = lane_off.cast(pl.Float64).fill_null(np.nan).to_numpy()
-    nb = np.stack([derived[c].fill_null(-1).to_numpy() for c in schema.NEIGHBOUR_COLUMNS], axis=1)  # (N, 8)
+    nb = derived.select(schema.NEIGHBOUR_COLUMNS)  # (N, 8) ids, gathered at the targets' t0 rows only
     lane = derived[schema.LANE_ID].fill_null(-(2**31)).to_numpy().astype(np.int64)
     by_frame = np.argsort(frame, kind="stable")  # the rows of every frame, for the social grid
     ys = y_sign_for(y_axis_up)
@@ -183,14 +183,41 @@ def _hist_traj(feats, ih, origin, rot, ys):
     """History features of rows ``ih`` (B, K, T_h) (-1 = absent) in each window's local frame.
 
     Returns (traj (B, K, T_h, 4) local x, y (m), speed (m/s), a_lon (m/s^2), zero where masked; mask
-    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy (B, K, T_h, 2) unmasked).
+    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy of the last step of slot 0
+    (B, 2), unmasked). The arithmetic is ``frames.source_to_local``'s, term by term (the same bits), written
+    into one preallocated array instead of stacked copies.
     """
-    mask = (ih >= 0) & ~np.isnan(feats[schema.SPEED_MPS][np.maximum(ih, 0)])
     g = np.maximum(ih, 0)
-    xy = np.stack([feats[schema.X_M][g], feats[schema.Y_M][g]], axis=-1)
-    lxy = source_to_local(xy, origin[:, None, None, :], rot[:, None, None], ys)
-    traj = np.stack([lxy[..., 0], lxy[..., 1], feats[schema.SPEED_MPS][g], feats[schema.A_LON_MPS2][g]], axis=-1)
-    return np.where(mask[..., None], traj, 0.0), mask, lxy
+    speed = feats[schema.SPEED_MPS][g]
+    mask = (ih >= 0) & ~np.isnan(speed)
+    c, s = np.cos(rot)[:, None, None], np.sin(rot)[:, None, None]
+    dx = feats[schema.X_M][g] - origin[:, None, None, 0]
+    dy = feats[schema.Y_M][g] - origin[:, None, None, 1]
+    traj = np.empty(ih.shape + (4,))
+    np.add(c * dx, s * dy, out=traj[..., 0])
+    lx0 = traj[:, 0, -1, 0].copy()
+    np.multiply(ys, -s * dx + c * dy, out=traj[..., 1])
+    ly0 = traj[:, 0, -1, 1].copy()
+    traj[..., 2] = speed
+    traj[..., 3] = feats[schema.A_LON_MPS2][g]
+    traj[~mask] = 0.0
+    return traj, mask, np.stack([lx0, ly0], axis=1)
+
+
+def _grid_hist(rows: _Rows, grid_tid, hist_frames, origin, rot, ys):
+    """grid_hist (B, G, T_h, 4) / grid_mask (B, G, T_h) of the grid's vehicles, computed for the occupied
+    cells only (most of the 39 are empty: zeros and False, as an absent row gives). grid_hist is float32,
+    the stored dtype (the assignment rounds as ``astype`` does)."""
+    B, G = grid_tid.shape
+    t_hist = hist_frames.shape[1]
+    hist = np.zeros((B, G, t_hist, 4), np.float32)
+    mask = np.zeros((B, G, t_hist), bool)
+    bi, gi = np.nonzero(grid_tid >= 0)
+    if bi.size:
+        ig = _lookup(rows.track, rows.frame, grid_tid[bi, gi][:, None, None], hist_frames[bi][:, None, :])
+        h, m, _ = _hist_traj(rows.feats, ig, origin[bi], rot[bi], ys)
+        hist[bi, gi], mask[bi, gi] = h[:, 0], m[:, 0]
+    return hist, mask
 
 
 def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarray:
@@ -228,7 +255,8 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
         b = int(np.flatnonzero(i_t0 < 0)[0])
         raise InputError(path, f"scenario {sc[schema.SCENARIO_ID][b]} references track {tgt[b]} at frame "
                                f"{t0[b]}, which is not in the derived table")
-    slot_ids = np.concatenate([tgt[:, None], nb[i_t0]], axis=1)  # (B, S)
+    nb_t0 = np.stack([c.fill_null(-1).to_numpy() for c in nb[i_t0].get_columns()], axis=1)  # (B, 8)
+    slot_ids = np.concatenate([tgt[:, None], nb_t0], axis=1)  # (B, S)
     real = np.concatenate([np.ones((B, 1), bool), _lookup(track, frame, slot_ids[:, 1:], t0[:, None]) >= 0], 1)
     slot_ids = np.where(real, slot_ids, -1)
     ih = _lookup(track, frame, slot_ids[:, :, None], hist_frames[:, None, :])  # (B, S, T_h)
@@ -246,7 +274,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     origin = np.stack([feats[schema.X_M][ih[:, 0, 0]], feats[schema.Y_M][ih[:, 0, 0]]], axis=1)  # (B, 2)
     rot = feats[schema.DRIVING_DIR_RAD][ih[:, 0, 0]]  # (B,)
     # a real neighbour's sample with null kinematics (a too-short segment) counts as missing
-    hist_traj, mask, lxy = _hist_traj(feats, ih, origin, rot, ys)
+    hist_traj, mask, tgt_xy = _hist_traj(feats, ih, origin, rot, ys)
     g = np.maximum(ih, 0)
     a_lon = feats[schema.A_LON_MPS2][g]
     yaw = ys * feats[schema.YAW_RATE_RPS][g]
@@ -274,13 +302,12 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
 
     # social grid at t0 (last history step), from every vehicle in its extent
     ht = ih[:, 0, -1]  # target row at t0
-    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, lxy[:, 0, -1])
-    ig = _lookup(track, frame, grid_tid[:, :, None], hist_frames[:, None, :])  # (B, G, T_h)
-    grid_hist, grid_mask, _ = _hist_traj(feats, ig, origin, rot, ys)
+    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, tgt_xy)
+    grid_hist, grid_mask = _grid_hist(rows, grid_tid, hist_frames, origin, rot, ys)
     in_cell = (grid_tid[:, None, :] == slot_ids[:, 1:, None]) & real[:, 1:, None]  # (B, S-1, G)
     grid = np.concatenate([np.full((B, 1), -1), np.where(in_cell.any(-1), in_cell.argmax(-1), -1)], 1)
 
-    init_xy = lxy[:, 0, -1]
+    init_xy = tgt_xy
     init_h = heading_to_local(feats[schema.HEADING_RAD][ht], rot, ys)
     init_state = np.stack([init_xy[:, 0], init_xy[:, 1], feats[schema.SPEED_MPS][ht], init_h], axis=1)
     fxy = np.stack([feats[schema.X_M][i_f], feats[schema.Y_M][i_f]], axis=-1)
@@ -317,7 +344,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     out = schema.conform(scal, schema.WINDOW_SCALARS)
     cols = []
     for name, (dt, _) in schema.WINDOW_ARRAYS.items():
-        a = np.ascontiguousarray(arrays[name].astype(dt).reshape(B, -1))
+        a = np.ascontiguousarray(arrays[name].astype(dt, copy=False).reshape(B, -1))
         cols.append(pl.Series(name, a, dtype=pl.Array(_PL[dt], a.shape[1])))
     return out.with_columns(cols)
 

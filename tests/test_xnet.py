@@ -114,7 +114,8 @@ def test_deterministic(batch):
 
 
 def test_inference_path_matches_training_path(batch):
-    """Under inference_mode the GAT runs its dense path; the prediction must not change."""
+    """Under inference_mode the encoders and decoders take their no-grad paths (fused sLSTM, decoder loop);
+    the prediction must not change."""
     torch.manual_seed(5)
     for name in ("x-track", "x-track-lstm-slstm"):
         model = build(PRESETS[name])
@@ -174,11 +175,12 @@ def test_state_dict_round_trip(batch):
 
 
 def test_lstm_decoder_loop_equals_nn_lstm():
+    from xtrack.model.base import REPEATED_LOOP_MIN_BATCH
     from xtrack.model.xnet import _LSTM
 
     torch.manual_seed(6)
     dec = _LSTM(12, 16)
-    ctx = torch.randn(_LSTM.LOOP_MIN_BATCH, 1, 12)
+    ctx = torch.randn(REPEATED_LOOP_MIN_BATCH, 1, 12)
     ref, ref_last = dec(ctx, steps=7)  # grad enabled: nn.LSTM
     with torch.no_grad():
         fast, fast_last = dec(ctx, steps=7)
