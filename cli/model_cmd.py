@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, fail, guarded
+from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.pipeline.errors import InputError, reports_errors
 from xtrack.pipeline.train_config import PRECISIONS, TrainConfig, TrainRuntime
 
@@ -56,7 +57,9 @@ def train_cmd(
         help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
     seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
     device: Annotated[str | None, typer.Option(help=f"auto | cpu | cuda (default {TrainConfig.device})")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help="stop cleanly after this many minutes")] = None,
+    max_minutes: Annotated[float | None, typer.Option(
+        help="wall-clock safety net: stop cleanly at a mini-batch boundary after this many minutes, say so and "
+             "record it in train_config.json (the result then depends on the machine's speed; --epochs does not)")] = None,
     precision: Annotated[str, typer.Option(
         help=f"{' | '.join(PRECISIONS)}: bf16 runs the forward pass under bfloat16 autocast")] = TrainRuntime.precision,
     nproc: Annotated[int, typer.Option(
@@ -114,26 +117,26 @@ def _launch(nproc: int, windows: Path, out: Path, opts: dict, precision: str, re
 @app.command("models")
 @guarded
 def models_cmd() -> None:
-    """List every model preset with its architecture and training recipe (what `xtrack train` uses)."""
+    """List every model of the catalogue: the presets with their architecture and training recipe (what
+    `xtrack train` uses), the physics baselines and the shipped model (these predict without training)."""
     from dataclasses import asdict
 
-    from xtrack.model.physics import BASELINES
-    from xtrack.model.registry import preset, preset_names, recipe
+    from xtrack.model import registry
 
-    for name in preset_names():
-        r = ", ".join(f"{k}={v}" for k, v in asdict(recipe(name)).items())
+    for name in registry.preset_names():
+        r = ", ".join(f"{k}={v}" for k, v in asdict(registry.recipe(name)).items())
         mark = " (default)" if name == TrainConfig.model else ""
-        typer.echo(f"{name}{mark}: arch {preset(name).arch}; recipe {r}")
-    typer.echo(f"physics baselines (no training): {', '.join(BASELINES)}")
-    typer.echo("pretrained (no training): the shipped x-track-ctx trained on 5 h of simulated highway "
-               "(`xtrack predict pretrained WINDOWS`, `xtrack train WINDOWS --init pretrained`)")
+        typer.echo(f"{name}{mark}: arch {registry.preset(name).arch}; recipe {r}")
+    typer.echo(f"physics baselines (no training): {', '.join(registry.names((registry.BASELINE,)))}")
+    typer.echo(f"{registry.PRETRAINED} (no training): the shipped x-track-ctx trained on 5 h of simulated highway "
+               f"(`xtrack predict {registry.PRETRAINED} WINDOWS`, `xtrack train WINDOWS --init {registry.PRETRAINED}`)")
 
 
 @app.command("predict")
 @guarded
 def predict_cmd(
-    source: Annotated[str, typer.Argument(help="run directory (uses best.pt), .pt checkpoint, 'pretrained' (the shipped model) or "
-                                         "baseline cv | ca | ctra")],
+    source: Annotated[str, typer.Argument(help=f"run directory (uses best.pt), .pt checkpoint, {PRETRAINED!r} (the shipped "
+                                         f"model) or baseline {' | '.join(PHYSICS_BASELINES)}")],
     windows: Annotated[Path, typer.Argument(help="windows.parquet")],
     out: Annotated[Path, typer.Option("--out", "-o", help="predictions.parquet to write")],
     split: Annotated[str, typer.Option(help="train | val | test | all")] = "test",

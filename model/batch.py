@@ -36,11 +36,11 @@ towards y, so a positive yaw rate turns right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
-from xtrack.model.constants import GRID_CELLS
+from xtrack.model.constants import DT_S, GRID_CELLS
 
 TENSOR_FIELDS = (
     "hist_traj",
@@ -84,7 +84,7 @@ class WindowBatch:
     grid_hist: torch.Tensor | None = None
     grid_mask: torch.Tensor | None = None
     fut_mask: torch.Tensor | None = None
-    dt_s: float = 0.2
+    dt_s: float = DT_S
 
     def __post_init__(self) -> None:
         like = self.hist_traj
@@ -178,7 +178,3 @@ class WindowBatch:
         if B and self.fut_mask is not None and not bool(self.fut_mask.any(1).all()):
             raise ValueError("fut_mask: a window has no existing future step")
         return self
-
-    @classmethod
-    def field_names(cls) -> list[str]:
-        return [f.name for f in fields(cls) if f.name != "dt_s"]

@@ -47,13 +47,17 @@ from rich.table import Table
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
 from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import SEED_MAX, InputError, check_at_most, check_int
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import STDERR, map_ordered
 
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
+#: the longest duration option, s (11.6 days: frame counts at any rate xtrack reads stay far inside int64)
+MAX_DURATION_S = 1e6
+#: the most cross-validation folds (each needs a split group of its own; see :func:`fold_problem`)
+MAX_FOLDS = 1000
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
 
@@ -72,8 +76,8 @@ class BalanceConfig:
 
     seed: int = 0
     stride_s: float = 0.2
-    history_s: float = 3.0
-    future_s: float = 5.0
+    history_s: float = schema.HISTORY_S
+    future_s: float = schema.FUTURE_S
     segment_s: float = 60.0
     ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
     balance: bool = True
@@ -100,12 +104,13 @@ class BalanceConfig:
             raise InputError(None, f"--folds must be 0 (no cross-validation) or >= 3, got {self.folds}")
         if self.folds and not 0 <= self.fold < self.folds:
             raise InputError(None, f"--fold must be in 0..{self.folds - 1}, got {self.fold}")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise InputError(None, f"--seed must be an integer >= 0, got {self.seed}")
+        check_int(self.seed, "--seed", 0, SEED_MAX)
+        check_int(self.folds, "--folds", 0, MAX_FOLDS)
         for name in ("stride_s", "history_s", "future_s", "segment_s"):
             if not 0 < getattr(self, name) < math.inf:
                 raise InputError(None, f"--{name.replace('_', '-')} must be a finite number > 0, got "
                                        f"{getattr(self, name)}")
+            check_at_most(getattr(self, name), f"--{name.replace('_', '-')}", MAX_DURATION_S, " s")
         if self.segment_s < self.history_s + self.future_s:
             raise InputError(None, f"--segment-s {self.segment_s:g} is shorter than one window "
                                    f"({self.history_s + self.future_s:g} s)")
@@ -288,7 +293,9 @@ def balance_classes(df: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
 
 
 def _balance_job(path: str, rec: dict, cfg: BalanceConfig) -> pl.DataFrame:
-    return candidates_frame(read_recording(path, rec["recording_id"], NEEDED), rec, cfg)
+    df = read_recording(path, rec["recording_id"], NEEDED)
+    io.refuse_non_finite(df, path, ident=(schema.TRACK_ID, schema.FRAME), what=f"recording {rec['recording_id']}: ")
+    return candidates_frame(df, rec, cfg)
 
 
 def _print_counts(before: dict, after: dict) -> None:
@@ -301,14 +308,21 @@ def _print_counts(before: dict, after: dict) -> None:
     STDERR.print(t)
 
 
-def split_candidates(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None
-                     ) -> tuple[pl.DataFrame, dict]:
-    """(the labelled candidate anchors of every recording, repeated scenes dropped, with their ``split``;
-    the recordings' metadata): steps 1-4 of the module docstring."""
+def _read_derived(derived: Path) -> tuple[dict, dict, list[str]]:
+    """(metadata, recordings, recording ids) of the derived table balance reads; InputError for a file that
+    is not one (a tracks table has every column balance reads, but not derive's smoothing)."""
     meta = io.read_meta(derived)
+    if meta.get("stage") != "derive":
+        raise InputError(derived, f"not a derived table (its stage is {meta.get('stage')!r}): run `xtrack derive` "
+                                  "on it first")
     check_columns(derived, NEEDED, "derived table")
     recs = meta["recordings"] if meta.get("recordings") else {}
-    rec_ids = recording_ids(derived, meta, "derived table")
+    return meta, recs, recording_ids(derived, meta, "derived table")
+
+
+def _candidates(derived: Path, recs: dict, rec_ids: list[str], cfg: BalanceConfig, workers: int,
+                owner: Path | None) -> pl.DataFrame:
+    """Every labelled candidate anchor, de-duplicated across scenes, sorted (recording, track, t0)."""
     jobs = [(str(derived), recs[r], cfg) for r in rec_ids]
     parts = list(map_ordered(_balance_job, jobs, workers, "balance", owner=owner))
     cand = pl.concat(parts) if parts else _empty()
@@ -316,8 +330,42 @@ def split_candidates(derived: Path, cfg: BalanceConfig, workers: int = 1, owner:
         raise InputError(derived, f"no track holds a full {cfg.history_s:g} s + {cfg.future_s:g} s window "
                                   "without gaps: no scenarios")
     cand = cand.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
-    cand = drop_duplicate_scenes(cand).drop(_X0, _Y0)
-    return assign_splits(cand, cfg), recs
+    return drop_duplicate_scenes(cand).drop(_X0, _Y0)
+
+
+def _bin_sizes(cand: pl.DataFrame, kept: pl.DataFrame, cfg: BalanceConfig) -> list[int]:
+    """Kept windows of each of the ``cfg.folds`` folds (the assignment :func:`assign_splits` makes)."""
+    bins = assign_groups(cand, np.ones(cfg.folds), cfg.seed)
+    per_bin = dict(kept.select(pl.col(schema.SPLIT_GROUP).replace_strict(bins, return_dtype=pl.Int64))
+                   .to_series().value_counts().iter_rows())
+    return [int(per_bin.get(b, 0)) for b in range(cfg.folds)]
+
+
+def fold_sizes(derived: str | Path, cfg: BalanceConfig, workers: int = 1) -> list[int]:
+    """Windows of each of the ``cfg.folds`` folds after balancing (the same for every ``cfg.fold``): what
+    `crossval` checks before its first fold runs."""
+    cand, _ = split_candidates(Path(derived), cfg, workers)
+    return _bin_sizes(cand, balance_classes(cand, cfg) if cfg.balance else cand, cfg)
+
+
+def fold_problem(sizes: list[int]) -> str | None:
+    """Why cross-validation folds of these sizes cannot run (a fold without a window leaves a test, val or
+    train split empty), or None."""
+    empty = [k for k, n in enumerate(sizes) if n == 0]
+    if not empty:
+        return None
+    have = len(sizes) - len(empty)
+    fix = f"use --folds {have} or fewer" if have >= 3 else "cross-validation needs at least 3 split groups"
+    return (f"{len(sizes)} folds, but {len(empty)} of them (fold {empty[0]}{', ...' if len(empty) > 1 else ''}) "
+            f"get no window: there are too few split groups; {fix}")
+
+
+def split_candidates(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None
+                     ) -> tuple[pl.DataFrame, dict]:
+    """(the labelled candidate anchors of every recording, repeated scenes dropped, with their ``split``;
+    the recordings' metadata): steps 1-4 of the module docstring."""
+    _, recs, rec_ids = _read_derived(derived)
+    return assign_splits(_candidates(derived, recs, rec_ids, cfg, workers, owner), cfg), recs
 
 
 def group_splits(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None) -> dict[str, str]:
@@ -335,7 +383,10 @@ def group_splits(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Pat
 
 
 def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceConfig(), workers: int = 1) -> dict:
-    """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``)."""
+    """Run the balance stage; write ``out`` atomically; return its metadata (with ``counts``).
+
+    InputError (nothing written) when a split a model needs is empty: with ``folds``, any fold without a
+    window (every fold is test once, val once and train otherwise); else the train split."""
     cfg.validate()
     derived, out = Path(derived), Path(out)
     if cfg.protocol == schema.PROTOCOL_CSLSTM:
@@ -351,6 +402,13 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     before = class_counts(cand)
     kept = balance_classes(cand, cfg) if cfg.balance else cand
     after = class_counts(kept)
+    if cfg.folds:
+        why = fold_problem(_bin_sizes(cand, kept, cfg))
+        if why is not None:
+            raise InputError("--folds", why)
+    elif not sum(after["train"].values()):
+        raise InputError("--split", f"the train split is empty ({len(set(cand[schema.SPLIT_GROUP]))} split groups for "
+                                    f"shares {':'.join(f'{v:g}' for v in cfg.split)}): nothing to train on")
     kept = kept.with_row_index(schema.SCENARIO_ID).with_columns(pl.col(schema.SCENARIO_ID).cast(pl.Int64))
     out_meta = {
         "stage": "balance",

@@ -47,7 +47,7 @@ import polars as pl
 import pyarrow as pa
 
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.errors import InputError, check_at_most
 from xtrack.pipeline.frames import wrap_angle
 from xtrack.pipeline.io import check_columns, num_rows, read_recording, recording_ids, sort_tracks
 from xtrack.pipeline.runner import map_ordered
@@ -76,6 +76,10 @@ class DeriveConfig:
             raise InputError(None, "the derive noise bound needs positive noise_ref_m and max_accel_noise_mps2")
         if not 0 <= self.standstill_mps < math.inf:
             raise InputError(None, f"--standstill-mps must be a finite number >= 0, got {self.standstill_mps}")
+        if self.window_s is not None:
+            check_at_most(self.window_s, "--window-s", MAX_AUTO_WINDOW_S * 15, " s")
+        check_at_most(self.standstill_mps, "--standstill-mps", 100.0, " m/s")
+        check_at_most(self.noise_ref_m, "noise_ref_m", 10.0, " m")
         return self
 
 
@@ -92,7 +96,7 @@ MAX_AUTO_WINDOW_S = 4.0
 
 def accel_noise_gain(w: int, polyorder: int, dt: float) -> float:
     """Std of the centred SG second derivative (m/s^2) per metre of white position noise."""
-    return float(np.sqrt((sg_matrices(w, polyorder, dt)[2, w // 2] ** 2).sum()))
+    return float(np.sqrt((sg_coeffs(w, polyorder, 2, dt, w // 2) ** 2).sum()))
 
 
 def window_for(rate_hz: float, cfg: DeriveConfig) -> int:
@@ -113,16 +117,27 @@ def min_window(polyorder: int) -> int:
     return m if m % 2 else m + 1
 
 
+def sg_coeffs(w: int, polyorder: int, deriv: int, dt: float, pos: int) -> np.ndarray:
+    """(w,) coefficients of the ``deriv``-th derivative at window position ``pos``: the computation of
+    ``scipy.signal.savgol_coeffs(w, polyorder, deriv, dt, pos, use="dot")`` (scipy 1.17) step by step, so
+    the same bits (tests/test_derive.py checks it), without importing ``scipy.signal`` (about 1.4 CPU s per
+    process, every pool worker: it pulls in ``scipy.stats``)."""
+    from scipy.linalg import lstsq
+
+    x = np.arange(-pos, w - pos, dtype=np.float64)
+    A = x ** np.arange(polyorder + 1, dtype=np.float64).reshape(-1, 1)  # (p+1, w) Vandermonde, transposed
+    y = np.zeros(polyorder + 1)
+    y[deriv] = float(math.factorial(deriv)) / (dt**deriv)
+    return lstsq(A, y, cond=np.finfo(np.float64).eps * max(A.shape))[0]
+
+
 @functools.lru_cache(maxsize=64)  # a handful of (w, polyorder, dt) per run; read-only results
 def sg_matrices(w: int, polyorder: int, dt: float) -> np.ndarray:
     """(3, w, w) coefficients: ``C[d, k, j]`` maps the window samples j=0..w-1 to the d-th derivative
     (units per s^d) of the least-squares polynomial evaluated at window position k (k = w//2 is the
-    centred filter; other k are the asymmetric edge fits). From ``scipy.signal.savgol_coeffs`` (``pos``
-    = k, ``use="dot"``: correlation order)."""
-    from scipy.signal import savgol_coeffs
-
-    C = np.stack([np.stack([savgol_coeffs(w, polyorder, deriv=d, delta=dt, pos=k, use="dot") for k in range(w)])
-                  for d in range(3)])
+    centred filter; other k are the asymmetric edge fits). :func:`sg_coeffs`, i.e. ``scipy.signal.savgol_coeffs``
+    (``pos`` = k, ``use="dot"``: correlation order)."""
+    C = np.stack([np.stack([sg_coeffs(w, polyorder, d, dt, k) for k in range(w)]) for d in range(3)])
     C.flags.writeable = False  # shared by the cache
     return C
 
@@ -262,13 +277,18 @@ def derive_frame(df: pl.DataFrame, rec: RecordingMeta, cfg: DeriveConfig) -> tup
     return schema.conform(out, schema.DERIVED), counts
 
 
+#: peak memory of deriving one recording, bytes per row (the rows read, the smoothing's arrays, the output
+#: table): 507 measured on a 1 M-row recording (ru_maxrss over a fresh process's baseline), with a margin
+DERIVE_BYTES_PER_ROW = 600
+
+
 def _derive_job(path: str, rec_json: dict, cfg: DeriveConfig) -> tuple[pa.Table, dict]:
     """One recording: its derived rows as an Arrow table (what the writer takes; a pool worker's table
     travels through a spool file) and its counts."""
     rec = RecordingMeta.from_json(rec_json)
     # one chunk per column (a recording spans two row groups): the numpy views below are then zero-copy
     # and the table reaches the writer without another copy
-    df = read_recording(path, rec.recording_id).rechunk()
+    df = read_recording(path, rec.recording_id, bytes_per_row=DERIVE_BYTES_PER_ROW).rechunk()
     bad = df.filter(~(pl.col(schema.X_M).is_finite() & pl.col(schema.Y_M).is_finite()).fill_null(True))
     if bad.height:  # ingest refuses these; a tracks table made elsewhere may hold them
         r = bad.row(0, named=True)

@@ -12,7 +12,7 @@ Report directory (written atomically)::
     metrics.md            one table per ``model.metrics.TABLES`` entry (A: RMSE at 1..5 s, B: ADE / FDE
                           overall and per maneuver, C: feasibility within / at the junction) and table D:
                           95 % bootstrap intervals and paired differences to CV
-    rmse_vs_horizon.png   RMSE against horizon, one line per model
+    rmse_vs_horizon.png   RMSE against horizon, one line per model (its palette colour, ``pipeline.palette``)
     reliability.png       reliability diagrams of the maneuver and mode probabilities (only when some model
                           gives them; the bins are in metrics.json under each model's "reliability")
 
@@ -23,6 +23,9 @@ step at h exists (sqrt of the masked sum of squared Euclidean errors over their 
 reference multiplies its feet by 0.3048), the number of those samples, and where a model gives scales the
 mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
 other table is then computed on the same windows with the missing steps left out (``model.metrics``).
+
+This module computes the report (``compute``) and writes it (``evaluate``); ``pipeline.report`` renders its
+Markdown and ``pipeline.plots`` draws its figures (both re-exported here).
 """
 
 from __future__ import annotations
@@ -40,7 +43,6 @@ from xtrack.model.metrics import (
     BOOTSTRAP_SAMPLES,
     HORIZONS_S,
     METRICS,
-    TABLES,
     EvalInputs,
     aggregate,
     bootstrap_interval,
@@ -52,6 +54,14 @@ from xtrack.model.metrics import (
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)
+from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for the docs scripts)
+    BASELINE_REFERENCE,
+    TIME_CAP_MARK,
+    get_path,
+    md_table,
+    render_markdown,
+)
 
 KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
 _ROW = "__window_row"  # row of the window in load_windows order (internal join column)
@@ -69,8 +79,8 @@ PRED_REQUIRED = [*KEYS, schema.MODE, schema.MODE_PROB, schema.STEP, schema.X_LOC
 PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MODE_MANEUVER]
 #: tolerance of "the mode probabilities of a window sum to 1"
 PROB_SUM_TOL = 1e-6
-#: the model every other is compared with (paired bootstrap differences)
-BASELINE_REFERENCE = "cv"
+#: below this many scored windows evaluate warns that its figures are mostly noise
+FEW_WINDOWS = 100
 #: seed of the bootstrap resampling (fixed: the same predictions give the same intervals)
 BOOTSTRAP_SEED = 0
 
@@ -85,6 +95,7 @@ def _read_predictions(paths: list[Path]) -> pl.DataFrame:
         have = set(df.columns)
         if df.height == 0:
             raise InputError(p, "predictions file has no rows")
+        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
         df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
                                              if c.name not in have]), cols + opt)
         frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
@@ -217,6 +228,7 @@ def _attention(pred_path: Path, model: str, idx: pl.DataFrame, rows: np.ndarray)
     if not side.is_file():
         return None
     df, meta = read_attention(side)
+    io.refuse_non_finite(df, side, [schema.WEIGHT], ident=(*KEYS, schema.LAYER, schema.HEAD))
     if meta.get("predictions") not in (None, io.hash_file(pred_path)):
         print(f"warning: {side}: written with other predictions than {pred_path.name}; attention not evaluated",
               file=sys.stderr)
@@ -250,7 +262,7 @@ def _seed_spread(models: list[dict]) -> dict:
             continue
         entry: dict = {"seeds": sorted(int(m["model"].rpartition(SEED_SEP)[2]) for m in ms)}
         for met in METRICS:
-            vals = [_get(m, met.key) for m in ms]
+            vals = [get_path(m, met.key) for m in ms]
             if met.interval and all(v is not None for v in vals):
                 v = np.asarray(vals, dtype=np.float64)
                 entry[met.name] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)), "min": float(v.min()),
@@ -270,6 +282,19 @@ def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
         raise InputError(windows, "--protocol cslstm needs windows of the literature's sample set (xtrack balance "
                                   "--protocol cslstm, then window); these are the paper's balanced windows")
     return protocol
+
+
+def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
+    """{model: the ``time_cap`` record its run left} for the models whose training the wall-clock cap ended
+    (``pipeline.train``; carried in the predictions' metadata by ``predict``)."""
+    out = {}
+    for p in pred_paths:
+        meta = io.read_meta(p)
+        src = meta.get("source")
+        cap = src.get("time_cap") if isinstance(src, dict) else None
+        if cap and meta.get("model"):
+            out[str(meta["model"])] = cap
+    return out
 
 
 def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
@@ -340,6 +365,10 @@ def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | N
         window_sets[name] = rows
     for m in models:
         m.update(_intervals(values, window_sets, BOOTSTRAP_SEED)[m["model"]])
+    caps = _time_caps(pred_paths)
+    for m in models:
+        if m["model"] in caps:
+            m["time_cap"] = caps[m["model"]]
     spread = _seed_spread(models)
     sets = list(window_sets.values())
     same = all(len(s) == len(sets[0]) and np.array_equal(s, sets[0]) for s in sets)
@@ -354,192 +383,6 @@ def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | N
             "models": models, **({"seed_spread": spread} if spread else {})}
 
 
-def _fmt(v, digits: int = 3) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
-
-
-def md_table(header: list[str], rows: list[list[str]]) -> str:
-    """A markdown table: the header row, its separator, one line per row (cells already formatted)."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _get(d: dict, key: tuple[str, ...]):
-    for k in key:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
-def _ci(v) -> str:
-    return "-" if not v or any(x is None for x in v) else f"[{v[0]:.3f}, {v[1]:.3f}]"
-
-
-#: published NGSIM figures (US-101 + I-80, the standard test split of preprocess_data.m), RMSE in m at 1..5 s,
-#: quoted under table L as a reference for the CV sanity line; not computed here and not on these data
-PUBLISHED_NGSIM_RMSE_M = {
-    "cv (as re-listed by later papers)": (0.59, 1.59, 2.87, 4.44, 6.25),
-    "CS-LSTM (Deo & Trivedi 2018)": (0.61, 1.27, 2.08, 3.10, 4.37),
-}
-
-
-def render_literature(report: dict) -> str:
-    """Table L: the literature's protocol (module docstring), one row per model, CV first."""
-    ms = sorted(report["models"], key=lambda r: r["model"] != BASELINE_REFERENCE)
-    hs = report["horizons_s"]
-    nll = any(_get(r, ("nll_at", f"{h}s")) is not None for r in ms for h in hs)
-    head = ["Model", *[f"RMSE {h} s" for h in hs]] + ([f"NLL {h} s" for h in hs] if nll else [])
-    rows = []
-    for r in ms:
-        row = [r["model"], *[_fmt(_get(r, ("rmse", f"{h}s")), 2) for h in hs]]
-        if nll:
-            row += [_fmt(_get(r, ("nll_at", f"{h}s")), 2) for h in hs]
-        rows.append(row)
-    n = ms[0].get("n_at", {}) if ms else {}
-    counts = ", ".join(f"{h} s: {n[f'{h}s']}" for h in hs if f"{h}s" in n)
-    ref = "; ".join(f"{k} {' / '.join(f'{v:.2f}' for v in vals)}" for k, vals in PUBLISHED_NGSIM_RMSE_M.items())
-    title = ("## Table L: the literature's protocol (CS-LSTM / NGSIM): RMSE (m) over every sample, missing "
-             "future steps masked")
-    note = (f"Samples counted per horizon ({ms[0]['model'] if ms else '-'}): {counts or '-'}. NLL: nats of the "
-            f"position at that horizon (metres; models with scales). For reference, published on NGSIM (not "
-            f"these data): {ref}.")
-    tail = ("Tables below: the same windows, missing steps left out; the paper's own tables come from its "
-            "balanced windows (`xtrack balance` without --protocol).")
-    return f"{title}\n\n{md_table(head, rows)}\n\n{note}\n\n{tail}\n"
-
-
-def render_markdown(report: dict) -> str:
-    """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
-    bootstrap intervals (table D) of the metrics that have them; under the cslstm protocol table L first."""
-    ms = report["models"]
-    names = [m["model"] for m in ms]
-    literature = report.get("protocol") == schema.PROTOCOL_CSLSTM
-    parts = [render_literature(report)] if literature else []
-    for tkey, (title, layout) in TABLES.items():
-        if tkey == "L":  # rendered by render_literature
-            continue
-        mets = [m for m in METRICS if m.table == tkey and any(_get(r, m.key) is not None for r in ms)]
-        if not mets:
-            continue
-        if layout == "horizons":
-            head, rows = ["Horizon (s)", *names], [[m.label, *[_fmt(_get(r, m.key)) for r in ms]] for m in mets]
-        elif layout == "maneuvers":
-            head = ["Model"]
-            for m in mets:
-                head += [m.label] + [f"{m.label} {man}" for man in schema.MANEUVERS if m.per_maneuver]
-            rows = []
-            for r in ms:
-                row = [r["model"]]
-                for m in mets:
-                    row.append(_fmt(_get(r, m.key)))
-                    if m.per_maneuver:
-                        row += [_fmt(_get(r["per_maneuver"][man], m.key)) for man in schema.MANEUVERS]
-                rows.append(row)
-        else:
-            head = ["Model", "windows", *[m.label for m in mets]]
-            rows = [[r["model"], str(r["n_windows"]), *[_fmt(_get(r, m.key), m.digits) for m in mets]] for r in ms]
-        parts.append(f"## Table {tkey}: {title}\n\n{md_table(head, rows)}\n")
-    ivl = [m for m in METRICS if m.interval]
-    bs = report.get("bootstrap", {})
-    if ivl and any(r.get("intervals") for r in ms):
-        head = ["Model"] + [f"{m.name} 95% CI" for m in ivl]
-        ref = bs.get("reference", BASELINE_REFERENCE)
-        head += [f"{m.name} - {ref} [95% CI]" for m in ivl]
-        rows = []
-        for r in ms:
-            row = [r["model"], *[_ci(r.get("intervals", {}).get(m.name)) for m in ivl]]
-            for m in ivl:
-                d = r.get("vs_cv", {}).get(m.name)
-                row.append("-" if d is None or d["diff"] is None else f"{d['diff']:+.3f} {_ci(d['ci'])}")
-            rows.append(row)
-        parts.append(f"## Table D: 95 % bootstrap intervals ({bs.get('samples')} resamples of the windows, seed "
-                     f"{bs.get('seed')}) and paired differences to {ref} on the same windows\n\n"
-                     f"{md_table(head, rows)}\n")
-    spread = report.get("seed_spread") or {}
-    if spread:
-        head = ["Model", "seeds"] + [f"{m.name} mean ± std (min - max)" for m in ivl]
-        rows = []
-        for base, e in spread.items():
-            cells = [base, ",".join(str(s) for s in e["seeds"])]
-            for m in ivl:
-                d = e.get(m.name)
-                cells.append("-" if not d else f"{d['mean']:.3f} ± {d['std']:.3f} ({d['min']:.3f} - {d['max']:.3f})")
-            rows.append(cells)
-        parts.append(f"## Table F: spread over training seeds (each seed scored on the same windows)\n\n"
-                     f"{md_table(head, rows)}\n")
-    note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
-    return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
-
-
-def plot_rmse(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
-    hs = report["horizons_s"]
-    colors = plt.get_cmap("tab20").colors  # 20 distinct colours; line styles tell the physics baselines apart
-    for i, m in enumerate(report["models"]):
-        ys = [np.nan if m["rmse"][f"{h}s"] is None else m["rmse"][f"{h}s"] for h in hs]
-        style = "--" if m["model"] in ("cv", "ca", "ctra") else "-"
-        ax.plot(hs, ys, marker="o", ls=style, color=colors[(2 * i) % 20 + (2 * i) // 20 % 2], label=m["model"])
-    ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("RMSE (m)")
-    ax.set_xticks(hs)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
-    plt.close(fig)
-
-
-#: (reliability entry, panel title) of the reliability diagrams
-RELIABILITY_PANELS = (("maneuver", "lateral maneuver probability\n(every window and class, one vs rest)"),
-                      ("modes", "mode probability\n(event: the mode has the smallest ADE)"))
-
-
-def plot_reliability(report: dict, path: Path) -> bool:
-    """Reliability diagrams (predicted probability vs observed frequency per bin, marker area ~ windows in
-    the bin, ECE in the legend) of every model that gives probabilities; False (nothing written) if none."""
-    ms = [m for m in report["models"] if m.get("reliability")]
-    if not ms:
-        return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(RELIABILITY_PANELS), figsize=(10, 4.5), dpi=100)
-    colors = plt.get_cmap("tab10").colors
-    for ax, (key, title) in zip(axes, RELIABILITY_PANELS):
-        ax.plot([0, 1], [0, 1], color="0.6", ls=":", lw=1)
-        for i, m in enumerate(ms):
-            r = m["reliability"].get(key)
-            if not r:
-                continue
-            pts = [(p, o, n) for p, o, n in zip(r["predicted"], r["observed"], r["n"]) if p is not None]
-            p, o, n = (np.asarray(v, dtype=np.float64) for v in zip(*pts))
-            ece = "-" if r["ece"] is None else f"{r['ece']:.3f}"
-            ax.plot(p, o, color=colors[i % 10], lw=1, label=f"{m['model']} (ECE {ece})")
-            ax.scatter(p, o, s=8 + 200 * n / n.sum(), color=colors[i % 10])
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1)
-        ax.set_aspect("equal")
-        ax.set_xlabel("predicted probability")
-        ax.set_ylabel("observed frequency")
-        ax.set_title(title, fontsize=9)
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})  # path may be a .tmp name
-    plt.close(fig)
-    return True
-
-
 def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
              protocol: str | None = None) -> tuple[dict, str]:
     """Compute the report and write it into the directory ``out``. Returns (rounded report, markdown).
@@ -551,18 +394,22 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
     io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
                     inputs=[*map(Path, pred_paths), Path(windows)])
     report = _round(compute(pred_paths, windows, protocol))
+    n = max((m["n_windows"] for m in report["models"]), default=0)
+    if n < FEW_WINDOWS:
+        print(f"warning: {windows}: the report scores {n} window(s); with fewer than {FEW_WINDOWS} its figures "
+              "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
+              file=sys.stderr)
     md = render_markdown(report)
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_manifest(out, STAGE, REPORT_FILES)
-    with io.atomic_path(out / METRICS_JSON) as tmp:
-        tmp.write_text(json.dumps(report, indent=2) + "\n")
-    with io.atomic_path(out / METRICS_MD) as tmp:
-        tmp.write_text(md)
-    with io.atomic_path(out / PLOT) as tmp:
-        plot_rmse(report, tmp)
-    if any(m.get("reliability") for m in report["models"]):
-        with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
-            plot_reliability(report, tmp)
-    else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
-        (out / RELIABILITY_PLOT).unlink(missing_ok=True)
+    with io.manifest_first(out, STAGE, REPORT_FILES):  # a failure before the first file: no folder left
+        with io.atomic_path(out / METRICS_JSON) as tmp:
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+        with io.atomic_path(out / METRICS_MD) as tmp:
+            tmp.write_text(md)
+        with io.atomic_path(out / PLOT) as tmp:
+            plot_rmse(report, tmp)
+        if any(m.get("reliability") for m in report["models"]):
+            with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
+                plot_reliability(report, tmp)
+        else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
+            (out / RELIABILITY_PLOT).unlink(missing_ok=True)
     return report, md

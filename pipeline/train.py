@@ -50,19 +50,23 @@ from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
     build,
+    check_geometry,
     load_checkpoint,
     model_from_checkpoint,
     resolve_run,
     save_checkpoint,
+    windows_geometry,
 )
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.runner import progress as progress_bar
-from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, SECONDS, TRAIN_LOSS, VAL_ADE, VAL_FDE
+from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, TRAIN_LOSS, VAL_ADE, VAL_FDE
 from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
     DEFAULT_MODEL,
     FIXED_ON_RESUME,
     TrainConfig,
     TrainRuntime,
+    time_cap,
+    time_cap_text,
 )
 
 METRICS_FILE = "metrics.parquet"
@@ -129,11 +133,18 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
     weights being ``cfg.init`` or, when None, the preset's recipe's; (config, None, {}) for "none"."""
     if cfg.init is None:
         cfg = replace(cfg, init=cfg.recipe().init)
+    named_by_recipe = cfg.init == cfg.recipe().init
     if cfg.init == NO_INIT:
         return cfg, None, {}
     path = resolve_run(cfg.init)
     ck = load_checkpoint(path)
     src_model = (ck.get("train_config") or {}).get("model")
+    info = {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
+    heads = "model" in given or named_by_recipe or bool({"modes", "mode_kind"} & given) \
+        or (cfg.modes, cfg.mode_kind) != (None, None)
+    if src_model is not None and heads and heads_differ_only(cfg.model_config(), ck.get("config") or {}):
+        # another head on the same network (a multi-modal preset, or --modes, from the single-mode weights)
+        return cfg, ck, {**info, "init_shared": True}
     if "model" in given and src_model is not None and cfg.model != src_model:
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")
     if src_model is not None:
@@ -143,7 +154,46 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
         if f in given and getattr(cfg, f) is not None and getattr(cfg, f) != src_cfg.get(f, getattr(cfg, f)):
             raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
                              f"{cfg.init} ({src_cfg.get(f)!r})")
-    return cfg, ck, {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
+    return cfg, ck, info
+
+
+#: model-config fields that only shape a model's heads: a checkpoint that differs from a model in these
+#: alone initialises the rest of it (:func:`shared_init`)
+HEAD_FIELDS = ("modes", "mode_kind")
+#: parameter-name prefixes of those heads (``XTrackCtx.head``: the control head, K times wider with K modes;
+#: ``mode_head``: the mode probabilities and scales)
+HEAD_PREFIXES = ("head.", "mode_head.")
+
+
+def heads_differ_only(model_cfg, src_cfg: dict) -> bool:
+    """Whether model config ``model_cfg`` equals the checkpoint's (``src_cfg``, asdict) but for
+    :data:`HEAD_FIELDS` (and differs in one of them)."""
+    from xtrack.model.registry import config_from_dict
+
+    mine = json.loads(json.dumps(asdict(model_cfg)))
+    try:  # the checkpoint's config as its model sees it: fields added since it was saved take their defaults
+        src_cfg = json.loads(json.dumps(asdict(config_from_dict(dict(src_cfg)))))
+    except (KeyError, ValueError, TypeError):
+        return False
+    if set(mine) != set(src_cfg) or not any(f in mine for f in HEAD_FIELDS):
+        return False
+    return all(mine[k] == src_cfg[k] for k in mine if k not in HEAD_FIELDS) and \
+        any(mine[f] != src_cfg[f] for f in HEAD_FIELDS if f in mine)
+
+
+def shared_init(model: torch.nn.Module, ck: dict, path: str | Path = "checkpoint") -> list[str]:
+    """Copy every tensor of checkpoint ``ck`` into ``model`` except its heads (:data:`HEAD_PREFIXES`),
+    which keep the model's own initialisation; returns the names left so. The rest (encoder, interaction,
+    decoder, input normalisation) must fit exactly (InputError otherwise)."""
+    own = model.state_dict()
+    src = ck["state_dict"]
+    body = {k for k in own if not k.startswith(HEAD_PREFIXES)}
+    missing = sorted(k for k in body if k not in src or src[k].shape != own[k].shape)
+    if missing:
+        raise InputError(path, f"checkpoint weights do not fit the model apart from its heads ({len(missing)} "
+                               f"tensors, first: {missing[0]})")
+    model.load_state_dict({**own, **{k: src[k] for k in body}})
+    return sorted(set(own) - body)
 
 
 def train(
@@ -192,6 +242,8 @@ def train(
             raise InputError(windows, f"is not the windows file run {out} was trained on; pass "
                              "--allow-other-data to continue on it anyway")
 
+    if resume:  # a run continues on windows of its own geometry, even with --allow-other-data
+        check_geometry(load_checkpoint(out / LAST), out / LAST, io.read_meta(windows), windows)
     train_b = _load_split(windows, "train")
     if train_b.batch_size == 0:
         raise InputError(windows, "no windows in the train split")
@@ -204,13 +256,18 @@ def train(
         val_b, val_name = train_b, "train"
     select_last = val_b.batch_size < cfg.min_val_windows
     if select_last and rank == 0:
+        # (what this means, not what will happen: a wall-clock cap may still end the run early, and says so)
         print(f"warning: {windows}: {val_b.batch_size} {val_name} windows (< {cfg.min_val_windows}) are too few to "
-              f"pick an epoch: training all {cfg.epochs} epochs, best.pt = the last one", file=sys.stderr)
-    if from_recipe and init_ck is not None and rank == 0:
+              f"pick an epoch: no early stopping, best.pt is the last epoch trained", file=sys.stderr)
+    if init_ck is not None and init_info.get("init_shared") and rank == 0:
+        why = "the preset's recipe; " if from_recipe else ""
+        print(f"{cfg.model}: starting from the weights of --init {cfg.init}: its encoder, interaction and "
+              f"decoder, with new heads ({why}--init none trains from a random start)", file=sys.stderr)
+    elif from_recipe and init_ck is not None and rank == 0:
         print(f"{cfg.model}: starting from the weights of --init {cfg.init} (the preset's recipe; --init none "
               f"trains from a random start)", file=sys.stderr)
 
-    bar = progress_bar(extra=("loss {task.fields[loss]:.4f}",), enabled=progress and rank == 0, transient=False)
+    bar = progress_bar(extra=("loss {task.fields[loss]}",), enabled=progress and rank == 0, transient=False)
     with _kept_on_success(bar), distributed.process_group(worker, device):
         return _fit(windows, out, cfg, resume, runtime, worker, device, train_b, val_b, val_name, select_last,
                     init_ck, init_info, windows_hash, bar)
@@ -249,7 +306,12 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     seed_everything(cfg.seed)
     set_cuda_math(runtime.precision)
     last_ck = load_checkpoint(out / LAST) if resume else None
-    if init_ck is not None or last_ck is not None:
+    if last_ck is None and init_info.get("init_shared"):
+        # a new head on the source's network: its encoder, interaction, decoder and input normalisation
+        model_cfg = cfg.model_config()
+        model = build(model_cfg)
+        shared_init(model, init_ck, cfg.init)
+    elif init_ck is not None or last_ck is not None:
         # fine-tuning: the source's weights and fitted input normalisation; resuming: the run's own
         src = init_ck if last_ck is None else last_ck
         model = model_from_checkpoint(src, cfg.init if last_ck is None else out / LAST)
@@ -261,6 +323,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
+    geometry = windows_geometry(io.read_meta(windows), windows)  # recorded in every checkpoint (predict checks it)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
     passes = 1 if cfg.epoch_steps > 0 else epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
     n_batches = steps_per_epoch(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps, cfg.epoch_steps)
@@ -289,11 +352,12 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         opt.load_state_dict(ck["optimizer"])
         if "scheduler" in ck:
             sched.load_state_dict(ck["scheduler"])
-        history = [dict(r) for r in ck["metrics"]]
+        # (rows of runs saved before RUN_METRICS lost its wall-clock column keep only the columns it has)
+        history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck["metrics"]]
         start_epoch, best_ade, best_epoch, bad = ck["epoch"], ck["best_val_ade"], ck["best_epoch"], ck["bad_epochs"]
         _set_rng_state(ck["rng"], device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
-                     if k in ("init", "init_checkpoint")}
+                     if k in ("init", "init_checkpoint", "init_shared")}
 
     train_dev, val_dev = _to_device(train_b, device), _to_device(val_b, device)
     # every process holds the same weights (rank 0's, broadcast by DDP) and the same optimiser state
@@ -315,15 +379,14 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
     stop = "early_stopping" if bad >= cfg.patience else "epochs"
     epochs_run = 0
-    task = bar.add_task("train", total=n_batches, loss=float("nan"))
+    task = bar.add_task("train", total=n_batches, loss="-")  # "-" until the first mini-batch's loss
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
         if stop == "early_stopping":
             break
-        t_ep = time.monotonic()
         bar.reset(task, total=n_batches, description=f"epoch {epoch}/{cfg.epochs}")
 
         def on_step(i: int, lv: float) -> None:
-            bar.update(task, completed=i, loss=lv)
+            bar.update(task, completed=i, loss=f"{lv:.4f}")
 
         if hasattr(model, "set_epoch"):  # models with a loss schedule (CS-LSTM: MSE, then NLL)
             model.set_epoch(epoch - 1)
@@ -340,14 +403,15 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         v_ade, v_fde = evaluate_ade_fde(scored, val_dev, device, shard=(rank, world))
         epochs_run += 1
         history.append({EPOCH: epoch, TRAIN_LOSS: loss, VAL_ADE: v_ade, VAL_FDE: v_fde,
-                        LR: float(opt.param_groups[0]["lr"]), SECONDS: time.monotonic() - t_ep})
+                        LR: float(opt.param_groups[0]["lr"])})
         improved = v_ade < best_ade or select_last
         if improved:
             best_ade, best_epoch, bad = v_ade, epoch, 0
         else:
             bad += 1
-        if timed_out or (deadline is not None and any_rank(time.monotonic() > deadline, world)):
-            stop = "max_minutes"
+        if timed_out or (epoch < cfg.epochs and deadline is not None
+                         and any_rank(time.monotonic() > deadline, world)):
+            stop = "max_minutes"  # (a cap passed after the last epoch ended nothing)
         elif bad >= cfg.patience:
             stop = "early_stopping"
         if writer:
@@ -355,7 +419,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
                   "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
                   "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
                   "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                  "rng": _rng_state(device),
+                  "rng": _rng_state(device), "window": geometry,
                   "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
             if ema is not None:
                 ck["train_state_dict"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}
@@ -365,6 +429,11 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             save_checkpoint(ck, out / LAST)
             _write_metrics(history, out, meta)
         if stop == "max_minutes":
+            if writer:
+                record["time_cap"] = time_cap(cfg, epoch, int(sched.last_epoch), total_steps)
+                _write_text(json.dumps(record, indent=2, sort_keys=True) + "\n", out / CONFIG_FILE)
+                print(f"warning: {out}: {time_cap_text(record['time_cap'])}; best.pt is epoch {best_epoch}"
+                      + (" (the last trained)" if select_last else ""), file=sys.stderr)
             break
     return {"epochs_run": epochs_run, "epoch": history[-1][EPOCH] if history else start_epoch,
             "best_epoch": best_epoch, "best_val_ade": best_ade, "stop_reason": stop, "out": str(out)}

@@ -51,14 +51,15 @@ def make_tracks(rec_id: str, track_id: int, frames, x, y, lane=1, driving_dir=0.
     return schema.conform(pl.DataFrame(cols, strict=False), schema.TRACKS)
 
 
-def write_tracks(path: Path, parts: list[pl.DataFrame], recs: list[RecordingMeta]) -> Path:
-    """Write TRACKS parts with their RecordingMeta as an ingest-style tracks.parquet."""
+def write_tracks(path: Path, parts: list[pl.DataFrame], recs: list[RecordingMeta], stage: str = "ingest") -> Path:
+    """Write TRACKS parts with their RecordingMeta as an ingest-style tracks.parquet (``stage="derive"``: a
+    hand-made derived table for balance, which reads only tracks columns)."""
     rate = {r.recording_id: r.frame_rate_hz for r in recs}
     df = pl.concat(parts).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME)
     df = df.with_columns(
         (pl.col(schema.FRAME) / pl.col(schema.RECORDING_ID).replace_strict(rate, return_dtype=pl.Float64))
         .alias(schema.T_S))
-    meta = {"stage": "ingest", "config": {}, "recordings": {r.recording_id: r.to_json() for r in recs},
+    meta = {"stage": stage, "config": {}, "recordings": {r.recording_id: r.to_json() for r in recs},
             "inputs": {}}
     return io.write_parquet(schema.conform(df, schema.TRACKS), path, meta)
 
@@ -112,6 +113,18 @@ def test_sg_centre_row_matches_scipy_savgol_coeffs():
     # scipy returns coefficients for convolution (reversed order); use="dot" gives correlation order
     np.testing.assert_allclose(C[0, 3], savgol_coeffs(7, 2, use="dot"), atol=1e-12)
     np.testing.assert_allclose(C[1, 3], savgol_coeffs(7, 2, deriv=1, delta=0.04, use="dot"), atol=1e-9)
+
+
+@pytest.mark.parametrize("w,polyorder,dt", [(7, 2, 0.04), (13, 2, 0.04), (13, 3, 0.1), (25, 2, 0.04), (5, 2, 1 / 30)])
+def test_sg_matrices_are_scipy_savgol_coeffs_bit_for_bit(w, polyorder, dt):
+    """derive computes savgol_coeffs' least squares itself (no scipy.signal import): every row of every
+    derivative must be the same float64 bits, so derived tables do not change by a last digit."""
+    from scipy.signal import savgol_coeffs
+
+    C = sg_matrices(w, polyorder, dt)
+    for d in range(3):
+        for k in range(w):
+            assert np.array_equal(C[d, k], savgol_coeffs(w, polyorder, deriv=d, delta=dt, pos=k, use="dot")), (d, k)
 
 
 def test_edges_match_scipy_interp_mode():

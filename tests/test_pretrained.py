@@ -73,8 +73,8 @@ def test_fine_tune_from_pretrained_and_export_weights(us101_windows, tmp_path):
 
 def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_path):
     """x-track-ctx's recipe starts from the shipped model: `xtrack train` with neither --model nor --init
-    fine-tunes it; `--init none`, every other preset and the recommended preset with another head (--modes)
-    start from random weights."""
+    fine-tunes it (with another head, --modes, its network with new heads); `--init none` and every other
+    preset start from random weights."""
     from xtrack.pipeline.train import TrainConfig, _init_source
 
     shipped_hash = io.hash_file(PRETRAINED_DIR / "best.pt")
@@ -82,10 +82,13 @@ def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_p
     assert cfg.init == "pretrained" and info == {"init": "pretrained", "init_checkpoint": shipped_hash}
     ref, got = load_model("pretrained").state_dict(), model_from_checkpoint(ck).state_dict()
     assert ref.keys() == got.keys() and all(torch.equal(v, got[k]) for k, v in ref.items())
-    for c in (TrainConfig(init="none"), TrainConfig(model="x-track"), TrainConfig(model="x-track-ctx-gat"),
-              TrainConfig(modes=6), TrainConfig(mode_kind="maneuver", modes=6)):
+    for c in (TrainConfig(init="none"), TrainConfig(model="x-track"), TrainConfig(model="x-track-ctx-gat")):
         c2, ck2, info2 = _init_source(c, set())
         assert (c2.init, ck2, info2) == ("none", None, {}), c
+    # another head (--modes, as the -mm / -man presets): the shipped network with new heads
+    for c in (TrainConfig(modes=6), TrainConfig(mode_kind="maneuver", modes=6)):
+        c2, ck2, info2 = _init_source(c, set())
+        assert c2.init == "pretrained" and ck2 is not None and info2["init_shared"] is True, c
     run, scratch = tmp_path / "run", tmp_path / "scratch"
     res = RUNNER.invoke(app, ["train", str(us101_windows), "--epochs", "1", "--out", str(run)])
     assert res.exit_code == 0, res.output
@@ -97,3 +100,36 @@ def test_recommended_preset_starts_from_the_shipped_weights(us101_windows, tmp_p
     assert "starting from the weights" not in res.stderr
     rec = json.loads((scratch / "train_config.json").read_text())
     assert rec["train"]["init"] == "none" and "init_checkpoint" not in rec
+
+
+def test_multimodal_presets_start_from_the_shipped_network_with_new_heads(us101_windows, tmp_path):
+    """x-track-ctx-mm / -man's recipes start from the shipped single-mode weights: every tensor but the
+    heads (control head, K modes wide; mode probabilities and scales) is the shipped one, the heads are the
+    model's own initialisation (zero controls: every mode starts at constant velocity)."""
+    from xtrack.pipeline.checkpoint import build
+    from xtrack.pipeline.train import HEAD_PREFIXES, TrainConfig, _init_source, shared_init
+
+    shipped = load_model("pretrained").state_dict()
+    for preset in ("x-track-ctx-mm", "x-track-ctx-man"):
+        cfg, ck, info = _init_source(TrainConfig(model=preset), set())
+        assert cfg.model == preset and info["init"] == "pretrained" and info["init_shared"] is True
+        torch.manual_seed(0)
+        model = build(cfg.model_config())
+        fresh = {k: v.clone() for k, v in model.state_dict().items()}
+        new = shared_init(model, ck)
+        assert new and all(k.startswith(HEAD_PREFIXES) for k in new)
+        assert any(k.startswith("mode_head.") for k in new) and "head.weight" in new
+        got = model.state_dict()
+        assert all(torch.equal(got[k], shipped[k]) for k in got if k not in new)
+        assert all(torch.equal(got[k], fresh[k]) for k in new)
+        assert got["head.weight"].shape[0] == 2 * 6 and shipped["head.weight"].shape[0] == 2
+    run = tmp_path / "mm"
+    res = RUNNER.invoke(app, ["train", str(us101_windows), "--model", "x-track-ctx-mm", "--epochs", "1",
+                              "--min-epoch-steps", "0", "--out", str(run)])
+    assert res.exit_code == 0, res.output
+    assert "encoder, interaction and decoder, with new heads" in res.stderr
+    rec = json.loads((run / "train_config.json").read_text())
+    assert rec["init_shared"] is True and rec["train"]["init"] == "pretrained" and rec["model"]["modes"] == 6
+    # the multi-modal run predicts K modes; --init none still starts from random weights
+    c2, ck2, _ = _init_source(TrainConfig(model="x-track-ctx-mm", init="none"), {"init"})
+    assert ck2 is None and c2.init == "none"

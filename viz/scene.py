@@ -30,9 +30,12 @@ _IS_TARGET = "_is_target"
 @dataclass(frozen=True)
 class VizConfig:
     """Options of ``xtrack viz``. Sizes in metres; ``trail_steps`` in samples of the windows' rate.
-    ``sidecars``: also read the attention artifact beside each predictions file when there is one."""
+    ``sidecars``: also read the attention artifact beside each predictions file when there is one.
+    ``scenarios`` windows are shown, at most ``per_vehicle`` of each vehicle, taken in turn from each
+    maneuver class (:func:`spread_rows`), so the first dozen span vehicles and maneuvers."""
 
-    scenarios: int = 20
+    scenarios: int = 12
+    per_vehicle: int = 1
     recording: str | None = None
     default_length_m: float = 4.5
     default_width_m: float = 1.8
@@ -81,6 +84,24 @@ class Scene:
     @property
     def t0_frames(self) -> np.ndarray:
         return self.index[schema.T0_FRAME].to_numpy()
+
+    @property
+    def fut_exists(self) -> np.ndarray:
+        """(B, T_f) bool: the true future step exists (windows of the literature's protocol keep short
+        futures, their missing steps masked; ``WindowBatch.fut_mask``)."""
+        m = self.batch.fut_mask
+        return np.ones(self.batch.fut_xy.shape[:2], bool) if m is None else m.numpy().astype(bool)
+
+    @property
+    def fut_len(self) -> np.ndarray:
+        """(B,) int64 steps of each window's true future up to its first missing one (at least 1)."""
+        return np.cumprod(self.fut_exists, axis=1).sum(axis=1)
+
+    def truth_xy(self) -> np.ndarray:
+        """(B, T_f, 2) float64 local m: the true future, NaN at missing steps."""
+        xy = self.batch.fut_xy.double().numpy().copy()
+        xy[~self.fut_exists] = np.nan
+        return xy
 
     def to_source(self, xy_local: np.ndarray) -> np.ndarray:
         """Local points (B, ..., 2) of each window -> source-frame points (B, ..., 2)."""
@@ -220,9 +241,33 @@ def scatter_attention(index: pl.DataFrame, df: pl.DataFrame, meta: dict) -> dict
     return out
 
 
+def spread_rows(tracks: np.ndarray, maneuvers: np.ndarray, n: int, per_vehicle: int) -> np.ndarray:
+    """Positions of ``n`` windows (of candidates in file order: track ids and maneuver labels (N,)) taken in
+    turn from each maneuver class present (in ``schema.MANEUVERS`` order, then any other label), each
+    class's windows in file order, skipping a vehicle once it has ``per_vehicle`` windows; returned in file
+    order. Deterministic: the same windows give the same choice."""
+    classes = [m for m in schema.MANEUVERS if m in set(maneuvers.tolist())]
+    classes += sorted(set(maneuvers.tolist()) - set(classes))
+    queues = [list(np.flatnonzero(maneuvers == c)) for c in classes]
+    per: dict[int, int] = {}
+    picked: list[int] = []
+    while len(picked) < n and any(queues):
+        for q in queues:
+            while q:
+                i = q.pop(0)
+                if per.get(int(tracks[i]), 0) < per_vehicle:
+                    per[int(tracks[i])] = per.get(int(tracks[i]), 0) + 1
+                    picked.append(i)
+                    break
+            if len(picked) == n:
+                break
+    return np.sort(np.asarray(picked, dtype=np.int64))
+
+
 def _select_windows(index: pl.DataFrame, shown: pl.DataFrame, cfg: VizConfig, path: Path) -> np.ndarray:
-    """Row numbers of the windows to show: first N of the recording, preferring windows with predictions
-    or attention (``shown``: their keys)."""
+    """Row numbers of the windows to show: ``cfg.scenarios`` of one recording spread over its vehicles and
+    maneuvers (:func:`spread_rows`), preferring windows with predictions or attention (``shown``: their
+    keys)."""
     if index.height == 0:
         raise InputError(path, "windows file holds no windows")
     rec = cfg.recording
@@ -238,7 +283,9 @@ def _select_windows(index: pl.DataFrame, shown: pl.DataFrame, cfg: VizConfig, pa
     if shown.height:
         with_pred = rows.join(shown.unique(), on=KEYS, how="semi")
         rows = with_pred if with_pred.height else rows
-    return rows["_row"].to_numpy()[: max(cfg.scenarios, 1)]
+    pick = spread_rows(rows[schema.TRACK_ID].to_numpy(), rows[schema.MANEUVER].to_numpy(), max(cfg.scenarios, 1),
+                       max(cfg.per_vehicle, 1))
+    return rows["_row"].to_numpy()[pick]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -286,13 +333,14 @@ def vehicles_from_windows(scene_index: pl.DataFrame, batch: WindowBatch, slot_id
     }
     fut_src = to_source(batch.fut_xy.double().numpy())  # (B, T_f, 2)
     T_f = fut_src.shape[1]
+    ok = np.ones(B * T_f, bool) if batch.fut_mask is None else batch.fut_mask.numpy().reshape(-1)  # missing: none
     fut = {
-        schema.TRACK_ID: np.repeat(tid[:, 0], T_f),
-        schema.FRAME: fut_frames.reshape(-1),
-        schema.X_M: fut_src[..., 0].reshape(-1),
-        schema.Y_M: fut_src[..., 1].reshape(-1),
-        "_rot": np.repeat(scene_index[schema.ROT_RAD].to_numpy(), T_f),
-        _IS_TARGET: np.ones(B * T_f, dtype=bool),
+        schema.TRACK_ID: np.repeat(tid[:, 0], T_f)[ok],
+        schema.FRAME: fut_frames.reshape(-1)[ok],
+        schema.X_M: fut_src[..., 0].reshape(-1)[ok],
+        schema.Y_M: fut_src[..., 1].reshape(-1)[ok],
+        "_rot": np.repeat(scene_index[schema.ROT_RAD].to_numpy(), T_f)[ok],
+        _IS_TARGET: np.ones(B * T_f, dtype=bool)[ok],
     }
     df = pl.concat([pl.DataFrame(hist), pl.DataFrame(fut)]).unique([schema.TRACK_ID, schema.FRAME], keep="first",
                                                                   maintain_order=True)

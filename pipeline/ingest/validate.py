@@ -15,14 +15,90 @@ Two kinds of check:
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable, Sequence
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from xml.parsers import expat
 
 import polars as pl
 
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io import check_file  # noqa: F401  (re-exported for the adapters)
-from xtrack.pipeline.schema import FRAME, RECORDING_ID, TRACK_ID, TRACKS, X_M, Y_M, names, polars_schema
+from xtrack.pipeline.io import sort_tracks as io_sort_tracks
+from xtrack.pipeline.schema import (
+    FRAME,
+    LENGTH_M,
+    RECORDING_ID,
+    TRACK_ID,
+    TRACKS,
+    WIDTH_M,
+    X_M,
+    Y_M,
+    RecordingMeta,
+    names,
+    polars_schema,
+)
+
+# ----------------------------------------------------------------------------------------------------
+# XML: every XML source (SUMO FCD / net / vType files, CommonRoad) is read by expat with entity
+# declarations refused outright: no source format declares entities, and a declared one is how a small file
+# expands to gigabytes (expat would stop a "billion laughs" only after seconds of work) or names another file.
+_XML_CHUNK = 1 << 16
+
+
+class _Stop(Exception):
+    """Raised by a handler to end an expat parse early (the prolog was read)."""
+
+
+def _refuse_entities(path: Path) -> Callable[..., None]:
+    def handler(name, *_) -> None:
+        raise InputError(path, f"XML declares an entity ({name!r}): xtrack does not expand entities; "
+                               "refusing the file")
+    return handler
+
+
+def xml_parser(path: str | Path) -> expat.XMLParserType:
+    """An expat parser for ``path`` that refuses entity declarations (set its element handlers and call
+    :func:`parse_xml_stream`). External entities are never resolved."""
+    p = expat.ParserCreate()
+    p.EntityDeclHandler = _refuse_entities(Path(path))
+    p.SetParamEntityParsing(expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    return p
+
+
+def parse_xml_stream(parser: expat.XMLParserType, path: str | Path, what: str) -> None:
+    """Feed the file to ``parser`` in chunks (bounded memory); InputError naming the file when it is not
+    well-formed XML (a cut file never is)."""
+    path = check_file(path)
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(_XML_CHUNK):
+                parser.Parse(chunk, False)
+            parser.Parse(b"", True)
+    except expat.ExpatError as e:
+        where = f"{expat.ErrorString(e.code)} at line {e.lineno}, column {e.offset}"
+        if (e.lineno, e.offset) == (1, 0):
+            raise InputError(path, f"not a {what} (not a well-formed XML file: {where})") from None
+        raise InputError(path, f"not a well-formed XML file ({where}): the {what} is cut short or damaged") from None
+
+
+def parse_xml(path: str | Path, what: str) -> ET.Element:
+    """The root element of an XML file, its prolog first checked by :func:`xml_parser` (no entities)."""
+    path = check_file(path)
+    p = xml_parser(path)
+
+    def root(*_) -> None:
+        raise _Stop
+
+    p.StartElementHandler = root
+    try:
+        parse_xml_stream(p, path, what)
+    except _Stop:
+        pass  # the root element started: no declaration can follow
+    try:
+        return ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise InputError(path, f"not a well-formed {what} ({e})") from None
 
 
 def read_lines(path: str | Path, column: str = "line") -> pl.DataFrame:
@@ -131,12 +207,33 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
                                    f"speeds and sizes must be finite numbers), {where(bad)}")
 
 
+def values_in_range(path: str | Path, frames: Iterable):
+    """``frames`` (an adapter's ``read``) with every value that does not fit its column reported as one
+    InputError naming the file: a strict cast that overflows (NGSIM Lane_ID 99999999999 into Int32, SUMO
+    time 1e300 / 0.04 s into an Int64 frame, a lane index above 2^31, CommonRoad step 1e19) or a range too
+    wide for the neighbour search. The one place that bounds the integers of every reader."""
+    try:
+        yield from frames
+    except (pl.exceptions.InvalidOperationError, OverflowError) as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(path, f"a value does not fit its column ({text})") from None
+
+
+def validate_meta(meta: RecordingMeta, path: str | Path) -> None:
+    """Every adapter's RecordingMeta: the types of its fields and a frame rate that is a finite number of
+    ``schema.FRAME_RATE_RANGE_HZ`` (checked once here, whatever the source says: a CSV column, an XML
+    attribute, an mcap metadata record, a time step)."""
+    why = meta.problem()
+    if why is not None:
+        raise InputError(path, why)
+
+
 def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
     """Check a canonical TRACKS frame (one recording or several); InputError(path, problem) on the first fault.
 
-    Requires exactly ``schema.TRACKS`` columns and dtypes, no NaN/null centre positions, rows sorted by
-    (recording_id, track_id) with strictly increasing frames within each track (a repeated frame is a
-    duplicate (track, frame) row; a smaller one is a non-monotonic frame sequence).
+    Requires exactly ``schema.TRACKS`` columns and dtypes, no NaN/null centre positions, and, with the rows
+    in the order the source lists them (any grouping), strictly increasing frames within each track (a
+    repeated frame is a duplicate (track, frame) row; a smaller one is a frame that goes backwards).
     """
     want = polars_schema(TRACKS)
     if list(df.columns) != names(TRACKS):
@@ -171,35 +268,39 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
                 raise InputError(path, f"{bad.height} row(s) with a non-finite {c.name} ({r[c.name]}), first: "
                                        f"track {r[TRACK_ID]} frame {r[FRAME]}")
 
-    same = (pl.col(RECORDING_ID) == pl.col(RECORDING_ID).shift(1)) & (
-        pl.col(TRACK_ID) == pl.col(TRACK_ID).shift(1)
-    )
+    # every vehicle has a size (the neighbour search, the windows' slot sizes and the viz boxes use it)
+    for c in (LENGTH_M, WIDTH_M):
+        small = df.filter(pl.col(c) <= 0)
+        if small.height:
+            r = small.row(0, named=True)
+            raise InputError(path, f"{small.height} row(s) with {c} {r[c]} (vehicle sizes must be > 0), first: "
+                                   f"track {r[TRACK_ID]} frame {r[FRAME]}")
+    # Frames in source order: the adapters yield their rows as the source lists them (the dispatcher sorts
+    # after this check), so a frame smaller than the one before it *in the file*, within one track, is seen
+    # here whatever the layout (track-major like highD / NGSIM, time-major like SUMO FCD and mcap) and
+    # whatever the adapter (a new one gets the check for free).
     step = df.select(
-        same.alias("same"),
-        (pl.col(FRAME) - pl.col(FRAME).shift(1)).alias("d"),
-        (pl.col(RECORDING_ID) < pl.col(RECORDING_ID).shift(1)).alias("rec_back"),
-        (
-            (pl.col(RECORDING_ID) == pl.col(RECORDING_ID).shift(1))
-            & (pl.col(TRACK_ID) < pl.col(TRACK_ID).shift(1))
-        ).alias("track_back"),
-        pl.col(TRACK_ID),
-        pl.col(FRAME),
+        (pl.col(FRAME) - pl.col(FRAME).shift(1)).over(RECORDING_ID, TRACK_ID).alias("d"),
+        pl.col(TRACK_ID), pl.col(FRAME),
     )
-    dup = step.filter(pl.col("same") & (pl.col("d") == 0))
+    dup = step.filter(pl.col("d") == 0)
     if dup.height:
         r = dup.row(0, named=True)
         raise InputError(
             path, f"{dup.height} duplicate (track, frame) row(s), first: track {r[TRACK_ID]} frame {r[FRAME]}"
         )
-    back = step.filter(pl.col("same") & (pl.col("d") < 0))
+    back = step.filter(pl.col("d") < 0)
     if back.height:
         r = back.row(0, named=True)
         raise InputError(
-            path, f"non-monotonic frames within track {r[TRACK_ID]}: frame {r[FRAME]} follows a later frame"
+            path, f"non-monotonic frames within track {r[TRACK_ID]}: frame {r[FRAME]} follows a later frame "
+                  "(frames that go backwards are refused)"
         )
-    unsorted = step.filter(pl.col("rec_back") | pl.col("track_back"))
-    if unsorted.height:
-        r = unsorted.row(0, named=True)
-        raise InputError(
-            path, f"rows not grouped by track: track {r[TRACK_ID]} appears again after other tracks"
-        )
+
+
+def sort_tracks(df: pl.DataFrame) -> pl.DataFrame:
+    """A validated frame sorted by (recording_id, track_id, frame), the order every artifact stores (no
+    work when it already is)."""
+    if df.height and df[RECORDING_ID].n_unique() == 1:
+        return io_sort_tracks(df)
+    return df.sort(RECORDING_ID, TRACK_ID, FRAME)

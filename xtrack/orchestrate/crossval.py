@@ -50,7 +50,7 @@ from xtrack.orchestrate.run import (
     predict_stages,
 )
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.balance import BalanceConfig
+from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
@@ -81,6 +81,7 @@ class CrossvalConfig:
 
 def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
     """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings)."""
+    io.check_output(out, "window", "windows file", inputs=paths)
     frames, meta = [], None
     for p in paths:
         df, m = io.read_parquet(p, what="windows artifact")
@@ -108,6 +109,7 @@ def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> 
 
 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
+    io.check_output(out, "predict", "predictions file", inputs=paths)
     df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
     io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MODE, schema.STEP), out,
                      {"stage": "predict", "crossval": [os.path.relpath(p, out.parent) for p in paths]})  # workdir-relative
@@ -179,6 +181,19 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
             stages += _scored(wd, split, p + ("" if split == "test" else "_val"), fold_windows[p], preds[p, split],
                               cfg.models, out, (lambda: _selected_on_val(train_windows, trained))
                               if split == "val" else None, windows_name=f"{split}_windows{p}.parquet")
+    # every fold needs windows (each is test once, val once, train otherwise): checked with the stages' checks
+    # (after the output paths, before anything runs), not when fold k finds its split empty after the
+    # others were written
+    last, path_check = stages[-1], stages[-1].check
+
+    def check_last() -> None:
+        if path_check is not None:
+            path_check()
+        why = fold_problem(fold_sizes(derived, b0))
+        if why is not None:
+            raise InputError("--folds", why)
+
+    last.check = check_last
     return execute(stages)  # (every writer creates its folders: nothing exists before the checks pass)
 
 
@@ -202,8 +217,7 @@ def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds
     report = wd / f"report{tag}"
 
     def _eval() -> None:
-        _, md = evaluate(merged, windows, report)
-        print(md)
+        evaluate(merged, windows, report)  # (the CLI prints the test report once, when everything ran)
         for line in flattered() if flattered else []:
             print(f"note: {line}: it picked its epoch on these validation windows, so this report flatters it "
                   "(--min-val-windows above every validation fold's size trains all epochs)", file=sys.stderr)
