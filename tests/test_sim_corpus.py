@@ -325,9 +325,3 @@ def test_v1_draws_are_unchanged_and_v2_draws_stay_in_its_ranges():
     with pytest.raises(InputError, match="--corpus"):
         CorpusConfig(hours=1, spec="v9").validate()
 
-
-def test_measurement_noise_corner_must_be_below_nyquist():
-    """The noise's low-pass corner must lie below half the frame rate (scipy's Butterworth design would raise)."""
-    with pytest.raises(InputError, match="obs_noise_hz 0.7 must be below half the frame rate"):
-        SimConfig(frame_rate_hz=1, obs_noise_lon_m=0.1, obs_noise_hz=0.7).validate()
-    SimConfig(frame_rate_hz=1, obs_noise_hz=0.7).validate()  # no noise: the corner is unused

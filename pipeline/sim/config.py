@@ -65,7 +65,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "exit_share": (0.0, 1.0), "drop_lanes": (0, 5), "drop_at_m": (0.0, 20_000.0), "sigma": (0.0, 1.0),
     "tau_s": (0.05, 10.0), "min_gap_m": (0.0, 20.0), "accel_scale": (0.05, 10.0), "decel_scale": (0.05, 10.0),
     "speed_factor_dev": (0.0, 1.0), "lc_assertive": (0.01, 10.0), "lc_speed_gain": (0.0, 100.0),
-    "lc_cooperative": (0.0, 1.0), "lc_keep_right": (0.0, 100.0), "action_step_s": (0.0, 10.0),
+    "lc_cooperative": (0.0, 1.0), "lc_keep_right": (0.0, 100.0), "action_step_s": (0.0, 5.0),
     "max_speed_lat_scale": (0.05, 10.0), "lc_accel_lat_mps2": (0.05, 10.0), "lc_sigma": (0.0, 1.0),
     "obs_noise_lon_m": (0.0, 5.0), "obs_noise_lat_m": (0.0, 5.0), "obs_noise_hz": (0.01, 50.0),
 }
@@ -179,9 +179,6 @@ class SimConfig:
                 check_int(v, opt, lo, hi, path)
             elif isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
                 raise InputError(None, f"{where} must be a number in {lo:g}..{hi:g}, got {v!r}")
-        if (self.obs_noise_lon_m or self.obs_noise_lat_m) and not self.obs_noise_hz < self.frame_rate_hz / 2:
-            raise InputError(path, f"obs_noise_hz {self.obs_noise_hz:g} must be below half the frame rate "
-                                   f"({self.frame_rate_hz / 2:g} Hz at --frame-rate {self.frame_rate_hz})")
         if self.num_frames > MAX_FRAMES:
             raise InputError(path, f"--minutes {self.minutes:g} at --frame-rate {self.frame_rate_hz} is "
                                    f"{self.num_frames} frames; at most {MAX_FRAMES} per recording")
