@@ -80,7 +80,7 @@ def test_several_seeds_are_reported_each_and_as_a_spread(tmp_path):
     derived = _scene(tmp_path)
     wd = tmp_path / "cv"
     res = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(wd), "--folds", "3", "--models",
-                              "x-track-ctx,cv", "--stride-s", "0.5", "--seeds", "0,1", "--epochs", "1",
+                              "x-track-ctx,cv", "--stride-s", "0.5", "--seeds", "0,1", "--epochs", "1", "--min-epoch-steps", "0",
                               "--device", "cpu"])
     assert res.exit_code == 0, res.output
     report = json.loads((wd / "report" / "metrics.json").read_text())
@@ -131,7 +131,7 @@ def test_val_report_scores_every_folds_validation_split_with_that_folds_models(t
     derived = _scene(tmp_path)
     wd = tmp_path / "cv"
     res = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(wd), "--folds", "3", "--models",
-                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--device", "cpu",
+                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--min-epoch-steps", "0", "--device", "cpu",
                               "--min-val-windows", "1", "--val-report"])
     assert res.exit_code == 0, res.output
     keys = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
@@ -162,7 +162,7 @@ def test_cslstm_protocol_trains_on_the_literature_samples_of_each_fold_and_score
     derived = _scene(tmp_path)
     wd = tmp_path / "cv"
     res = RUNNER.invoke(app, ["crossval", str(derived), "--workdir", str(wd), "--folds", "3", "--models",
-                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--device", "cpu",
+                              "x-track-ctx,cv", "--stride-s", "0.5", "--epochs", "1", "--min-epoch-steps", "0", "--device", "cpu",
                               "--protocol", "cslstm"])
     assert res.exit_code == 0, res.output
     for k in range(3):
