@@ -138,7 +138,13 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
         return cfg, None, {}
     path = resolve_run(cfg.init)
     ck = load_checkpoint(path)
+    from xtrack.model.registry import ALIASES
+
+    # a run of an older name (``registry.ALIASES``) starts today's entry of the same config
     src_model = (ck.get("train_config") or {}).get("model")
+    src_model = ALIASES.get(src_model, src_model)
+    if cfg.model in ALIASES:
+        cfg = replace(cfg, model=ALIASES[cfg.model])
     info = {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
     heads = "model" in given or named_by_recipe or bool({"modes", "mode_kind"} & given) \
         or (cfg.modes, cfg.mode_kind) != (None, None)

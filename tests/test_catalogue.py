@@ -214,3 +214,16 @@ def test_the_cli_names_the_catalogue_without_importing_torch():
     code = "import sys, xtrack.cli.main; print('torch' in sys.modules, 'xtrack.model.registry' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_init_from_a_run_of_the_old_alias_name_trains_todays_entry():
+    """--init of a run written under the alias (x-track-slstm-lstm) starts `--model x-track` (the same
+    config object), by either name; another preset is still refused."""
+    from xtrack.pipeline.train import _init_source
+    from xtrack.pipeline.train_config import TrainConfig
+
+    for name in ("x-track", "x-track-slstm-lstm"):
+        cfg, ck, info = _init_source(TrainConfig(model=name, init=str(OLD_CKPT)), {"model", "init"})
+        assert cfg.model == "x-track" and ck is not None and info["init"] == str(OLD_CKPT)
+    with pytest.raises(InputError, match="differs from the model of --init"):
+        _init_source(TrainConfig(model="x-traj", init=str(OLD_CKPT)), {"model", "init"})
