@@ -411,7 +411,7 @@ def test_viz_draws_a_short_future_up_to_its_last_existing_step(tmp_path):
     ex = scene.fut_exists
     assert (~ex).any() and (scene.fut_len == ex.sum(1)).all()  # the existing steps are a prefix
     b = int(np.argmin(ex.sum(1)))
-    truth = scene.truth_xy()
+    truth = scene.truth_xy
     assert np.isnan(truth[b, ex[b].sum():]).all() and np.isfinite(truth[b, : ex[b].sum()]).all()
     ade, fde = errors_m(scene)
     d = np.hypot(*(scene.pred_xy[0, b, : ex[b].sum()] - truth[b, : ex[b].sum()]).T)

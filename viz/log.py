@@ -345,7 +345,7 @@ def log_rollouts(rec: rr.RecordingStream, scene: Scene) -> int:
 def errors_m(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Per model and window ADE and FDE (M, B) in metres over the existing future steps, FDE at the last of
     them (NaN where a model has no prediction)."""
-    d = np.hypot(*(scene.pred_xy - scene.truth_xy()[None]).transpose(3, 0, 1, 2))  # (M, B, T_f)
+    d = np.hypot(*(scene.pred_xy - scene.truth_xy[None]).transpose(3, 0, 1, 2))  # (M, B, T_f)
     ex = scene.fut_exists
     last = ex.shape[1] - 1 - np.argmax(ex[:, ::-1], axis=1)  # (B,) the last existing step
     ade = np.where(ex[None], d, 0.0).sum(-1) / ex.sum(-1)[None]
@@ -377,7 +377,7 @@ def _modes_lines(scene: Scene, i: int, n_modes: list[int]) -> list[str]:
         if p is None or not np.isfinite(p).all():
             continue
         ex = scene.fut_exists[i]
-        d = np.hypot(*(scene.mode_xy[m, i, : n_modes[m]] - scene.truth_xy()[i]).transpose(2, 0, 1))[:, ex]
+        d = np.hypot(*(scene.mode_xy[m, i, : n_modes[m]] - scene.truth_xy[i]).transpose(2, 0, 1))[:, ex]
         lines += ["", f"**Modes of {name}** (p, most likely first): " + ", ".join(f"{v:.2f}" for v in p)
                   + f"; minADE {d.mean(-1).min():.2f} m, minFDE {d[:, -1].min():.2f} m"]
     return lines

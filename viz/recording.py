@@ -27,7 +27,7 @@ def _follow_bounds(scene: Scene, tids: list[int]) -> dict:
     t0 = scene.to_source(b.init_state[:, None, :2].double().numpy())  # (B, 1, 2)
     hist = scene.to_source(b.hist_traj[:, 0, :, :2].double().numpy())  # (B, T_h, 2) the target's history
     hist[~b.hist_mask[:, 0].numpy()] = np.nan
-    fut = scene.to_source(scene.truth_xy())  # (B, T_f, 2), NaN at missing steps
+    fut = scene.to_source(scene.truth_xy)  # (B, T_f, 2), NaN at missing steps
     preds = np.stack([scene.to_source(scene.pred_xy[m]) for m in range(len(scene.models))], 1) if scene.models \
         else np.full((len(t0), 0, 1, 2), np.nan)  # (B, M, T_f, 2)
     first: dict[int, int] = {}

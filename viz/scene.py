@@ -9,6 +9,7 @@ selects the windows of one recording into a :class:`Scene`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -85,22 +86,24 @@ class Scene:
     def t0_frames(self) -> np.ndarray:
         return self.index[schema.T0_FRAME].to_numpy()
 
-    @property
+    @cached_property
     def fut_exists(self) -> np.ndarray:
         """(B, T_f) bool: the true future step exists (windows of the literature's protocol keep short
         futures, their missing steps masked; ``WindowBatch.fut_mask``)."""
         m = self.batch.fut_mask
         return np.ones(self.batch.fut_xy.shape[:2], bool) if m is None else m.numpy().astype(bool)
 
-    @property
+    @cached_property
     def fut_len(self) -> np.ndarray:
         """(B,) int64 steps of each window's true future up to its first missing one (at least 1)."""
         return np.cumprod(self.fut_exists, axis=1).sum(axis=1)
 
+    @cached_property
     def truth_xy(self) -> np.ndarray:
-        """(B, T_f, 2) float64 local m: the true future, NaN at missing steps."""
+        """(B, T_f, 2) float64 local m: the true future, NaN at missing steps (computed once; read-only)."""
         xy = self.batch.fut_xy.double().numpy().copy()
         xy[~self.fut_exists] = np.nan
+        xy.flags.writeable = False
         return xy
 
     def to_source(self, xy_local: np.ndarray) -> np.ndarray:
