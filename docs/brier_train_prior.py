@@ -29,7 +29,7 @@ from xtrack.model.metrics import paired_interval
 from xtrack.pipeline import schema
 from xtrack.pipeline.report import md_table
 
-KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+KEYS = list(schema.WINDOW_KEY)
 
 
 def onehot(labels: pl.Series) -> torch.Tensor:

@@ -24,7 +24,7 @@ from xtrack.model.metrics import bootstrap_indices, bootstrap_interval, displace
 from xtrack.pipeline import schema
 from xtrack.pipeline.windows import load_windows
 
-KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+KEYS = list(schema.WINDOW_KEY)
 
 
 def errors(pred: Path, index: pl.DataFrame, fut_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -30,7 +30,7 @@ from xtrack.model.constants import FT_M
 from xtrack.pipeline import schema
 from xtrack.pipeline.windows import load_windows
 
-KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+KEYS = list(schema.WINDOW_KEY)
 STEPS = (4, 9, 14, 19, 24)  # 1..5 s at 5 Hz
 N_BOOT = 2000
 

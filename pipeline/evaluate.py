@@ -63,7 +63,7 @@ from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for th
     render_markdown,
 )
 
-KEYS = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+KEYS = list(schema.WINDOW_KEY)
 _ROW = "__window_row"  # row of the window in load_windows order (internal join column)
 _FILE = "__file"
 METRICS_JSON = "metrics.json"

@@ -36,7 +36,6 @@ from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import local_to_source
-from xtrack.pipeline.windows import ORIGIN_X_M, ORIGIN_Y_M
 
 PRED_SPLITS: tuple[str, ...] = (*schema.SPLITS, "all")
 
@@ -97,7 +96,7 @@ def fut_frames_matrix(index: pl.DataFrame, t_fut: int) -> np.ndarray:
 
 def origins(index: pl.DataFrame) -> np.ndarray:
     """(N, 2) float64 source coordinates of each window's local origin."""
-    return np.stack([index[ORIGIN_X_M].to_numpy(), index[ORIGIN_Y_M].to_numpy()], axis=-1).astype(np.float64)
+    return np.stack([index[schema.ORIGIN_X_M].to_numpy(), index[schema.ORIGIN_Y_M].to_numpy()], axis=-1).astype(np.float64)
 
 
 @dataclass

@@ -147,6 +147,8 @@ DERIVED: tuple[Column, ...] = TRACKS + DERIVED_EXTRA
 # balance stage.
 SCENARIO_ID = "scenario_id"
 T0_FRAME = "t0_frame"
+#: the key of a window (and of every prediction / attention row of it): one target at one t0
+WINDOW_KEY: tuple[str, str, str] = (RECORDING_ID, TRACK_ID, T0_FRAME)
 T0_S = "t0_s"
 MANEUVER = "maneuver"
 SPLIT = "split"
@@ -211,6 +213,9 @@ FUT_STATE = "fut_state"  # (T_f, 2) float32: ground-truth speed_mps, heading_rad
 FUT_MASK = "fut_mask"  # (T_f,) bool: the future step exists (False: the track ended; fut_* hold zeros there)
 INIT_STATE = "init_state"  # (4,) float32: x_m, y_m, speed_mps, heading_rad (local) at t0
 ORIGIN_XY = "origin_xy"  # (2,) float64: source coordinates of the local origin
+# the windows' index frame (``pipeline.windows.load_windows``) splits ORIGIN_XY into two columns:
+ORIGIN_X_M = "origin_x_m"  # float64: source x of the local origin, m
+ORIGIN_Y_M = "origin_y_m"  # float64: source y of the local origin, m
 ROT_RAD = "rot_rad"  # float64: driving_dir_rad at the origin (local x direction in source frame)
 Y_SIGN = "y_sign"  # float64: +1 if the source frame's y axis points down (highD), -1 if up
 HIST_FRAMES = "hist_frames"  # (T_h,) int64 source frames of the history steps

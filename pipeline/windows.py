@@ -17,10 +17,6 @@ from xtrack.model.batch import WindowBatch
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 
-#: extra index columns (source coordinates of each window's local origin), as fixed by docs/CONTRACTS.md
-ORIGIN_X_M = "origin_x_m"
-ORIGIN_Y_M = "origin_y_m"
-
 #: WindowBatch field -> windows.parquet column
 _BATCH_COLUMNS = {
     "hist_traj": schema.HIST_TRAJ, "hist_kin": schema.HIST_KIN, "hist_mask": schema.HIST_MASK,
@@ -92,6 +88,6 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
         raise InputError(path, f"invalid windows: {e}") from None
     origin = arrays[schema.ORIGIN_XY]
     index = df.select(schema.names(schema.WINDOW_SCALARS)).with_columns(
-        pl.Series(ORIGIN_X_M, origin[:, 0]), pl.Series(ORIGIN_Y_M, origin[:, 1]), df[schema.FUT_FRAMES],
+        pl.Series(schema.ORIGIN_X_M, origin[:, 0]), pl.Series(schema.ORIGIN_Y_M, origin[:, 1]), df[schema.FUT_FRAMES],
         df[schema.SLOT_TRACK_ID], df[schema.GRID_TRACK_ID])
     return batch, index, meta

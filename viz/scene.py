@@ -21,9 +21,9 @@ from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import local_to_source
-from xtrack.pipeline.windows import ORIGIN_X_M, ORIGIN_Y_M, load_windows
+from xtrack.pipeline.windows import load_windows
 
-KEYS: list[str] = [schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME]
+KEYS = list(schema.WINDOW_KEY)
 # Internal column of the vehicles table (not an artifact column).
 _IS_TARGET = "_is_target"
 
@@ -110,7 +110,7 @@ class Scene:
         """Local points (B, ..., 2) of each window -> source-frame points (B, ..., 2)."""
         extra = xy_local.ndim - 2
         shp = (-1,) + (1,) * extra
-        origin = np.stack([self.index[ORIGIN_X_M].to_numpy(), self.index[ORIGIN_Y_M].to_numpy()], -1)
+        origin = np.stack([self.index[schema.ORIGIN_X_M].to_numpy(), self.index[schema.ORIGIN_Y_M].to_numpy()], -1)
         return local_to_source(
             xy_local,
             origin.reshape(origin.shape[0], *([1] * extra), 2),

@@ -89,7 +89,7 @@ def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
         if m.get("array_shapes") != meta.get("array_shapes"):
             raise InputError(p, "fold windows differ in array shapes")
         frames.append(df.filter(pl.col(schema.SPLIT) == split))
-    merged = pl.concat(frames).sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
+    merged = pl.concat(frames).sort(*schema.WINDOW_KEY)
     merged = merged.with_columns(pl.int_range(merged.height, dtype=pl.Int64).alias(schema.SCENARIO_ID))
     io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths), "split": split}))
 
@@ -111,7 +111,7 @@ def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> 
 def _merge_predictions(paths: list[Path], out: Path) -> None:
     io.check_output(out, "predict", "predictions file", inputs=paths)
     df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
-    io.write_parquet(df.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME, schema.MODE, schema.STEP), out,
+    io.write_parquet(df.sort(*schema.WINDOW_KEY, schema.MODE, schema.STEP), out,
                      {"stage": "predict", "crossval": [os.path.relpath(p, out.parent) for p in paths]})  # workdir-relative
 
 
