@@ -3,8 +3,10 @@
 Mirroring about the local x axis (the road's direction of travel) negates every lateral quantity and swaps
 what is left for what is right:
 
-* local y of positions, headings, yaw rates, lane offsets: sign flipped (hist, future, initial state);
-* neighbour slots: left preceding / alongside / following (3, 4, 5) <-> right ones (6, 7, 8);
+* local y of positions, headings, yaw rates, lane offsets: sign flipped (the window contract's
+  ``lateral`` entries and components: hist, future, initial state, grid);
+* neighbour slots: left preceding / alongside / following (3, 4, 5) <-> right ones (6, 7, 8), in every
+  per-slot field;
 * CS-LSTM social-grid cells: column 0 (left lane) <-> column 2 (right lane), rows kept (``grid_cell`` values
   and the cell axis of ``grid_hist`` / ``grid_mask``);
 * maneuver labels: lane_change_left <-> lane_change_right.
@@ -21,6 +23,7 @@ import torch
 
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_CELLS, GRID_COLS, MANEUVERS
+from xtrack.model.contract import BATCH
 
 #: slot permutation of the mirror image: slot s of the mirrored window is slot MIRROR_SLOTS[s] of the window
 MIRROR_SLOTS = (0, 1, 2, 6, 7, 8, 3, 4, 5)
@@ -30,14 +33,10 @@ MIRROR_MANEUVERS = (0, 2, 1)
 MIRROR_CELLS = tuple(c - c % GRID_COLS + (GRID_COLS - 1 - c % GRID_COLS) for c in range(GRID_CELLS))
 assert MANEUVERS[1].endswith("left") and MANEUVERS[2].endswith("right")
 
-# (field, index of the lateral channel along the last dim, or None when the whole tensor is lateral)
-_LATERAL = (
-    ("hist_traj", 1), ("hist_kin", 1), ("fut_xy", 1), ("fut_kin", 1), ("fut_state", 1),
-    ("hist_heading", None), ("hist_lane_offset", None), ("grid_hist", 1),
-)
-_SLOT_FIELDS = ("hist_traj", "hist_kin", "hist_mask", "slot_valid", "slot_ghost", "grid_cell", "hist_heading",
-                "hist_lane_offset", "hist_lane_known", "slot_size")
-_CELL_FIELDS = ("grid_hist", "grid_mask")
+# from the window contract: (field, indices along the last axis of its lateral components, None = all of it)
+_LATERAL = tuple((a.field, a.lateral_index) for a in BATCH if a.lateral)
+_SLOT_FIELDS = tuple(a.field for a in BATCH if a.per_slot)
+_CELL_FIELDS = tuple(a.field for a in BATCH if a.per_cell)
 
 
 def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
@@ -58,15 +57,12 @@ def mirror(batch: WindowBatch, rows: torch.Tensor | None = None) -> WindowBatch:
         elif f.name in _CELL_FIELDS:
             m[sel] = m[sel][:, cells]
         new[f.name] = m
-    for name, ch in _LATERAL:
+    for name, chs in _LATERAL:
         t = new[name]
-        if ch is None:
+        if chs is None:
             t[sel] = -t[sel]
-        else:
+        for ch in chs or ():
             t[sel, ..., ch] = -t[sel, ..., ch]
-    init = new["init_state"]
-    init[sel, 1] = -init[sel, 1]  # y
-    init[sel, 3] = -init[sel, 3]  # heading
     g = new["grid_cell"]
     gs = g[sel]
     new["grid_cell"][sel] = torch.where(gs >= 0, cells[gs.clamp_min(0)], gs)

@@ -18,19 +18,19 @@ Coordinate conventions
   recording in metadata as ``y_axis_up`` (see :class:`RecordingMeta`).
 * ``heading_rad`` and ``yaw_rate_rps`` in derived.parquet are measured in the source frame
   (``atan2(vy, vx)`` of source axes), so on highD a positive yaw rate turns clockwise on screen.
-* The model's **local** frame (the paper's): origin at the target's centre at the first history step,
-  x along the road's direction of travel (``driving_dir_rad`` there), y perpendicular pointing to the right
-  of travel. Headings and yaw rates in the local frame are measured from local x towards local y
-  (positive = turning right). ``pipeline.frames`` owns the transforms.
+* The model's **local** frame (x along ``driving_dir_rad``, y to the right of travel) is the window
+  contract's (``model.contract``); ``pipeline.frames`` owns the transforms.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any, get_args, get_type_hints
 
 import polars as pl
+
+from xtrack.model import contract
 
 # Physical bounds (the paper's feasibility limits), slot count and maneuver classes are defined with the
 # models (which must not import polars) and shared from there.
@@ -47,6 +47,7 @@ from xtrack.model.constants import (  # noqa: F401
     T_HIST,
     YAW_RATE_MAX_RPS,
 )
+from xtrack.model.contract import MANEUVER_IDX, ROT_RAD, SLOT_TRACK_ID, WINDOW, Y_SIGN
 
 # ----------------------------------------------------------------------------------------------------
 # Canonical tracks table.
@@ -149,15 +150,14 @@ SCENARIO_ID = "scenario_id"
 T0_FRAME = "t0_frame"
 #: the key of a window (and of every prediction / attention row of it): one target at one t0
 WINDOW_KEY: tuple[str, str, str] = (RECORDING_ID, TRACK_ID, T0_FRAME)
+_KEY_COLUMNS = (Column(RECORDING_ID, pl.String, "", "recording"), Column(TRACK_ID, pl.Int64, "", "target"),
+                Column(T0_FRAME, pl.Int64, "", "last observed frame"))  # as windows, predictions, attention hold it
 T0_S = "t0_s"
 MANEUVER = "maneuver"
 SPLIT = "split"
 SPLIT_GROUP = "split_group"
 
-KEEP_LANE = "keep_lane"
-LANE_CHANGE_LEFT = "lane_change_left"
-LANE_CHANGE_RIGHT = "lane_change_right"
-assert MANEUVERS == (KEEP_LANE, LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT)  # label strings == model class order
+KEEP_LANE, LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT = MANEUVERS  # the label strings are the model's classes
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 #: sample-set protocols of the balance stage: the paper's balanced anchors, or the literature's every-frame
 #: sample set of CS-LSTM's ``preprocess_data.m`` (``pipeline.cslstm``)
@@ -196,80 +196,24 @@ CSLSTM_SCENARIOS: tuple[Column, ...] = (
 )
 
 # ----------------------------------------------------------------------------------------------------
-# window stage: one row per scenario, fixed-size arrays stored flat as pl.Array(dtype, prod(shape)).
-# Shapes use S = 9 slots (0 = target, then NEIGHBOUR_COLUMNS order), T_h history steps ending at t0
-# (inclusive), T_f future steps after t0. The exact T_h / T_f / dt travel in the file's metadata.
+# window stage: one row per scenario holding the window contract (``model.contract.WINDOW``: name, dtype,
+# shape, unit, lateral, model input or index only); its column names are ours too (HIST_TRAJ, ...).
+globals().update({n: v for n, v in vars(contract).items() if isinstance(v, str) and v in contract.BY_NAME})
 assert N_SLOTS == 1 + len(NEIGHBOUR_COLUMNS)
-HIST_TRAJ = "hist_traj"  # (S, T_h, 4) float32: local x_m, y_m, speed_mps, a_lon_mps2 (X-TRAJ input)
-HIST_KIN = "hist_kin"  # (S, T_h, 2) float32: a_lon_mps2, yaw_rate_rps (local sign) (X-TRACK input)
-HIST_MASK = "hist_mask"  # (S, T_h) bool: sample is real data (or a ghost copy, see SLOT_GHOST)
-SLOT_VALID = "slot_valid"  # (S,) bool: slot takes part in interaction (real neighbour, or ghost)
-SLOT_GHOST = "slot_ghost"  # (S,) bool: slot is a ghost filled with the target's motion features
-SLOT_TRACK_ID = "slot_track_id"  # (S,) int64: track id per slot, -1 for none
-GRID_CELL = "grid_cell"  # (S,) int64: social-grid cell (row*3+col) holding the slot's vehicle, -1 none
-FUT_XY = "fut_xy"  # (T_f, 2) float32: ground-truth future centre, local frame, m
-FUT_KIN = "fut_kin"  # (T_f, 2) float32: ground-truth a_lon_mps2, yaw_rate_rps (local sign)
-FUT_STATE = "fut_state"  # (T_f, 2) float32: ground-truth speed_mps, heading_rad (local)
-FUT_MASK = "fut_mask"  # (T_f,) bool: the future step exists (False: the track ended; fut_* hold zeros there)
-INIT_STATE = "init_state"  # (4,) float32: x_m, y_m, speed_mps, heading_rad (local) at t0
-ORIGIN_XY = "origin_xy"  # (2,) float64: source coordinates of the local origin
-# the windows' index frame (``pipeline.windows.load_windows``) splits ORIGIN_XY into two columns:
-ORIGIN_X_M = "origin_x_m"  # float64: source x of the local origin, m
-ORIGIN_Y_M = "origin_y_m"  # float64: source y of the local origin, m
-ROT_RAD = "rot_rad"  # float64: driving_dir_rad at the origin (local x direction in source frame)
-Y_SIGN = "y_sign"  # float64: +1 if the source frame's y axis points down (highD), -1 if up
-HIST_FRAMES = "hist_frames"  # (T_h,) int64 source frames of the history steps
-FUT_FRAMES = "fut_frames"  # (T_f,) int64 source frames of the future steps
-MANEUVER_IDX = "maneuver_idx"  # int64 index into MANEUVERS
-HIST_HEADING = "hist_heading"  # (S, T_h) float32: heading_rad, local frame (0 where no data)
-HIST_LANE_OFFSET = "hist_lane_offset"  # (S, T_h) float32: lane_offset_m, + right of travel (0 where unknown)
-HIST_LANE_KNOWN = "hist_lane_known"  # (S, T_h) bool: hist_lane_offset is known
-SLOT_SIZE = "slot_size"  # (S, 2) float32: length_m, width_m of the slot's vehicle (0 for absent slots)
-# CS-LSTM's social grid (G = GRID_CELLS = 13 x 3 cells, ``model.constants``) filled from every vehicle in
-# its extent at t0, not only the 8 slot neighbours:
-GRID_TRACK_ID = "grid_track_id"  # (G,) int64: track id of the vehicle in each cell at t0, -1 = empty
-GRID_HIST = "grid_hist"  # (G, T_h, 4) float32: that vehicle's local x_m, y_m, speed_mps, a_lon_mps2 (0: no data)
-GRID_MASK = "grid_mask"  # (G, T_h) bool: grid_hist sample holds data (False everywhere for an empty cell)
-
-#: name -> (numpy dtype string, shape with symbolic dims 'S', 'T_h', 'T_f')
+#: numpy dtype name -> polars dtype of the window contract's entries
+POLARS_DTYPES: dict[str, Any] = {"float32": pl.Float32, "float64": pl.Float64, "bool": pl.Boolean, "int64": pl.Int64}
+#: name -> (numpy dtype string, shape with symbolic dims 'S', 'T_h', 'T_f'; the grid's G is fixed: GRID_CELLS)
 WINDOW_ARRAYS: dict[str, tuple[str, tuple]] = {
-    HIST_TRAJ: ("float32", ("S", "T_h", 4)),
-    HIST_KIN: ("float32", ("S", "T_h", 2)),
-    HIST_MASK: ("bool", ("S", "T_h")),
-    SLOT_VALID: ("bool", ("S",)),
-    SLOT_GHOST: ("bool", ("S",)),
-    SLOT_TRACK_ID: ("int64", ("S",)),
-    GRID_CELL: ("int64", ("S",)),
-    FUT_XY: ("float32", ("T_f", 2)),
-    FUT_KIN: ("float32", ("T_f", 2)),
-    FUT_STATE: ("float32", ("T_f", 2)),
-    INIT_STATE: ("float32", (4,)),
-    ORIGIN_XY: ("float64", (2,)),
-    HIST_FRAMES: ("int64", ("T_h",)),
-    FUT_FRAMES: ("int64", ("T_f",)),
-    HIST_HEADING: ("float32", ("S", "T_h")),
-    HIST_LANE_OFFSET: ("float32", ("S", "T_h")),
-    HIST_LANE_KNOWN: ("bool", ("S", "T_h")),
-    SLOT_SIZE: ("float32", ("S", 2)),
-    GRID_TRACK_ID: ("int64", (GRID_CELLS,)),
-    GRID_HIST: ("float32", (GRID_CELLS, "T_h", 4)),
-    GRID_MASK: ("bool", (GRID_CELLS, "T_h")),
-    FUT_MASK: ("bool", ("T_f",)),
-}
+    a.name: (a.dtype, tuple(GRID_CELLS if d == "G" else d for d in a.shape)) for a in WINDOW if a.shape}
 #: arrays a windows file may lack (written before they existed): fut_mask reads as "every step exists"
-WINDOW_ARRAYS_OPTIONAL: frozenset[str] = frozenset({FUT_MASK})
-#: scalar columns of windows.parquet besides the arrays
-WINDOW_SCALARS: tuple[Column, ...] = (
-    Column(SCENARIO_ID, pl.Int64, "", "scenario id from scenarios.parquet"),
-    Column(RECORDING_ID, pl.String, "", "recording"),
-    Column(TRACK_ID, pl.Int64, "", "target"),
-    Column(T0_FRAME, pl.Int64, "", "last observed frame"),
-    Column(MANEUVER, pl.String, "", "maneuver label"),
-    Column(MANEUVER_IDX, pl.Int64, "", "index into MANEUVERS"),
-    Column(SPLIT, pl.String, "", "train | val | test"),
-    Column(ROT_RAD, pl.Float64, "rad", "local x direction in the source frame"),
-    Column(Y_SIGN, pl.Float64, "", "+1 source y down (highD), -1 source y up"),
-)
+WINDOW_ARRAYS_OPTIONAL: frozenset[str] = frozenset(a.name for a in WINDOW if a.shape and a.optional)
+_NUMBERS = {a.name: Column(a.name, POLARS_DTYPES[a.dtype], a.unit, a.doc) for a in WINDOW if not a.shape}
+_SCENARIO = {c.name: c for c in SCENARIOS}
+#: scalar columns of windows.parquet besides the arrays: the scenario's and the contract's per-window numbers
+WINDOW_SCALARS: tuple[Column, ...] = (_SCENARIO[SCENARIO_ID], *_KEY_COLUMNS, _SCENARIO[MANEUVER],
+                                      _NUMBERS[MANEUVER_IDX], _SCENARIO[SPLIT], _NUMBERS[ROT_RAD], _NUMBERS[Y_SIGN])
+# the windows' index frame (``pipeline.windows.load_windows``) splits ORIGIN_XY into two float64 columns, m:
+ORIGIN_X_M, ORIGIN_Y_M = "origin_x_m", "origin_y_m"
 
 # ----------------------------------------------------------------------------------------------------
 # per-epoch training metrics of a run directory (runs/NAME/metrics.parquet, written by `xtrack train`).
@@ -299,9 +243,7 @@ MODE_PROB = "mode_prob"
 #: Every window has K modes (K per model; 1 for single-mode models, which write mode 0 with probability 1),
 #: numbered by probability: mode 0 is the most likely, so a reader that keeps mode 0 reads the point forecast.
 PREDICTIONS: tuple[Column, ...] = (
-    Column(RECORDING_ID, pl.String, "", "recording"),
-    Column(TRACK_ID, pl.Int64, "", "target"),
-    Column(T0_FRAME, pl.Int64, "", "last observed frame"),
+    *_KEY_COLUMNS,
     Column(MODE, pl.Int64, "", "mode 0..K-1 of the window, most likely first"),
     Column(MODE_PROB, pl.Float64, "", "probability of the mode (sums to 1 over a window's modes)"),
     Column(STEP, pl.Int64, "", "future step 1..T_f"),
@@ -344,9 +286,7 @@ HEAD = "head"
 SLOT = "slot"
 WEIGHT = "weight"
 ATTENTION: tuple[Column, ...] = (
-    Column(RECORDING_ID, pl.String, "", "recording"),
-    Column(TRACK_ID, pl.Int64, "", "target"),
-    Column(T0_FRAME, pl.Int64, "", "last observed frame"),
+    *_KEY_COLUMNS,
     Column(MODEL, pl.String, "", "model name, as in the predictions file"),
     Column(LAYER, pl.Int64, "", "attention layer, 1-based (GAT layer; MHA-LSTM has one)"),
     Column(HEAD, pl.Int64, "", "attention head, 0-based"),
@@ -438,10 +378,6 @@ def frame_rate_problem(rate) -> str | None:
     return None
 
 
-_META_TYPES = {"recording_id": (str,), "y_axis_up": (bool,), "source_format": (str,), "lane_geometry": (dict,),
-               "split_group": (str, type(None)), "source_path": (str,), "attributes": (dict,)}
-
-
 def recording_meta_problem(d) -> str | None:
     """Why ``d`` is not the JSON of a :class:`RecordingMeta` (keys, types, a usable frame rate), or None."""
     if not isinstance(d, dict):
@@ -450,11 +386,12 @@ def recording_meta_problem(d) -> str | None:
     extra = sorted(set(d) - known, key=str)
     if extra:
         return f"recording metadata has an unknown key {extra[0]!r}"
-    for k in ("recording_id", "frame_rate_hz", "y_axis_up", "source_format"):
-        if k not in d:
-            return f"recording metadata lacks {k!r}"
-    for k, types in _META_TYPES.items():
-        if k in d and not isinstance(d[k], types):
+    for f in fields(RecordingMeta):  # the fields without a default are required
+        if f.name not in d and f.default is MISSING and f.default_factory is MISSING:
+            return f"recording metadata lacks {f.name!r}"
+    for k, hint in get_type_hints(RecordingMeta).items():  # frame_rate_problem checks the rate's type
+        types = get_args(hint) or (hint,)
+        if k in d and k != "frame_rate_hz" and not isinstance(d[k], types):
             return f"recording metadata {k!r} is {type(d[k]).__name__}, expected {types[0].__name__}"
     if not d["recording_id"]:
         return "recording metadata has an empty recording_id"

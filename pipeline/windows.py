@@ -14,19 +14,9 @@ import polars as pl
 import torch
 
 from xtrack.model.batch import WindowBatch
+from xtrack.model.contract import BATCH
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
-
-#: WindowBatch field -> windows.parquet column
-_BATCH_COLUMNS = {
-    "hist_traj": schema.HIST_TRAJ, "hist_kin": schema.HIST_KIN, "hist_mask": schema.HIST_MASK,
-    "slot_valid": schema.SLOT_VALID, "slot_ghost": schema.SLOT_GHOST, "grid_cell": schema.GRID_CELL,
-    "fut_xy": schema.FUT_XY, "fut_kin": schema.FUT_KIN, "fut_state": schema.FUT_STATE,
-    "init_state": schema.INIT_STATE,
-    "hist_heading": schema.HIST_HEADING, "hist_lane_offset": schema.HIST_LANE_OFFSET,
-    "hist_lane_known": schema.HIST_LANE_KNOWN, "slot_size": schema.SLOT_SIZE,
-    "grid_hist": schema.GRID_HIST, "grid_mask": schema.GRID_MASK,
-}
 
 
 def _array(df: pl.DataFrame, col: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -76,8 +66,9 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
         if dtype.startswith("float") and not np.isfinite(arrays[name]).all():  # the window stage writes none
             raise InputError(path, f"column {name} holds NaN / infinite values: refusing it")
     # Arrow-backed numpy views are read-only; torch needs writable memory, so take ownership once here.
-    tensors = {f: torch.from_numpy(np.require(arrays[c], requirements="W")) for f, c in _BATCH_COLUMNS.items()}
-    tensors["maneuver"] = torch.from_numpy(np.require(df[schema.MANEUVER_IDX].to_numpy(), np.int64, "W"))
+    # A model input's column has its WindowBatch field's name (maneuver_idx feeds ``maneuver``); fut_mask below.
+    tensors = {a.field: torch.from_numpy(np.require(arrays[a.name] if a.shape else df[a.name].to_numpy(),
+                                                    a.dtype, "W")) for a in BATCH if not a.optional}
     fut_mask = arrays.get(schema.FUT_MASK)
     if fut_mask is not None and not fut_mask.all():
         tensors["fut_mask"] = torch.from_numpy(np.require(fut_mask, requirements="W"))
