@@ -345,11 +345,8 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     cols = []
     for name, (dt, _) in schema.WINDOW_ARRAYS.items():
         a = np.ascontiguousarray(arrays[name].astype(dt, copy=False).reshape(B, -1))
-        cols.append(pl.Series(name, a, dtype=pl.Array(_PL[dt], a.shape[1])))
+        cols.append(pl.Series(name, a, dtype=pl.Array(schema.POLARS_DTYPES[dt], a.shape[1])))
     return out.with_columns(cols)
-
-
-_PL = {"float32": pl.Float32, "float64": pl.Float64, "bool": pl.Boolean, "int64": pl.Int64}
 
 
 def _window_job(derived_path: str, scen: pl.DataFrame, rec_json: dict, cfg: WindowConfig,
