@@ -49,7 +49,7 @@ class WindowBatch:
     def __post_init__(self) -> None:
         like = self.hist_traj  # the left-out fields take its device, its float dtype and its B, S, T_h
         B = like.shape[0]
-        dims = {"S": like.shape[1], "T_h": like.shape[2], "G": GRID_CELLS}
+        dims = sizes(like.shape[2], self.fut_xy.shape[1], slots=like.shape[1])
         for a in BATCH:
             if a.batch_default == ZEROS and getattr(self, a.field) is None:
                 shape = (B, *a.concrete(dims))
