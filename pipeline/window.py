@@ -62,6 +62,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from xtrack.model import contract
 from xtrack.model.constants import GRID_CELL_FT, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.model.grid import assign_cells, grid_row
 from xtrack.pipeline import io, schema
@@ -126,8 +127,7 @@ def decimation(src_hz: float, rate_hz: float, path) -> int:
 
 def array_shapes(t_hist: int, t_fut: int) -> dict[str, tuple[int, ...]]:
     """Concrete shape of every ``schema.WINDOW_ARRAYS`` entry."""
-    dims = {"S": schema.N_SLOTS, "T_h": t_hist, "T_f": t_fut}
-    return {k: tuple(dims.get(d, d) for d in shape) for k, (_, shape) in schema.WINDOW_ARRAYS.items()}
+    return {a.name: a.concrete(contract.sizes(t_hist, t_fut)) for a in contract.WINDOW if a.shape}
 
 
 def _lookup(track: np.ndarray, frame: np.ndarray, q_track: np.ndarray, q_frame: np.ndarray) -> np.ndarray:
