@@ -197,7 +197,7 @@ CSLSTM_SCENARIOS: tuple[Column, ...] = (
 
 # ----------------------------------------------------------------------------------------------------
 # window stage: one row per scenario holding the window contract (``model.contract.WINDOW``: name, dtype,
-# shape, unit, lateral, model input or index only); its column names are ours too (HIST_TRAJ, ...).
+# shape, unit, lateral, model input or index only). All its column names are ours too (schema.HIST_TRAJ, ...):
 globals().update({n: v for n, v in vars(contract).items() if isinstance(v, str) and v in contract.BY_NAME})
 assert N_SLOTS == 1 + len(NEIGHBOUR_COLUMNS)
 #: numpy dtype name -> polars dtype of the window contract's entries
