@@ -339,9 +339,9 @@ def _check_expanded_size(path: Path) -> None:
     versions (v4, v7.3) are left to scipy (v4 is never compressed; v7.3 is refused by ``read``)."""
     import zlib
 
-    from xtrack.pipeline import io
+    from xtrack.pipeline.io import guards
 
-    cap = io.memory_available() / _LOAD_FACTOR
+    cap = guards.memory_available() / _LOAD_FACTOR
     total = 0
     try:
         with open(path, "rb") as f:
@@ -372,8 +372,8 @@ def _check_expanded_size(path: Path) -> None:
     except (OSError, zlib.error, struct.error):
         return  # damaged: scipy says how, below
     if total > cap:
-        io.check_memory(path, total * _LOAD_FACTOR, "reading this .mat file (its variables expand to at least "
-                                                    f"{total / 2**30:.1f} GiB)")
+        guards.check_memory(path, total * _LOAD_FACTOR, "reading this .mat file (its variables expand to at "
+                                                        f"least {total / 2**30:.1f} GiB)")
 
 
 def _check_samples(path: Path, traj: np.ndarray, tracks: dict[tuple[int, int], np.ndarray]) -> None:

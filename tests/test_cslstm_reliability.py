@@ -197,7 +197,7 @@ def test_mat_variables_that_expand_beyond_memory_are_refused_before_loading(tmp_
     small = tmp_path / "small" / "TrainSet.mat"
     small.parent.mkdir()
     scipy.io.savemat(small, {"traj": _ROW, "tracks": _cell(_TRACK)}, do_compression=True)
-    monkeypatch.setattr(io, "memory_available", lambda: 12 << 20)
+    monkeypatch.setattr(io.guards, "memory_available", lambda: 12 << 20)
     t = time.perf_counter()
     res = runner.invoke(app, ["ingest", str(big), "--format", "cslstm-mat", "--out", str(tmp_path / "b.parquet")])
     assert res.exit_code == 2, res.output

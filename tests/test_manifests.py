@@ -175,7 +175,7 @@ def test_stage_names_match_their_manifest_rules():
                           for p in output_paths(SimConfig(recording_id=7), Path("x"), fmt, d)]}
     for stage, files in names.items():
         for f in files:
-            assert io.name_problem(f) is None and io._rule(stage, f) is not None, (stage, f)
+            assert io.name_problem(f) is None and io.manifests._rule(stage, f) is not None, (stage, f)
     assert set(names) == set(io.MANIFEST_RULES)
 
 

@@ -261,7 +261,7 @@ def test_stale_temporaries_of_dead_processes_are_removed_live_ones_kept(art, tmp
     for p in (stale, busy, other):
         p.write_text("partial")
     stale_dir.mkdir()
-    spool = Path(io._spool_base()) / f"xtrack-spool-{io._target_tag(out)}-{dead}-ab12cd34"
+    spool = Path(io.temps._spool_base()) / f"xtrack-spool-{io.temps._target_tag(out)}-{dead}-ab12cd34"
     spool.mkdir()
     try:
         res = runner.invoke(app, ["derive", str(art["tracks"]), "--out", str(out)])
@@ -321,7 +321,7 @@ def test_kill_9_of_a_parallel_ingest_leaves_no_worker_and_the_next_run_cleans_up
             break
         time.sleep(0.01)
     assert proc.poll() is None and len(workers) >= 2, "ingest ended before its workers could be seen"
-    spools = list(Path(io._spool_base()).glob(f"xtrack-spool-{io._target_tag(out)}-{proc.pid}-*"))
+    spools = list(Path(io.temps._spool_base()).glob(f"xtrack-spool-{io.temps._target_tag(out)}-{proc.pid}-*"))
     temps = list(tmp_path.glob(f".tracks.parquet.{proc.pid}.*.tmp"))
     proc.send_signal(signal.SIGKILL)
     proc.wait()

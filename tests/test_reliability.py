@@ -881,7 +881,7 @@ def test_kill_9_of_simulate_kills_sumo_and_the_next_run_cleans_up(args, n_sumo, 
         sumos = _sumo_children(proc.pid)
         time.sleep(0.05)
     assert proc.poll() is None and len(sumos) >= n_sumo, "simulate ended before SUMO could be seen"
-    tag = io._target_tag(out)
+    tag = io.temps._target_tag(out)
     left = list(Path(tempfile.gettempdir()).glob(f"xtrack-sim-{tag}-*"))
     assert left, "no tagged SUMO work folder"
     proc.send_signal(signal.SIGKILL)
@@ -891,7 +891,7 @@ def test_kill_9_of_simulate_kills_sumo_and_the_next_run_cleans_up(args, n_sumo, 
     assert all(p.exists() for p in left)  # what a kill leaves, until the next run for this output
     check_out_dir(out)  # (what every simulate for --out does first)
     assert not any(p.exists() for p in left)
-    assert not list(Path(io._spool_base()).glob(f"xtrack-spool-{tag}-{proc.pid}-*"))
+    assert not list(Path(io.temps._spool_base()).glob(f"xtrack-spool-{tag}-{proc.pid}-*"))
     assert os.path.isdir(out)
 
 

@@ -340,7 +340,7 @@ def test_hash_file_is_blake2b_of_name_and_bytes_whatever_the_window(tmp_path, mo
     f.write_bytes(data)
     want = hashlib.blake2b(b"big.bin" + data, digest_size=16).hexdigest()
     assert io.hash_file(f) == want
-    monkeypatch.setattr(io, "_HASH_WINDOW", 3 * mmap.ALLOCATIONGRANULARITY)  # many windows, a partial last
+    monkeypatch.setattr(io.hashing, "_HASH_WINDOW", 3 * mmap.ALLOCATIONGRANULARITY)  # many windows, a partial last
     assert io.hash_file(f) == want
     small = tmp_path / "small.txt"
     small.write_bytes(b"id,frameRate\n1,25\n")
