@@ -192,7 +192,7 @@ def test_predict_replaces_its_own_artifacts_and_drops_a_stale_sidecar(data, tmp_
 def test_a_missing_sidecar_is_an_absent_optional_input_of_a_stamp(tmp_path):
     """The viz stage of `xtrack run` lists every learned model's sidecar; one never written hashes as null,
     and its appearance changes the stamp (so viz re-runs)."""
-    from xtrack.pipeline.stamps import make_stamp
+    from xtrack.orchestrate.stamps import make_stamp
 
     side = tmp_path / "m.attention.parquet"
     before = make_stamp("viz", {}, {"attention:m": side})

@@ -12,7 +12,8 @@ from test_derive import make_tracks, rec, write_tracks
 from typer.testing import CliRunner
 
 from xtrack.cli.main import app
-from xtrack.pipeline import schema, stamps
+from xtrack.orchestrate import stamps
+from xtrack.pipeline import schema
 from xtrack.pipeline.derive import derive
 
 RUNNER = CliRunner(env={"COLUMNS": "300"})

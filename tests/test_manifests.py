@@ -183,7 +183,7 @@ def test_crafted_report_manifest_is_refused_and_deletes_nothing(stage_artifacts,
     """The issue's case: a report's manifest given a relative and an absolute name outside its work
     directory. Writing the report again refuses (exit 2, one line naming the entry) and the clean-up
     `run` does before rebuilding a stage (``stamps.remove``) deletes only the report's own files."""
-    from xtrack.pipeline import stamps
+    from xtrack.orchestrate import stamps
 
     wd, victims = tmp_path / "wd", tmp_path / "victims"
     victims.mkdir()

@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 
 from xtrack.cli.main import app
 from xtrack.orchestrate.run import artifact_paths
+from xtrack.orchestrate.stamps import stamp_path
 from xtrack.pipeline.attention import sidecar_path
 from xtrack.pipeline.sim import SimConfig, simulate
-from xtrack.pipeline.stamps import stamp_path
 
 pytestmark = pytest.mark.skipif(not HAVE_SUMO, reason="SUMO not installed (pip install 'xtrack[sim]')")
 RUNNER = CliRunner(env={"COLUMNS": "300"})

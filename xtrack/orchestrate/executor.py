@@ -1,6 +1,6 @@
 """The stage executor behind `xtrack run`, `demo` and `crossval`: run stages in order, skip fresh ones.
 
-Each artifact has a content-hash stamp (``pipeline.stamps``); a stage whose stamp matches is skipped and says
+Each artifact has a content-hash stamp (``orchestrate.stamps``); a stage whose stamp matches is skipped and says
 so. When a stage fails, every artifact *after* it is deleted (it would be stale) and the ones before it are
 left as they are, so the next run resumes at the failed stage.
 
@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from xtrack.pipeline import stamps
+from xtrack.orchestrate import stamps
 from xtrack.pipeline.errors import InputError
 
 

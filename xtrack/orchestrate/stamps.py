@@ -34,7 +34,7 @@ def code_hash() -> str:
     produces the artifacts; the CLI only parses options)."""
     import hashlib
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]  # (xtrack/orchestrate/stamps.py: the repository root)
     h = hashlib.blake2b(digest_size=16)
     for pkg in ("pipeline", "model", "viz", "xtrack"):
         for p in sorted((root / pkg).rglob("*.py")):
