@@ -65,7 +65,7 @@ def writers(mat: Path, repeat: int) -> tuple[float, float]:
     import numpy as np
     import scipy.io
 
-    from xtrack.pipeline.mat_layout import Cells, MatWriter, iter_blocks
+    from xtrack.pipeline.mat_writer import Cells, MatWriter, iter_blocks
 
     d = scipy.io.loadmat(mat)
     traj, tracks = d["traj"], d["tracks"]

@@ -50,10 +50,8 @@ from xtrack.pipeline.mat_layout import (
     TRACKS,
     TRAJ,
     VEHICLES,
-    Cells,
-    MatWriter,
-    iter_blocks,
 )
+from xtrack.pipeline.mat_writer import Cells, MatWriter, iter_blocks
 from xtrack.pipeline.runner import map_ordered
 
 STAGE = "export-mat"
