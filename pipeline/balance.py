@@ -390,7 +390,7 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     cfg.validate()
     derived, out = Path(derived), Path(out)
     if cfg.protocol == schema.PROTOCOL_CSLSTM:
-        from xtrack.pipeline.cslstm import balance_cslstm
+        from xtrack.pipeline.cslstm_balance import balance_cslstm
 
         groups = None
         if cfg.cslstm_split == schema.CSLSTM_SPLIT_GROUPS:

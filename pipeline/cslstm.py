@@ -1,9 +1,10 @@
 """The literature's sample set: the protocol of CS-LSTM's ``preprocess_data.m`` (Deo & Trivedi 2018), which
 the NGSIM / highD tables of CS-LSTM, STDAN, WSiP, BAT, HLTP and PiP are computed on.
 
-``xtrack balance --protocol cslstm`` writes it as scenarios (one per sample); ``xtrack export-mat`` writes it
-as the ``.mat`` files those codebases read (``pipeline.mat_layout``); ``xtrack evaluate --protocol cslstm``
-scores it the way their evaluation does. Written from the public code's behaviour, rule by rule:
+``xtrack balance --protocol cslstm`` writes it as scenarios (one per sample; ``pipeline.cslstm_balance``);
+``xtrack export-mat`` writes it as the ``.mat`` files those codebases read (``pipeline.mat_layout``);
+``xtrack evaluate --protocol cslstm`` scores it the way their evaluation does. Written from the public code's
+behaviour, rule by rule:
 
 Datasets (the ``.mat``'s ``dsId``). One per recording and carriageway, numbered 1.. in the order of
 (recording id, carriageway). A recording's carriageways are told apart by the direction of travel: the
@@ -48,14 +49,15 @@ the contiguous run, see ``derive.segments``), with R the source rate in Hz:
   one with the largest vehicle id is kept (the reference keeps the last it meets; its files list vehicles by
   id).
 
-Split (``split_ids``): 70 / 10 / 20 by vehicle id. ``preprocess_data.m`` puts ids <= round(0.7 x max id) of a
-recording into train, <= round(0.8 x max id) into val and the rest into test; here the thresholds are taken
-over the id range of the split group, lo - 1 + round(share x (max - lo + 1)), which is that rule whenever the
-ids start at 1 (NGSIM, highD) and still splits CommonRoad scenes, whose ids start anywhere. The group is the
-recording, or its ``split_group`` where the source gives one: the CommonRoad scenes of one map segment
-overlap in time and share vehicles (same ids), so the split is decided per (map segment, vehicle id) and a
-vehicle that appears in several scenes is in one split in all of them. A sample that repeats one of an
-earlier scene of the same group (same vehicle, frame and position) is dropped (``duplicates.drop_duplicate_scenes``).
+Split (``cslstm_split.split_ids``): 70 / 10 / 20 by vehicle id. ``preprocess_data.m`` puts ids <= round(0.7 x
+max id) of a recording into train, <= round(0.8 x max id) into val and the rest into test; here the thresholds
+are taken over the id range of the split group, lo - 1 + round(share x (max - lo + 1)), which is that rule
+whenever the ids start at 1 (NGSIM, highD) and still splits CommonRoad scenes, whose ids start anywhere. The
+group is the recording, or its ``split_group`` where the source gives one: the CommonRoad scenes of one map
+segment overlap in time and share vehicles (same ids), so the split is decided per (map segment, vehicle id)
+and a vehicle that appears in several scenes is in one split in all of them. A sample that repeats one of an
+earlier scene of the same group (same vehicle, frame and position) is dropped
+(``duplicates.drop_duplicate_scenes``).
 
 Vehicle ids: the track ids where every id of the recording lies in 1..``VEH_ID_MAX`` (the ``tracks`` cell
 array is max id wide), else 1.. in the order of (first frame, track id).
@@ -66,9 +68,8 @@ keep the file's dataset id, lanes and split: the recordings of one dsId (one per
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -77,11 +78,9 @@ import polars as pl
 from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
-from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import y_sign_for
-from xtrack.pipeline.io import check_columns, read_recording, recording_ids
-from xtrack.pipeline.runner import map_ordered
+from xtrack.pipeline.io import read_recording
 
 #: the source columns the protocol reads
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
@@ -203,22 +202,6 @@ def veh_ids(track: np.ndarray, first_frame: np.ndarray) -> np.ndarray:
     out = np.empty(track.size, np.int64)
     out[order] = np.arange(1, track.size + 1)
     return out
-
-
-def split_ids(ids: np.ndarray, shares: tuple[float, float, float]) -> tuple[int, int]:
-    """(train, val) id thresholds of one split group's vehicle ids (module docstring): id <= the first is
-    train, <= the second val, the rest test."""
-    lo, hi = int(ids.min()), int(ids.max())
-    n = hi - lo + 1
-    tot = float(sum(shares))
-    a1, a2 = shares[0] / tot, (shares[0] + shares[1]) / tot
-    return lo - 1 + int(round_half_up(np.float64(a1 * n))), lo - 1 + int(round_half_up(np.float64(a2 * n)))
-
-
-def assign_split(ids: np.ndarray, thresholds: tuple[int, int]) -> np.ndarray:
-    """(N,) split names of vehicle ids under ``split_ids`` thresholds."""
-    ul1, ul2 = thresholds
-    return np.where(ids <= ul1, schema.SPLITS[0], np.where(ids <= ul2, schema.SPLITS[1], schema.SPLITS[2]))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -366,14 +349,6 @@ def jobs_of(recs: dict[str, dict], path=None) -> list[Job]:
     return [Job(f"ds{d}", tuple(sorted(rs)), d) for d, rs in sorted(by_ds.items())]
 
 
-def split_group(rec: dict) -> str:
-    """The group a recording's vehicles are split in (module docstring)."""
-    attrs = rec.get("attributes") or {}
-    if ATTR in attrs:
-        return str(attrs[ATTR]["split"])
-    return str(rec.get("split_group") or rec["recording_id"])
-
-
 def read_job(path: str | Path, job: Job, columns: list[str]) -> pl.DataFrame:
     """The rows of a job's recordings (``columns``); a NaN / inf (a table edited after xtrack wrote it) is
     refused naming the file, the column and the row, for balance and export-mat alike."""
@@ -381,173 +356,3 @@ def read_job(path: str | Path, job: Job, columns: list[str]) -> pl.DataFrame:
     df = pl.concat(parts) if len(parts) > 1 else parts[0]
     io.refuse_non_finite(df, path, ident=(schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME))
     return df
-
-
-def split_rules(path: Path, recs: dict[str, dict], shares: tuple[float, float, float]) -> dict[str, object]:
-    """{split group: (train, val) id thresholds, or the split of recordings read from a .mat}: the vehicle-id
-    split of every group over all tracks of its recordings (module docstring)."""
-    groups = {r: split_group(m) for r, m in recs.items()}
-    ranges = (pl.scan_parquet(path).group_by(schema.RECORDING_ID)
-              .agg(pl.col(schema.TRACK_ID).min().alias("lo"), pl.col(schema.TRACK_ID).max().alias("hi"))
-              .collect())
-    out: dict[str, object] = {}
-    for r, lo, hi in ranges.sort(schema.RECORDING_ID).iter_rows():
-        g = groups[r]
-        if ATTR in (recs[r].get("attributes") or {}):
-            out[g] = g if g in schema.SPLITS else schema.SPLITS[0]
-        else:
-            old = out.get(g, (lo, hi))
-            out[g] = (min(lo, old[0]), max(hi, old[1]))
-    return {g: v if isinstance(v, str) else split_ids(np.array(v), shares) for g, v in out.items()}
-
-
-def row_splits(rec_ids: pl.Series, track: np.ndarray, recs: dict[str, dict], rules: dict[str, object]) -> np.ndarray:
-    """(N,) int8 split of rows (recording id, track id; grouped by recording) under ``split_rules``: an index
-    into ``schema.SPLITS``."""
-    out = np.empty(track.size, np.int8)
-    start = 0
-    for run in rec_ids.rle().to_list():  # rows come grouped by recording: one run each
-        sel = slice(start, start + run["len"])
-        start += run["len"]
-        rule = rules[split_group(recs[run["value"]])]
-        if isinstance(rule, str):
-            out[sel] = schema.SPLITS.index(rule)
-        else:
-            ids = track[sel]
-            out[sel] = np.where(ids <= rule[0], 0, np.where(ids <= rule[1], 1, 2))
-    return out
-
-
-# ----------------------------------------------------------------------------------------------------
-# the balance stage under --protocol cslstm
-def _samples_job(path: str, job: Job, recs: dict, st: Steps, max_lane: int, rules: dict
-                 ) -> tuple[pl.DataFrame, list]:
-    df = read_job(path, job, NEEDED)
-    if df.height == 0:
-        return pl.DataFrame(), []
-    t, dirs = dataset_table(df, recs, st, max_lane, path)
-    t = t.filter(pl.col(SAMPLE))
-    split = row_splits(t[schema.RECORDING_ID], t[schema.TRACK_ID].to_numpy(), recs, rules)
-    groups = {r: split_group(recs[r]) for r in job.recordings}
-    cols = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M, CARRIAGEWAY,
-            schema.VEH_ID, schema.LAT_MANEUVER, schema.LON_MANEUVER]
-    return t.select(cols).with_columns(
-        pl.Series(schema.SPLIT, split).replace_strict(dict(enumerate(schema.SPLITS)), return_dtype=pl.String),
-        pl.col(schema.RECORDING_ID).replace_strict(groups, return_dtype=pl.String).alias(schema.SPLIT_GROUP)), dirs
-
-
-_LAT_NAMES = {1: schema.KEEP_LANE, 2: schema.LANE_CHANGE_LEFT, 3: schema.LANE_CHANGE_RIGHT}
-
-
-def _scenario_rows(df: pl.DataFrame, ds_map: dict[int, int], keep_position: bool) -> pl.DataFrame:
-    """A job's samples as scenario rows (no scenario_id yet); the t0 position kept for the duplicate check."""
-    out = df.with_columns(
-        pl.col(CARRIAGEWAY).replace_strict(ds_map, return_dtype=pl.Int64).alias(schema.DS_ID),
-        pl.col(schema.LAT_MANEUVER).replace_strict(_LAT_NAMES, return_dtype=pl.String).alias(schema.MANEUVER),
-    ).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
-    return out if keep_position else out.drop(_X0, _Y0)
-
-
-def _count(counts: dict, groups: dict, part: pl.DataFrame) -> None:
-    for sp, man, n in part.group_by(schema.SPLIT, schema.MANEUVER).len().iter_rows():
-        counts[sp][man] += int(n)
-    for sp, g in part.select(schema.SPLIT, schema.SPLIT_GROUP).unique().iter_rows():
-        groups[sp].add(g)
-
-
-def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1, group_split: dict[str, str] | None = None
-                   ) -> dict:
-    """``balance`` under the cslstm protocol: every sample of the literature's set as a scenario (module
-    docstring), ``schema.SCENARIOS`` + ``schema.CSLSTM_SCENARIOS`` columns; metadata as the paper protocol's
-    plus "protocol": {"name", "rate_hz", "loader", "duplicates_dropped", "datasets": [{"ds_id", "recordings",
-    "carriageway", "cos", "sin"}], "split"}. Streamed job by job (one recording in memory) unless a split
-    group spans several recordings (overlapping scenes, or files read from a .mat), whose repeated samples are
-    found over the whole set.
-
-    ``group_split`` ({split group: split}, ``BalanceConfig.cslstm_split == "groups"``): every sample takes
-    its group's split instead of the vehicle-id split; a group it does not name (one the paper's candidates
-    never reach: its scenes are shorter than a whole 8 s window, so no paper window is in it) is train.
-    Groups share no vehicle and no time, so neither choice leaks."""
-    io.check_output(out, "balance", "scenarios table", inputs=[derived])
-    meta = io.read_meta(derived)
-    check_columns(derived, NEEDED, "tracks / derived table")
-    recs = meta.get("recordings") or {}
-    recording_ids(derived, meta, "derived table")
-    jobs = jobs_of(recs, derived)
-    rate = float(next(iter(recs.values()))["frame_rate_hz"])
-    st = Steps.at(rate, cfg.history_s, cfg.future_s, derived)
-    rules = split_rules(derived, recs, cfg.split)
-    if group_split is not None:
-        rules = {g: group_split.get(g, schema.SPLITS[0]) for g in rules}
-    group_recs: dict[str, int] = {}
-    for m in recs.values():
-        group_recs[split_group(m)] = group_recs.get(split_group(m), 0) + 1
-    shared = {g for g, n in group_recs.items() if n > 1}
-    results = map_ordered(_samples_job, [(str(derived), j, recs, st, cfg.max_lane, rules) for j in jobs], workers,
-                          "balance cslstm", owner=out)
-    counts = {sp: dict.fromkeys(schema.MANEUVERS, 0) for sp in schema.SPLITS}
-    groups: dict[str, set] = {sp: set() for sp in schema.SPLITS}
-    datasets, n_ds, n_all, n_kept = [], 0, 0, 0
-    cols = schema.SCENARIOS + schema.CSLSTM_SCENARIOS
-
-    def add_datasets(job: Job, dirs) -> dict[int, int]:
-        nonlocal n_ds
-        ds_map = {}
-        for k, (c, s) in enumerate(dirs):
-            n_ds += 1
-            ds_map[k] = job.mat_ds_id if job.mat_ds_id is not None else n_ds
-            datasets.append({"ds_id": ds_map[k], "recordings": list(job.recordings), "carriageway": k,
-                             "cos": c, "sin": s})
-        return ds_map
-
-    def numbered(part: pl.DataFrame, start: int) -> pl.DataFrame:
-        idx = pl.int_range(start, start + part.height, dtype=pl.Int64).alias(schema.SCENARIO_ID)
-        return schema.conform(part.with_columns(idx), cols)
-
-    with io.ParquetStreamWriter(out, None) as w:
-        if not shared:
-            for job, (df, dirs) in zip(jobs, results):
-                ds_map = add_datasets(job, dirs)
-                if df.height:
-                    part = _scenario_rows(df, ds_map, keep_position=False)
-                    w.write(numbered(part, n_kept))
-                    _count(counts, groups, part)
-                    n_all += part.height
-                    n_kept += part.height
-        else:
-            parts = []
-            for job, (df, dirs) in zip(jobs, results):
-                ds_map = add_datasets(job, dirs)
-                if df.height:
-                    parts.append(_scenario_rows(df, ds_map, keep_position=True))
-            cand = pl.concat(parts) if parts else pl.DataFrame()
-            if cand.height:
-                n_all = cand.height
-                many = pl.col(schema.SPLIT_GROUP).is_in(list(shared))
-                # the earlier dataset keeps a repeated sample
-                dedup = drop_duplicate_scenes(cand.filter(many).sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))
-                cand = (pl.concat([cand.filter(~many), dedup]).drop(_X0, _Y0)
-                        .sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME))
-                w.write(numbered(cand, 0))
-                _count(counts, groups, cand)
-                n_kept = cand.height
-        if n_kept == 0:
-            raise InputError(derived, f"no track holds {cfg.history_s:g} s of history and a future step: no samples")
-        out_meta = {
-            "stage": "balance",
-            "config": json.loads(json.dumps(asdict(cfg))),
-            "recordings": recs,
-            "inputs": {"derived": io.hash_file(derived)},
-            "counts": counts,
-            "candidates": counts,
-            "groups": {sp: len(g) for sp, g in groups.items()},
-            "protocol": {"name": schema.PROTOCOL_CSLSTM, "rate_hz": rate, "loader": st.loader_args(),
-                         "duplicates_dropped": n_all - n_kept, "datasets": datasets,
-                         "split": cfg.cslstm_split},
-        }
-        w.set_meta(out_meta)
-    per_split = ", ".join(f"{sp} {sum(counts[sp].values())}" for sp in schema.SPLITS)
-    print(f"balance cslstm: {n_kept} samples ({per_split}), {len(datasets)} dataset(s), {n_all - n_kept} repeated "
-          f"sample(s) of overlapping scenes dropped; read the export with ngsimDataset(path, t_h={st.history}, "
-          f"t_f={st.future}, d_s={st.step})")
-    return out_meta

@@ -37,9 +37,8 @@ from xtrack.pipeline.cslstm import (
     grid_cells,
     jobs_of,
     read_job,
-    row_splits,
-    split_rules,
 )
+from xtrack.pipeline.cslstm_split import row_splits, split_rules
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.mat_layout import (
     EXTRA_TRACKS,
