@@ -37,9 +37,8 @@ from xtrack.pipeline.cslstm import (
     grid_cells,
     jobs_of,
     read_job,
-    row_splits,
-    split_rules,
 )
+from xtrack.pipeline.cslstm_split import row_splits, split_rules
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.mat_layout import (
     EXTRA_TRACKS,
@@ -50,10 +49,8 @@ from xtrack.pipeline.mat_layout import (
     TRACKS,
     TRAJ,
     VEHICLES,
-    Cells,
-    MatWriter,
-    iter_blocks,
 )
+from xtrack.pipeline.mat_writer import Cells, MatWriter, iter_blocks
 from xtrack.pipeline.runner import map_ordered
 
 STAGE = "export-mat"
