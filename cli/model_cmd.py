@@ -9,7 +9,7 @@ import typer
 
 from xtrack.cli.app import app, fail, guarded
 from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
-from xtrack.pipeline.errors import InputError, reports_errors
+from xtrack.pipeline.errors import reports_errors
 from xtrack.pipeline.train_config import PRECISIONS, TrainConfig, TrainRuntime
 
 RECIPE = "default: the preset's recipe, see `xtrack models`"
@@ -96,18 +96,11 @@ def train_cmd(
 
 def _launch(nproc: int, windows: Path, out: Path, opts: dict, precision: str, resume: bool,
             allow_other_data: bool) -> None:
-    """``xtrack train`` with the same options in ``nproc`` processes under torchrun (``pipeline.distributed``)."""
-    from xtrack.pipeline.distributed import LaunchFailed, launch, worker_env
+    """``xtrack train`` in ``nproc`` processes (``pipeline.distributed.launch_train``); a failed job's exit."""
+    from xtrack.pipeline.distributed import LaunchFailed, launch_train
 
-    if worker_env() is not None:
-        raise InputError("--nproc", "this process was started by torchrun already; its --nproc-per-node sets "
-                         "the number of processes")
-    args = ["train", str(windows), "--out", str(out), "--precision", precision]
-    for k, v in opts.items():
-        args += [f"--{k.replace('_', '-')}", str(v)]
-    args += ["--resume"] * resume + ["--allow-other-data"] * allow_other_data
     try:
-        launch(nproc, args, out)
+        launch_train(nproc, windows, out, opts, precision, resume, allow_other_data)
     except LaunchFailed as e:
         if e.code == 2:  # bad input: rank 0 printed the line
             raise typer.Exit(code=2) from None

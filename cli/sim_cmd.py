@@ -65,24 +65,17 @@ def simulate_cmd(
     --config rebuilds one recording byte for byte from the NN_simulation.json written beside it.
     """
     # lazy imports keep `xtrack --help` fast
-    from xtrack.pipeline.errors import InputError
     from xtrack.pipeline.sim import SimConfig, read_simulation, simulate
+    from xtrack.pipeline.sim.config import check_options
 
-    given = {k: v for k, v in {"--minutes": minutes, "--seed": seed, "--lanes": lanes, "--frame-rate": frame_rate,
-                               "--hours": hours, "--workers": workers, "--corpus": corpus_spec}.items()
-             if v is not None}  # fmt: skip
+    check_options({"--minutes": minutes, "--seed": seed, "--lanes": lanes, "--frame-rate": frame_rate,
+                   "--hours": hours, "--workers": workers, "--corpus": corpus_spec},
+                  config=config, hours=hours, fmt=fmt)  # fmt: skip
     if config is not None:
-        if given:
-            raise InputError(config, f"--config rebuilds the recording as recorded; drop {next(iter(given))}")
         paths = simulate(read_simulation(config), out, fmt=fmt)
     elif hours is not None:
         from xtrack.pipeline.sim.corpus import CorpusConfig, simulate_corpus
 
-        for opt in ("--lanes",):
-            if opt in given:
-                raise InputError(None, f"{opt} is drawn per seed with --hours; drop it")
-        if fmt != "highd":
-            raise InputError(None, "--hours writes highD recordings only (drop --format)")
         corpus = CorpusConfig(
             hours=hours,
             **{k: v for k, v in {"minutes": minutes, "seed": seed, "workers": workers,
@@ -98,9 +91,6 @@ def simulate_cmd(
         )
         return
     else:
-        for opt in ("--workers", "--corpus"):
-            if opt in given:
-                raise InputError(None, f"{opt} is an option of a corpus: use it with --hours")
         cfg = SimConfig(
             **{k: v for k, v in {"minutes": minutes, "seed": seed, "lanes": lanes,
                                  "frame_rate_hz": frame_rate}.items() if v is not None}

@@ -177,6 +177,26 @@ def _describe(failures: dict, out: Path | None) -> LaunchFailed:
     return LaunchFailed(msg)
 
 
+def train_args(windows: Path, out: Path, opts: dict, precision: str, resume: bool,
+               allow_other_data: bool) -> list[str]:
+    """The ``xtrack train`` command line every worker runs: ``opts`` (field name -> value of the options the
+    user gave, as ``--field-name value``) and the flags, the same run directory and windows."""
+    args = ["train", str(windows), "--out", str(out), "--precision", precision]
+    for k, v in opts.items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    return args + ["--resume"] * resume + ["--allow-other-data"] * allow_other_data
+
+
+def launch_train(nproc: int, windows: Path, out: Path, opts: dict, precision: str, resume: bool,
+                 allow_other_data: bool) -> None:
+    """``xtrack train`` with the same options in ``nproc`` processes under torchrun (:func:`train_args`,
+    :func:`launch`). InputError from a process torchrun started (its ``--nproc-per-node`` sets the count)."""
+    if worker_env() is not None:
+        raise InputError("--nproc", "this process was started by torchrun already; its --nproc-per-node sets "
+                         "the number of processes")
+    launch(nproc, train_args(windows, out, opts, precision, resume, allow_other_data), out)
+
+
 def launch(nproc: int, module_args: list[str], out: Path | None = None) -> None:
     """Run ``python -m xtrack.cli.main *module_args`` in ``nproc`` processes on this node under torchrun's
     elastic agent (standalone rendezvous on a free local port, no restarts) and wait for them.

@@ -350,3 +350,34 @@ def test_fcd_xml_converts_like_the_parquet_path(tmp_path):
     )
     for c in ("x", "y", "xVelocity", "dhw"):
         assert np.abs(tracks[c].to_numpy() - ref[c].to_numpy()).max() < 2e-3, c
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        pytest.param(["--config", "x.json", "--seed", "3"], "x.json: --config rebuilds the recording as recorded; "
+                     "drop --seed", id="config_and_seed"),
+        pytest.param(["--hours", "1", "--lanes", "2"], "--lanes is drawn per seed with --hours", id="hours_lanes"),
+        pytest.param(["--hours", "1", "--format", "sumo"], "--hours writes highD recordings only", id="hours_sumo"),
+        pytest.param(["--workers", "2"], "--workers is an option of a corpus: use it with --hours", id="workers"),
+        pytest.param(["--corpus", "v2"], "--corpus is an option of a corpus", id="corpus"),
+    ],
+)
+def test_options_that_do_not_go_together_exit_2_before_anything(tmp_path, args, needle):
+    """The rules live in ``pipeline.sim.config.check_options``; the command reports them in one line."""
+    out = tmp_path / "out"
+    res = RUNNER.invoke(app, ["simulate", "--out", str(out), *args])
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+    assert not out.exists()
+
+
+def test_check_options_takes_the_first_option_set_in_command_line_order():
+    from xtrack.pipeline.sim.config import check_options
+
+    given = {"--minutes": None, "--seed": None, "--lanes": 2, "--frame-rate": 10, "--hours": None}
+    with pytest.raises(InputError, match="drop --lanes"):
+        check_options(given, config=Path("c.json"))
+    check_options(given)  # one recording: --lanes and --frame-rate are its own settings
+    check_options({"--hours": 1.0, "--workers": 2, "--corpus": "v2"}, hours=1.0)

@@ -272,6 +272,28 @@ class SimConfig:
             raise InputError(path, f"bad simulation setting: {e}") from None
 
 
+def check_options(given: dict[str, object], *, config=None, hours: float | None = None, fmt: str = "highd") -> None:
+    """InputError unless ``xtrack simulate``'s options go together. ``given``: option name -> value of the
+    options set on the command line among --minutes, --seed, --lanes, --frame-rate, --hours, --workers,
+    --corpus (None = not set), in that order; ``config``: the --config path or None; ``hours``: --hours.
+
+    --config rebuilds a recording as recorded (no other setting); --hours draws the lanes per seed and
+    writes highD only; --workers and --corpus belong to a corpus (--hours)."""
+    set_ = [opt for opt, v in given.items() if v is not None]
+    if config is not None:
+        if set_:
+            raise InputError(config, f"--config rebuilds the recording as recorded; drop {set_[0]}")
+    elif hours is not None:
+        if "--lanes" in set_:
+            raise InputError(None, "--lanes is drawn per seed with --hours; drop it")
+        if fmt != "highd":
+            raise InputError(None, "--hours writes highD recordings only (drop --format)")
+    else:
+        for opt in ("--workers", "--corpus"):
+            if opt in set_:
+                raise InputError(None, f"{opt} is an option of a corpus: use it with --hours")
+
+
 _TYPE_WORDS = {"int": "an integer", "float": "a number", "bool": "true or false"}
 
 
