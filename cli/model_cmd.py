@@ -8,11 +8,10 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, fail, guarded
+from xtrack.cli.options import given, option
 from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.pipeline.errors import reports_errors
-from xtrack.pipeline.train_config import PRECISIONS, TrainConfig, TrainRuntime
-
-RECIPE = "default: the preset's recipe, see `xtrack models`"
+from xtrack.pipeline.train_config import TrainConfig, TrainRuntime
 
 
 @app.command("train")
@@ -20,51 +19,31 @@ RECIPE = "default: the preset's recipe, see `xtrack models`"
 def train_cmd(
     windows: Annotated[Path, typer.Argument(help="windows.parquet from the window stage")],
     out: Annotated[Path, typer.Option("--out", "-o", help="run directory, e.g. runs/NAME")],
-    model: Annotated[str | None, typer.Option("--model", help=f"model preset (default {TrainConfig.model})")] = None,
-    init: Annotated[str | None, typer.Option(
-        "--init", help="start from this run directory, .pt checkpoint or 'pretrained' (the shipped model; "
-                       f"fine-tune), or 'none' (random start) ({RECIPE})")] = None,
-    modes: Annotated[int | None, typer.Option(
-        help="train a multi-modal variant with K modes, each through the kinematic layer, e.g. --modes 6 "
-             "(kinematic presets; default: the preset's, 1 for the paper's)")] = None,
-    mode_kind: Annotated[str | None, typer.Option(
-        help="free (learned modes, winner-takes-all) | maneuver (keep/left/right x hold/brake, needs "
-             "--modes 6) (default: free)")] = None,
-    epochs: Annotated[int | None, typer.Option(help=f"total epochs ({RECIPE})")] = None,
-    batch_size: Annotated[int | None, typer.Option(help=f"windows per step ({RECIPE})")] = None,
-    lr: Annotated[float | None, typer.Option(help=f"peak learning rate ({RECIPE})")] = None,
-    optimizer: Annotated[str | None, typer.Option(help=f"adam | adamw ({RECIPE})")] = None,
-    weight_decay: Annotated[float | None, typer.Option(help=f"weight decay ({RECIPE})")] = None,
-    grad_clip: Annotated[float | None, typer.Option(help=f"max gradient norm, 0 = off ({RECIPE})")] = None,
-    schedule: Annotated[str | None, typer.Option(help=f"constant | cosine | exponential learning rate ({RECIPE})")] = None,
-    warmup_frac: Annotated[float | None, typer.Option(help=f"share of steps of linear warm-up ({RECIPE})")] = None,
-    mirror_p: Annotated[float | None, typer.Option(
-        help=f"probability of mirroring a training window left<->right ({RECIPE})")] = None,
-    sampling: Annotated[str | None, typer.Option(
-        help=f"uniform | balanced (maneuver classes equally likely) ({RECIPE})")] = None,
-    patience: Annotated[int | None, typer.Option(help=f"early-stopping patience in epochs ({RECIPE})")] = None,
-    min_val_windows: Annotated[int | None, typer.Option(
-        help=f"with fewer validation windows, train all epochs and keep the last ({RECIPE})")] = None,
-    min_epoch_steps: Annotated[int | None, typer.Option(
-        help=f"optimiser steps an epoch has at least: a small train split is passed over several times per "
-             f"epoch; 0 = one pass ({RECIPE})")] = None,
-    epoch_steps: Annotated[int | None, typer.Option(
-        help=f"optimiser steps of every epoch, whatever the train split's size (the budget is epochs x "
-             f"epoch-steps updates); 0 = an epoch is a pass ({RECIPE})")] = None,
-    lr_decay: Annotated[float | None, typer.Option(
-        help=f"learning-rate factor per epoch of --schedule exponential ({RECIPE})")] = None,
-    ema_epochs: Annotated[float | None, typer.Option(
-        help=f"horizon of the weight average used for validation and best.pt, epochs; 0 = off ({RECIPE})")] = None,
-    seed: Annotated[int | None, typer.Option(help=f"random seed (default {TrainConfig.seed})")] = None,
-    device: Annotated[str | None, typer.Option(help=f"auto | cpu | cuda (default {TrainConfig.device})")] = None,
-    max_minutes: Annotated[float | None, typer.Option(
-        help="wall-clock safety net: stop cleanly at a mini-batch boundary after this many minutes, say so and "
-             "record it in train_config.json (the result then depends on the machine's speed; --epochs does not)")] = None,
-    precision: Annotated[str, typer.Option(
-        help=f"{' | '.join(PRECISIONS)}: bf16 runs the forward pass under bfloat16 autocast")] = TrainRuntime.precision,
-    nproc: Annotated[int, typer.Option(
-        help="data-parallel processes on this node, started by torchrun (several nodes: run torchrun "
-             "yourself, see the README)")] = TrainRuntime.nproc,
+    model: Annotated[str | None, option(TrainConfig, "model", "--model", default=TrainConfig.model)] = None,
+    init: Annotated[str | None, option(TrainConfig, "init", "--init")] = None,
+    modes: Annotated[int | None, option(TrainConfig, "modes")] = None,
+    mode_kind: Annotated[str | None, option(TrainConfig, "mode_kind")] = None,
+    epochs: Annotated[int | None, option(TrainConfig, "epochs")] = None,
+    batch_size: Annotated[int | None, option(TrainConfig, "batch_size")] = None,
+    lr: Annotated[float | None, option(TrainConfig, "lr")] = None,
+    optimizer: Annotated[str | None, option(TrainConfig, "optimizer")] = None,
+    weight_decay: Annotated[float | None, option(TrainConfig, "weight_decay")] = None,
+    grad_clip: Annotated[float | None, option(TrainConfig, "grad_clip")] = None,
+    schedule: Annotated[str | None, option(TrainConfig, "schedule")] = None,
+    warmup_frac: Annotated[float | None, option(TrainConfig, "warmup_frac")] = None,
+    mirror_p: Annotated[float | None, option(TrainConfig, "mirror_p")] = None,
+    sampling: Annotated[str | None, option(TrainConfig, "sampling")] = None,
+    patience: Annotated[int | None, option(TrainConfig, "patience")] = None,
+    min_val_windows: Annotated[int | None, option(TrainConfig, "min_val_windows")] = None,
+    min_epoch_steps: Annotated[int | None, option(TrainConfig, "min_epoch_steps")] = None,
+    epoch_steps: Annotated[int | None, option(TrainConfig, "epoch_steps")] = None,
+    lr_decay: Annotated[float | None, option(TrainConfig, "lr_decay")] = None,
+    ema_epochs: Annotated[float | None, option(TrainConfig, "ema_epochs")] = None,
+    seed: Annotated[int | None, option(TrainConfig, "seed", default=str(TrainConfig.seed))] = None,
+    device: Annotated[str | None, option(TrainConfig, "device", default=TrainConfig.device)] = None,
+    max_minutes: Annotated[float | None, option(TrainConfig, "max_minutes")] = None,
+    precision: Annotated[str, option(TrainRuntime, "precision")] = TrainRuntime.precision,
+    nproc: Annotated[int, option(TrainRuntime, "nproc")] = TrainRuntime.nproc,
     resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from last.pt")] = False,
     allow_other_data: Annotated[bool, typer.Option(
         "--allow-other-data", help="with --resume: continue on another windows file than the run's")] = False,
@@ -74,20 +53,14 @@ def train_cmd(
 
     from xtrack.pipeline.train import train
 
-    given_vals = {"model": model, "init": init, "modes": modes, "mode_kind": mode_kind, "epochs": epochs, "batch_size": batch_size, "lr": lr,
-                  "optimizer": optimizer, "weight_decay": weight_decay, "grad_clip": grad_clip,
-                  "schedule": schedule, "warmup_frac": warmup_frac, "mirror_p": mirror_p, "sampling": sampling,
-                  "seed": seed, "device": device, "patience": patience, "max_minutes": max_minutes,
-                  "ema_epochs": ema_epochs, "min_val_windows": min_val_windows,
-                  "min_epoch_steps": min_epoch_steps, "epoch_steps": epoch_steps, "lr_decay": lr_decay}
-    given = {k for k, v in given_vals.items() if v is not None}
-    # Unset options keep TrainConfig's own defaults (one place); ``given`` tells --resume what the user set.
-    cfg = replace(TrainConfig(), **{k: given_vals[k] for k in given})
+    opts = given(TrainConfig, locals())
+    # Unset options keep TrainConfig's own defaults (one place); the set ones tell --resume what the user set.
+    cfg = replace(TrainConfig(), **opts)
     runtime = TrainRuntime(precision=precision, nproc=nproc).validate()
     if runtime.nproc > 1:
-        _launch(runtime.nproc, windows, out, {k: given_vals[k] for k in given}, precision, resume, allow_other_data)
+        _launch(runtime.nproc, windows, out, opts, precision, resume, allow_other_data)
         return
-    s = train(windows, out, cfg, resume=resume, given=given, allow_other_data=allow_other_data, runtime=runtime)
+    s = train(windows, out, cfg, resume=resume, given=set(opts), allow_other_data=allow_other_data, runtime=runtime)
     if not reports_errors():  # torchrun job: rank 0 reports
         return
     typer.echo(f"{s['out']}: {s['epochs_run']} epoch(s) run, now at epoch {s['epoch']}; best val ADE "

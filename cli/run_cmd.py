@@ -9,15 +9,18 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, guarded
+from xtrack.cli.options import option
 from xtrack.orchestrate.run import DEFAULT_MODELS, DEMO_MODELS, DemoConfig
 from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.ingest import FORMATS
 from xtrack.pipeline.train_config import TrainConfig
 
 _MODELS_HELP = ("comma-separated presets and baselines (`xtrack models` lists them); 'pretrained' = the shipped "
                 "model, predicted without training")
 _INIT_HELP = ("start every learned model from this run / checkpoint / 'pretrained' (must be of that model), or "
-              "'none' (random start) (default: each preset's recipe, see `xtrack models`)")
+              "'none' (random start)")
+_EACH = "each preset's recipe, see `xtrack models`"
 _B, _T, _D = BalanceConfig(), TrainConfig(), DemoConfig()
 _CAP_HELP = ("wall-clock safety net per learned model{}: a training it ends stops at a mini-batch boundary, says so "
              "and is marked in the report, and its result then depends on the machine's speed (budget training "
@@ -47,16 +50,18 @@ def _train_cfg(base: TrainConfig, **opts) -> TrainConfig:
 @guarded
 def run_cmd(
     source: Annotated[list[Path], typer.Option("--source", help="raw input file or directory (repeatable)")],
-    fmt: Annotated[str, typer.Option("--format", help="highd | ngsim | commonroad | sumo | mcap")],
+    fmt: Annotated[str, typer.Option("--format", help=" | ".join(FORMATS))],
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every artifact")],
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEFAULT_MODELS),
-    epochs: Annotated[int | None, typer.Option(help="training epochs per learned model (default: its recipe)")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help=_CAP_HELP.format(" (default: none)"))] = None,
-    seed: Annotated[int, typer.Option(help="seed of splits, balancing and training")] = _T.seed,
+    epochs: Annotated[int | None, option(TrainConfig, "epochs", help="training epochs per learned model",
+                                         default="its recipe")] = None,
+    max_minutes: Annotated[float | None, option(TrainConfig, "max_minutes", help=_CAP_HELP.format(""),
+                                                default="none")] = None,
+    seed: Annotated[int, option(TrainConfig, "seed", help="seed of splits, balancing and training")] = _T.seed,
     workers: Annotated[int, typer.Option(min=1, help="processes for per-recording stages")] = 1,
-    device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
+    device: Annotated[str, option(TrainConfig, "device")] = _T.device,
     segment_s: Annotated[float, typer.Option(help="time-segment length of the leak-free split groups")] = _B.segment_s,
-    init: Annotated[str | None, typer.Option(help=_INIT_HELP)] = None,
+    init: Annotated[str | None, option(TrainConfig, "init", help=_INIT_HELP, default=_EACH)] = None,
 ) -> None:
     """Run ingest -> derive -> balance -> window -> train -> predict -> evaluate -> viz into WORKDIR.
 
@@ -116,19 +121,20 @@ def crossval_cmd(
     stride_s: Annotated[float | None, typer.Option(help="anchor spacing, seconds (default 0.1)")] = None,
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="balance the train folds too, or keep every train candidate")] = _B.balance_train,
-    epochs: Annotated[int | None, typer.Option(help="training epochs per model and fold (default: its recipe)")] = None,
-    max_minutes: Annotated[float | None, typer.Option(help=_CAP_HELP.format(" and fold (default: none)"))] = None,
-    seed: Annotated[int, typer.Option(help="seed of fold assignment, balancing and training")] = _T.seed,
+    epochs: Annotated[int | None, option(TrainConfig, "epochs", help="training epochs per model and fold",
+                                         default="its recipe")] = None,
+    max_minutes: Annotated[float | None, option(TrainConfig, "max_minutes", help=_CAP_HELP.format(" and fold"),
+                                                default="none")] = None,
+    seed: Annotated[int, option(TrainConfig, "seed", help="seed of fold assignment, balancing and training")] = _T.seed,
     seeds: Annotated[str | None, typer.Option(
         help="training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as "
              "NAME@seedS) and the report adds the spread over seeds (default: --seed)")] = None,
-    init: Annotated[str | None, typer.Option(help=_INIT_HELP)] = None,
-    device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _T.device,
-    min_val_windows: Annotated[int | None, typer.Option(
-        help="with fewer validation windows a run trains all epochs and keeps the last (default: each "
-             "preset's recipe); above every fold's validation size, no run picks its epoch on them")] = None,
-    min_epoch_steps: Annotated[int | None, typer.Option(
-        help="optimiser steps an epoch has at least, 0 = one pass (default: each preset's recipe)")] = None,
+    init: Annotated[str | None, option(TrainConfig, "init", help=_INIT_HELP, default=_EACH)] = None,
+    device: Annotated[str, option(TrainConfig, "device")] = _T.device,
+    min_val_windows: Annotated[int | None, option(
+        TrainConfig, "min_val_windows", help="with fewer validation windows a run trains all epochs and keeps the "
+        "last; above every fold's validation size, no run picks its epoch on them", default=_EACH)] = None,
+    min_epoch_steps: Annotated[int | None, option(TrainConfig, "min_epoch_steps", default=_EACH)] = None,
     val_report: Annotated[bool, typer.Option(
         "--val-report", help="also predict every fold's validation split and score it in report_val/ (the "
                              "report to choose settings on)")] = False,

@@ -9,31 +9,23 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, guarded
+from xtrack.cli.options import option
+from xtrack.pipeline.sim.config import SimConfig, check_options
+from xtrack.pipeline.sim.corpus import CorpusConfig
 
 
 @app.command("simulate")
 @guarded
 def simulate_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder (created if missing)")],
-    minutes: Annotated[
-        float | None,
-        typer.Option(
-            help="recorded minutes per recording after the 60 s warm-up (default 2; 15 with --hours)"
-        ),
-    ] = None,
-    seed: Annotated[
-        int | None,
-        typer.Option(
-            help="SUMO seed (same seed -> identical files); with --hours the first seed (default 0)"
-        ),
-    ] = None,
-    lanes: Annotated[
-        int | None, typer.Option(help="lanes per carriageway (one recording; default 3)")
-    ] = None,
-    frame_rate: Annotated[
-        int | None,
-        typer.Option("--frame-rate", help="recorded frames per second (default 25; 10 with --hours)"),
-    ] = None,
+    minutes: Annotated[float | None, option(
+        SimConfig, "minutes", default=f"{SimConfig.minutes:g}; {CorpusConfig.minutes:g} with --hours")] = None,
+    seed: Annotated[int | None, option(SimConfig, "seed", default=f"{SimConfig.seed}")] = None,
+    lanes: Annotated[int | None, option(SimConfig, "lanes", help="lanes per carriageway (one recording)",
+                                        default=f"{SimConfig.lanes}")] = None,
+    frame_rate: Annotated[int | None, option(
+        SimConfig, "frame_rate_hz", "--frame-rate",
+        default=f"{SimConfig.frame_rate_hz}; {CorpusConfig.frame_rate_hz} with --hours")] = None,
     hours: Annotated[
         float | None,
         typer.Option(
@@ -43,7 +35,8 @@ def simulate_cmd(
     workers: Annotated[
         int | None,
         typer.Option(
-            "--workers", "-j", min=1, help="recordings simulated in parallel with --hours (default 1)"
+            "--workers", "-j", min=1,
+            help=f"recordings simulated in parallel with --hours (default {CorpusConfig.workers})"
         ),
     ] = None,
     corpus_spec: Annotated[
@@ -65,8 +58,7 @@ def simulate_cmd(
     --config rebuilds one recording byte for byte from the NN_simulation.json written beside it.
     """
     # lazy imports keep `xtrack --help` fast
-    from xtrack.pipeline.sim import SimConfig, read_simulation, simulate
-    from xtrack.pipeline.sim.config import check_options
+    from xtrack.pipeline.sim import read_simulation, simulate
 
     check_options({"--minutes": minutes, "--seed": seed, "--lanes": lanes, "--frame-rate": frame_rate,
                    "--hours": hours, "--workers": workers, "--corpus": corpus_spec},
@@ -74,7 +66,7 @@ def simulate_cmd(
     if config is not None:
         paths = simulate(read_simulation(config), out, fmt=fmt)
     elif hours is not None:
-        from xtrack.pipeline.sim.corpus import CorpusConfig, simulate_corpus
+        from xtrack.pipeline.sim.corpus import simulate_corpus
 
         corpus = CorpusConfig(
             hours=hours,

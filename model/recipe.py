@@ -10,7 +10,10 @@ preset without an entry trains with ``TrainRecipe()``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from xtrack.model.config_fields import choice_problem, setting
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("constant", "cosine", "exponential")
@@ -18,6 +21,8 @@ SAMPLINGS = ("uniform", "balanced")
 #: how a run computes, not part of a recipe: "fp32" everywhere, or "bf16": the networks' forward pass under
 #: bfloat16 autocast (matmuls in bf16; kinematic rollouts, sLSTM states and losses in float32 or wider)
 PRECISIONS = ("fp32", "bf16")
+#: where a run computes: "auto" (a GPU when there is one, else the CPU), "cpu" or "cuda"
+DEVICES = ("auto", "cpu", "cuda")
 #: ``TrainRecipe.init`` for a random initialisation (the model's own)
 NO_INIT = "none"
 
@@ -60,34 +65,39 @@ class TrainRecipe:
     ``xtrack train --init`` overrides it with a run directory, a checkpoint or ``none``.
     """
 
-    epochs: int = 30
-    batch_size: int = 32
-    lr: float = 1e-3
-    optimizer: str = "adam"
-    weight_decay: float = 0.0
-    grad_clip: float = 0.0
-    schedule: str = "constant"
-    warmup_frac: float = 0.0
-    min_lr_ratio: float = 0.0
+    # help and bounds are the command line's too (``cli.options``); ``TrainConfig.validate`` checks the bounds
+    epochs: int = setting(30, "training epochs", lo=1)
+    batch_size: int = setting(32, "windows per optimiser step", lo=1)
+    lr: float = setting(1e-3, "peak learning rate", lo=0.0, lo_open=True, hi=math.inf, hi_open=True)
+    optimizer: str = setting("adam", "optimiser (adamw: decoupled weight decay)", choices=OPTIMIZERS)
+    weight_decay: float = setting(0.0, "weight decay", lo=0.0)
+    grad_clip: float = setting(0.0, "max gradient norm, 0 = off", lo=0.0)
+    schedule: str = setting("constant", "learning-rate schedule", choices=SCHEDULES)
+    warmup_frac: float = setting(0.0, "share of steps of linear warm-up", lo=0.0, hi=1.0, hi_open=True)
+    min_lr_ratio: float = setting(0.0, "cosine: the last learning rate / lr", lo=0.0, hi=1.0)
     # The paper gives no early stopping. 30 (= epochs: train every epoch, keep the best on validation) was
     # chosen on the simulated highway's validation split (seeds 11/12, not the test seed): the paper's
     # X-TRACK's validation ADE moves by up to 0.3 m from epoch to epoch, so a patience of 5 stopped it at
     # epoch 9 (best 0.968 m, epoch 4) while it kept improving to 0.843 m at epoch 27.
-    patience: int = 30
-    mirror_p: float = 0.0
-    sampling: str = "uniform"
-    ema_epochs: float = 0.0
-    min_val_windows: int = 0
-    min_epoch_steps: int = 0
-    init: str = NO_INIT
-    epoch_steps: int = 0
-    lr_decay: float = 1.0
+    patience: int = setting(30, "early-stopping patience in epochs", lo=1)
+    mirror_p: float = setting(0.0, "probability of mirroring a training window left<->right", lo=0.0, hi=1.0)
+    sampling: str = setting("uniform", "training windows drawn uniformly or balanced (maneuver classes equally "
+                            "likely)", choices=SAMPLINGS)
+    ema_epochs: float = setting(0.0, "horizon of the weight average used for validation and best.pt, epochs; "
+                                "0 = off", lo=0.0)
+    min_val_windows: int = setting(0, "with fewer validation windows, train all epochs and keep the last", lo=0)
+    min_epoch_steps: int = setting(0, "optimiser steps an epoch has at least: a small train split is passed over "
+                                   "several times per epoch; 0 = one pass", lo=0)
+    init: str = setting(NO_INIT, f"weights to start from: {NO_INIT!r} (random) or 'pretrained' (the shipped model)")
+    epoch_steps: int = setting(0, "optimiser steps of every epoch, whatever the train split's size (the budget is "
+                               "epochs x epoch-steps updates); 0 = an epoch is a pass", lo=0)
+    lr_decay: float = setting(1.0, "learning-rate factor per epoch of the exponential schedule", lo=0.0,
+                              lo_open=True, hi=1.0)
 
     def __post_init__(self) -> None:
-        for name, val, ok in (("optimizer", self.optimizer, OPTIMIZERS), ("schedule", self.schedule, SCHEDULES),
-                              ("sampling", self.sampling, SAMPLINGS)):
-            if val not in ok:
-                raise ValueError(f"{name} {val!r}: expected one of {', '.join(ok)}")
+        bad = choice_problem(self)
+        if bad:
+            raise ValueError(" ".join(bad))  # "optimizer 'sgd': expected one of adam, adamw"
         if not self.init:
             raise ValueError(f"init {self.init!r}: expected {NO_INIT!r}, 'pretrained' or a run")
 

@@ -3,10 +3,10 @@ importing torch)."""
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
-from xtrack.model.recipe import NO_INIT, OPTIMIZERS, PRECISIONS, SAMPLINGS, SCHEDULES, TrainRecipe
+from xtrack.model.config_fields import bounds, choice_problem, field_of, setting
+from xtrack.model.recipe import DEVICES, NO_INIT, PRECISIONS, TrainRecipe
 from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_at_most, check_int
 
 #: the model `xtrack train`, `run`, `demo` and `crossval` train when none is named: the context-aware
@@ -22,7 +22,25 @@ OPTIMISER_MAX = 1e6
 MAX_NPROC = 1024
 
 
+#: what an unset recipe field of :class:`TrainConfig` takes (``unset`` metadata: the help's default)
+PRESET_RECIPE = "the preset's recipe, see `xtrack models`"
+
+
+def _recipe_overrides(cls):
+    """Add every ``TrainRecipe`` field (except ``init``, which ``cls`` declares itself) to ``cls`` as an
+    optional override: type ``<recipe type> | None``, default None (= the preset's value), the recipe
+    field's help and bounds. The recipe's fields are so stated once; the order is the recipe's."""
+    notes = dict(cls.__dict__.get("__annotations__", {}))
+    for f in fields(TrainRecipe):
+        if f.name not in notes:
+            notes[f.name] = f"{f.type} | None"
+            setattr(cls, f.name, field(default=None, metadata={**f.metadata, "unset": PRESET_RECIPE}))
+    cls.__annotations__ = notes
+    return cls
+
+
 @dataclass(frozen=True)
+@_recipe_overrides
 class TrainConfig:
     """model: registry preset name. seed: seeds init, shuffling, augmentation. device: auto | cpu | cuda.
     max_minutes: wall-clock safety net of one invocation (None: none); a run it ends before its last epoch
@@ -32,33 +50,25 @@ class TrainConfig:
     ``modes`` / ``mode_kind`` change the preset's head, which no shipped weights fit).
     modes / mode_kind: train a multi-modal variant of the preset (``model.modes``: K modes of kind "free" |
     "maneuver"); None keeps the preset's (1 = single-mode for every paper preset).
-    The remaining fields are the training recipe (``model.recipe.TrainRecipe``, documented there); None
-    takes the preset's own value (:meth:`resolved`)."""
+    Then every field of the training recipe (``model.recipe.TrainRecipe``, documented there) but ``init``,
+    as an optional override added by :func:`_recipe_overrides`: None takes the preset's own value
+    (:meth:`resolved`)."""
 
-    model: str = DEFAULT_MODEL
-    seed: int = 0
-    device: str = "auto"
-    max_minutes: float | None = None
-    init: str | None = None
-    modes: int | None = None
-    mode_kind: str | None = None
-    epochs: int | None = None
-    batch_size: int | None = None
-    lr: float | None = None
-    optimizer: str | None = None
-    weight_decay: float | None = None
-    grad_clip: float | None = None
-    schedule: str | None = None
-    warmup_frac: float | None = None
-    min_lr_ratio: float | None = None
-    patience: int | None = None
-    mirror_p: float | None = None
-    sampling: str | None = None
-    ema_epochs: float | None = None
-    min_val_windows: int | None = None
-    min_epoch_steps: int | None = None
-    epoch_steps: int | None = None
-    lr_decay: float | None = None
+    model: str = setting(DEFAULT_MODEL, "model preset")
+    seed: int = setting(0, "random seed", lo=0)
+    device: str = setting("auto", "where to compute (auto: a GPU when there is one)", choices=DEVICES)
+    max_minutes: float | None = setting(
+        None, "wall-clock safety net: stop cleanly at a mini-batch boundary after this many minutes, say so and "
+        "record it in train_config.json (the result then depends on the machine's speed; --epochs does not)", lo=0.0)
+    init: str | None = setting(
+        None, "start from this run directory, .pt checkpoint or 'pretrained' (the shipped model; fine-tune), or "
+        f"{NO_INIT!r} (random start)", unset=PRESET_RECIPE)
+    modes: int | None = setting(
+        None, "train a multi-modal variant with K modes, each through the kinematic layer, e.g. --modes 6 "
+        "(kinematic presets)", lo=1, unset="the preset's, 1 for the paper's")
+    mode_kind: str | None = setting(
+        None, "free (learned modes, winner-takes-all) | maneuver (keep/left/right x hold/brake, needs --modes 6)",
+        unset="free")
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""
@@ -109,25 +119,12 @@ class TrainConfig:
 
     def validate(self) -> TrainConfig:
         c = self.resolved()
-        checks = (
-            ("--epochs", c.epochs >= 1, c.epochs), ("--batch-size", c.batch_size >= 1, c.batch_size),
-            ("--lr", c.lr > 0 and math.isfinite(c.lr), c.lr), ("--patience", c.patience >= 1, c.patience),
-            ("--weight-decay", c.weight_decay >= 0, c.weight_decay), ("--grad-clip", c.grad_clip >= 0, c.grad_clip),
-            ("--warmup-frac", 0 <= c.warmup_frac < 1, c.warmup_frac),
-            ("--min-lr-ratio", 0 <= c.min_lr_ratio <= 1, c.min_lr_ratio),
-            ("--mirror-p", 0 <= c.mirror_p <= 1, c.mirror_p),
-            ("--ema-epochs", c.ema_epochs >= 0, c.ema_epochs),
-            ("--min-val-windows", c.min_val_windows >= 0, c.min_val_windows),
-            ("--min-epoch-steps", c.min_epoch_steps >= 0, c.min_epoch_steps),
-            ("--epoch-steps", c.epoch_steps >= 0, c.epoch_steps),
-            ("--lr-decay", 0 < c.lr_decay <= 1, c.lr_decay),
-            ("--seed", c.seed >= 0, c.seed),
-            ("--modes", c.modes is None or c.modes >= 1, c.modes),
-            ("--max-minutes", c.max_minutes is None or c.max_minutes >= 0, c.max_minutes),
-        )
-        for opt, ok, val in checks:
-            if not ok:
-                raise InputError(opt, f"out of range: {val}")
+        # the recipe's bounds first, then the config's own (``bounds`` metadata of each field)
+        own = [f for f in fields(self) if f.name not in RECIPE_FIELDS]
+        for f in [*(field_of(TrainConfig, n) for n in RECIPE_FIELDS if n != "init"), *own]:
+            val, ok = getattr(c, f.name), bounds(f)
+            if ok is not None and val is not None and val not in ok:
+                raise InputError(f"--{f.name.replace('_', '-')}", f"out of range: {val}")
         check_int(c.seed, "--seed", 0, SEED_MAX)
         # the optimiser's numbers become float32 state: finite and far inside its range (3.4e38)
         for opt, val in (("--lr", c.lr), ("--weight-decay", c.weight_decay), ("--grad-clip", c.grad_clip)):
@@ -142,10 +139,6 @@ class TrainConfig:
             check_int(c.modes, "--modes", 1, MAX_MODES)
         if (c.modes, c.mode_kind) != (None, None) and c.init == NO_INIT:
             c.model_config()  # a preset without a multi-modal head, or an invalid kind / count
-        for opt, val, allowed in (("--optimizer", c.optimizer, OPTIMIZERS), ("--schedule", c.schedule, SCHEDULES),
-                                  ("--sampling", c.sampling, SAMPLINGS)):
-            if val not in allowed:
-                raise InputError(opt, f"{val!r}: expected one of {', '.join(allowed)}")
         return self
 
 
@@ -155,12 +148,14 @@ class TrainRuntime:
     precision: "fp32" | "bf16" (the forward pass under bfloat16 autocast, ``model.recipe.PRECISIONS``).
     nproc: data-parallel processes on this node (``xtrack train --nproc``; 1 = one ordinary process)."""
 
-    precision: str = "fp32"
-    nproc: int = 1
+    precision: str = setting("fp32", "bf16 runs the forward pass under bfloat16 autocast", choices=PRECISIONS)
+    nproc: int = setting(1, "data-parallel processes on this node, started by torchrun (several nodes: run "
+                         "torchrun yourself, see the README)", lo=1, hi=MAX_NPROC)
 
     def validate(self) -> TrainRuntime:
-        if self.precision not in PRECISIONS:
-            raise InputError("--precision", f"{self.precision!r}: expected one of {', '.join(PRECISIONS)}")
+        bad = choice_problem(self)
+        if bad:
+            raise InputError(f"--{bad[0]}", bad[1])
         if self.nproc < 1:
             raise InputError("--nproc", f"out of range: {self.nproc}")
         check_int(self.nproc, "--nproc", 1, MAX_NPROC)

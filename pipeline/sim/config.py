@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from xtrack.model.config_fields import setting
 from xtrack.pipeline.errors import SEED_MAX, InputError, check_int
 
 
@@ -52,25 +53,6 @@ TRUCK_KEEP_RIGHT_RATIO = 2.0
 RAMP_SPEED_RATIO = 0.7
 
 
-#: inclusive bounds of every numeric setting (ints: integer settings). Beyond them SUMO rejects the value
-#: (seed >= 2^31, a negative width) or the run never ends in practice (a warm-up of 1e12 s, 1e9 veh/h)
-BOUNDS: dict[str, tuple[float, float]] = {
-    "minutes": (1e-3, 180.0), "seed": (0, SEED_MAX), "lanes": (1, 6), "warmup_s": (0.0, 3600.0),
-    "road_length_m": (50.0, 20_000.0), "observed_start_m": (0.0, 20_000.0), "observed_length_m": (1.0, 20_000.0),
-    "lane_width_m": (2.0, 6.0), "median_m": (0.0, 100.0), "top_margin_m": (0.0, 100.0),
-    "speed_limit_mps": (1.0, 70.0), "flow_per_lane_veh_h": (1.0, 4000.0), "lateral_resolution_m": (0.05, 6.0),
-    "max_jump_m": (0.1, 100.0), "recording_id": (1, 999), "location_id": (0, 2**31 - 1),
-    "frame_rate_hz": (1, 100), "truck_share": (0.0, 1.0), "aux_start_m": (0.0, 20_000.0),
-    "aux_length_m": (0.0, 20_000.0), "ramp_length_m": (0.0, 20_000.0), "ramp_flow_veh_h": (0.0, 4000.0),
-    "exit_share": (0.0, 1.0), "drop_lanes": (0, 5), "drop_at_m": (0.0, 20_000.0), "sigma": (0.0, 1.0),
-    "tau_s": (0.05, 10.0), "min_gap_m": (0.0, 20.0), "accel_scale": (0.05, 10.0), "decel_scale": (0.05, 10.0),
-    "speed_factor_dev": (0.0, 1.0), "lc_assertive": (0.01, 10.0), "lc_speed_gain": (0.0, 100.0),
-    "lc_cooperative": (0.0, 1.0), "lc_keep_right": (0.0, 100.0), "action_step_s": (0.0, 5.0),
-    "max_speed_lat_scale": (0.05, 10.0), "lc_accel_lat_mps2": (0.05, 10.0), "lc_sigma": (0.0, 1.0),
-    "obs_noise_lon_m": (0.0, 5.0), "obs_noise_lat_m": (0.0, 5.0), "obs_noise_hz": (0.01, 50.0),
-}
-#: command-line options of the settings ``xtrack simulate`` takes directly (the others come from --config)
-OPTIONS = {"minutes": "--minutes", "seed": "--seed", "lanes": "--lanes", "frame_rate_hz": "--frame-rate"}
 #: recorded frames per recording at most (3 hours at 25 Hz; SUMO steps at the frame rate)
 MAX_FRAMES = 270_000
 #: SUMO's work per recording at most (:attr:`SimConfig.vehicle_steps`): 1e9 is ~100x the densest corpus
@@ -109,56 +91,61 @@ class SimConfig:
     (``convert.observation_noise``); SUMO's own positions are exact.
     """
 
-    minutes: float = 2.0
-    seed: int = 0
-    lanes: int = 3
-    warmup_s: float = 60.0
-    road_length_m: float = 1000.0
-    observed_start_m: float = 300.0
-    observed_length_m: float = 400.0
-    lane_width_m: float = 3.5
-    median_m: float = 4.5
-    top_margin_m: float = 8.0
-    speed_limit_mps: float = 130 / 3.6
-    flow_per_lane_veh_h: float = 666.0
-    lateral_resolution_m: float = 0.8
-    max_jump_m: float = 5.0
-    recording_id: int = 1
-    location_id: int = 0
-    frame_rate_hz: int = 25
-    truck_share: float = 0.15
+    # lo / hi: inclusive bounds of every numeric setting (ints: an integer setting), checked by validate. Beyond
+    # them SUMO rejects the value (seed >= 2^31, a negative width) or the run never ends in practice (a warm-up
+    # of 1e12 s, 1e9 veh/h). help / option: what `xtrack simulate --help` shows for the settings it takes.
+    minutes: float = setting(2.0, "recorded minutes per recording after the warm-up", lo=1e-3, hi=180.0,
+                             option="--minutes")
+    seed: int = setting(0, "SUMO seed (same seed -> identical files); with --hours the first seed", lo=0,
+                        hi=SEED_MAX, option="--seed")
+    lanes: int = setting(3, "lanes per carriageway", lo=1, hi=6, option="--lanes")
+    warmup_s: float = setting(60.0, lo=0.0, hi=3600.0)
+    road_length_m: float = setting(1000.0, lo=50.0, hi=20_000.0)
+    observed_start_m: float = setting(300.0, lo=0.0, hi=20_000.0)
+    observed_length_m: float = setting(400.0, lo=1.0, hi=20_000.0)
+    lane_width_m: float = setting(3.5, lo=2.0, hi=6.0)
+    median_m: float = setting(4.5, lo=0.0, hi=100.0)
+    top_margin_m: float = setting(8.0, lo=0.0, hi=100.0)
+    speed_limit_mps: float = setting(130 / 3.6, lo=1.0, hi=70.0)
+    flow_per_lane_veh_h: float = setting(666.0, lo=1.0, hi=4000.0)
+    lateral_resolution_m: float = setting(0.8, lo=0.05, hi=6.0)
+    max_jump_m: float = setting(5.0, lo=0.1, hi=100.0)
+    recording_id: int = setting(1, lo=1, hi=999)
+    location_id: int = setting(0, lo=0, hi=2**31 - 1)
+    frame_rate_hz: int = setting(25, "recorded frames per second", lo=1, hi=100, option="--frame-rate")
+    truck_share: float = setting(0.15, lo=0.0, hi=1.0)
     # ramps
     on_ramp: bool = False
     off_ramp: bool = False
-    aux_start_m: float = 400.0
-    aux_length_m: float = 250.0
-    ramp_length_m: float = 250.0
-    ramp_flow_veh_h: float = 0.0
-    exit_share: float = 0.0
+    aux_start_m: float = setting(400.0, lo=0.0, hi=20_000.0)
+    aux_length_m: float = setting(250.0, lo=0.0, hi=20_000.0)
+    ramp_length_m: float = setting(250.0, lo=0.0, hi=20_000.0)
+    ramp_flow_veh_h: float = setting(0.0, lo=0.0, hi=4000.0)
+    exit_share: float = setting(0.0, lo=0.0, hi=1.0)
     # downstream bottleneck
-    drop_lanes: int = 0
-    drop_at_m: float = 850.0
+    drop_lanes: int = setting(0, lo=0, hi=5)
+    drop_at_m: float = setting(850.0, lo=0.0, hi=20_000.0)
     # drivers
-    sigma: float = 0.5
-    tau_s: float = 1.2
-    min_gap_m: float = 2.0
-    accel_scale: float = 1.0
-    decel_scale: float = 1.0
-    speed_factor_dev: float = 0.12
-    lc_assertive: float = 1.0
-    lc_speed_gain: float = 1.5
-    lc_cooperative: float = 1.0
-    lc_keep_right: float = 1.0
+    sigma: float = setting(0.5, lo=0.0, hi=1.0)
+    tau_s: float = setting(1.2, lo=0.05, hi=10.0)
+    min_gap_m: float = setting(2.0, lo=0.0, hi=20.0)
+    accel_scale: float = setting(1.0, lo=0.05, hi=10.0)
+    decel_scale: float = setting(1.0, lo=0.05, hi=10.0)
+    speed_factor_dev: float = setting(0.12, lo=0.0, hi=1.0)
+    lc_assertive: float = setting(1.0, lo=0.01, hi=10.0)
+    lc_speed_gain: float = setting(1.5, lo=0.0, hi=100.0)
+    lc_cooperative: float = setting(1.0, lo=0.0, hi=1.0)
+    lc_keep_right: float = setting(1.0, lo=0.0, hi=100.0)
     # reaction: drivers decide every action_step_s (0 = every simulation step, SUMO's default; not written)
-    action_step_s: float = 0.0
+    action_step_s: float = setting(0.0, lo=0.0, hi=5.0)
     # lateral dynamics of a lane change (SL2015); the defaults are SUMO's own and are not written
-    max_speed_lat_scale: float = 1.0
-    lc_accel_lat_mps2: float = 1.0
-    lc_sigma: float = 0.0
+    max_speed_lat_scale: float = setting(1.0, lo=0.05, hi=10.0)
+    lc_accel_lat_mps2: float = setting(1.0, lo=0.05, hi=10.0)
+    lc_sigma: float = setting(0.0, lo=0.0, hi=1.0)
     # measurement noise of the recorded positions (``convert.observation_noise``; 0 = exact positions)
-    obs_noise_lon_m: float = 0.0
-    obs_noise_lat_m: float = 0.0
-    obs_noise_hz: float = 1.0
+    obs_noise_lon_m: float = setting(0.0, lo=0.0, hi=5.0)
+    obs_noise_lat_m: float = setting(0.0, lo=0.0, hi=5.0)
+    obs_noise_hz: float = setting(1.0, lo=0.01, hi=50.0)
 
     def __post_init__(self) -> None:
         # one type per field (15 and 15.0 are the same config and must write the same NN_simulation.json)
@@ -270,6 +257,13 @@ class SimConfig:
             return cls(**typed)
         except (TypeError, ValueError) as e:
             raise InputError(path, f"bad simulation setting: {e}") from None
+
+
+#: inclusive bounds of every numeric setting (ints: integer settings), as the fields declare them
+BOUNDS: dict[str, tuple[float, float]] = {
+    f.name: (f.metadata["bounds"].lo, f.metadata["bounds"].hi) for f in fields(SimConfig) if "bounds" in f.metadata}
+#: command-line options of the settings ``xtrack simulate`` takes directly (the others come from --config)
+OPTIONS: dict[str, str] = {f.name: f.metadata["option"] for f in fields(SimConfig) if "option" in f.metadata}
 
 
 def check_options(given: dict[str, object], *, config=None, hours: float | None = None, fmt: str = "highd") -> None:

@@ -1,0 +1,94 @@
+"""The command line is built from the configs: each setting's help, choices and bounds are declared once, in
+its dataclass field (``model.config_fields.setting``), and both the config's checks and ``--help`` read them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields, replace
+
+import pytest
+from typer.testing import CliRunner
+
+from xtrack.cli.main import app
+from xtrack.cli.options import help_text
+from xtrack.model.config_fields import Bounds, bounds, choice_problem
+from xtrack.model.recipe import OPTIMIZERS, SAMPLINGS, SCHEDULES, TrainRecipe
+from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.sim.config import BOUNDS, OPTIONS, SimConfig
+from xtrack.pipeline.train_config import PRESET_RECIPE, RECIPE_FIELDS, TrainConfig, TrainRuntime
+
+RUNNER = CliRunner(env={"COLUMNS": "400"})
+
+
+def _help(*cmd: str) -> str:
+    r = RUNNER.invoke(app, [*cmd, "--help"])
+    assert r.exit_code == 0, r.output
+    return " ".join(r.stdout.split())  # one wide line per option; whitespace runs as one space
+
+
+def test_every_recipe_field_is_an_optional_override_of_train_config_with_its_metadata():
+    own = ("model", "seed", "device", "max_minutes", "init", "modes", "mode_kind")
+    names = [f.name for f in fields(TrainConfig)]
+    assert names == [*own, *(n for n in RECIPE_FIELDS if n != "init")]  # the order train_config.json keeps
+    rec = {f.name: f for f in fields(TrainRecipe)}
+    for f in fields(TrainConfig):
+        if f.name in own:
+            continue
+        assert f.default is None and f.type == f"{rec[f.name].type} | None", f.name
+        assert f.metadata["help"] == rec[f.name].metadata["help"] and f.metadata["unset"] == PRESET_RECIPE
+        assert bounds(f) == bounds(rec[f.name]), f.name
+
+
+def _outside(b: Bounds):
+    """A value just outside ``b`` (below it where it has a lower end)."""
+    if b.lo is not None:
+        return b.lo if b.lo_open else (b.lo - 1 if isinstance(b.lo, int) else b.lo - 1e-9)
+    return b.hi if b.hi_open else b.hi + 1
+
+
+@pytest.mark.parametrize("name", [f.name for f in fields(TrainConfig) if bounds(f) is not None])
+def test_each_declared_bound_is_what_validate_refuses(name):
+    """Just inside passes, just outside is one error naming the option: the check reads the field."""
+    b = bounds({f.name: f for f in fields(TrainConfig)}[name])
+    bad = replace(TrainConfig(), **{name: _outside(b)})
+    with pytest.raises(InputError, match=f"^--{name.replace('_', '-')}: out of range"):
+        bad.validate()
+    if b.lo is not None and not b.lo_open:
+        replace(TrainConfig(), **{name: b.lo}).validate()
+
+
+def test_bounds_hold_nan_outside_and_read_as_written():
+    assert math.nan not in Bounds(0.0) and math.inf not in Bounds(0.0, math.inf, True, True)
+    assert [Bounds(1).text(), Bounds(0.0, math.inf, True, True).text(), Bounds(0.0, 1.0).text(),
+            Bounds(0.0, 1.0, hi_open=True).text(), Bounds(0, 2**31 - 1).text()] == [
+        ">= 1", "> 0", "0..1", "in [0, 1)", "0..2147483647"]
+
+
+def test_one_choice_check_for_recipe_and_runtime():
+    assert choice_problem(TrainRecipe()) is None
+    with pytest.raises(ValueError, match=r"^schedule 'step': expected one of constant, cosine, exponential$"):
+        TrainRecipe(schedule="step")
+    with pytest.raises(InputError, match=r"^--optimizer: optimizer 'sgd': expected one of adam, adamw$"):
+        TrainConfig(optimizer="sgd").validate()
+    with pytest.raises(InputError, match=r"^--precision: 'fp16': expected one of fp32, bf16$"):
+        TrainRuntime(precision="fp16").validate()
+
+
+def test_train_help_shows_the_configs_choices_bounds_and_defaults():
+    h = _help("train")
+    for choices in (OPTIMIZERS, SCHEDULES, SAMPLINGS):
+        assert " | ".join(choices) in h
+    assert help_text(TrainConfig, "mirror_p") == (
+        f"{TrainRecipe.__dataclass_fields__['mirror_p'].metadata['help']} (0..1; default: {PRESET_RECIPE})")
+    assert "in [0, 1); default: the preset's recipe" in h and "(>= 0; default: 0)" in h  # --warmup-frac, --seed
+    assert f"(default: {TrainConfig.model})" in h and "(fp32 | bf16)" in h and "(1..1024)" in h
+
+
+def test_simulate_bounds_and_help_come_from_the_sim_config_fields():
+    sim = {f.name: f for f in fields(SimConfig)}
+    assert OPTIONS == {"minutes": "--minutes", "seed": "--seed", "lanes": "--lanes", "frame_rate_hz": "--frame-rate"}
+    assert all((sim[n].metadata["bounds"].lo, sim[n].metadata["bounds"].hi) == b for n, b in BOUNDS.items())
+    assert BOUNDS["lanes"] == (1, 6) and BOUNDS["minutes"] == (1e-3, 180.0)
+    h = _help("simulate")
+    assert "lanes per carriageway (one recording) (1..6; default: 3)" in h
+    assert "recorded minutes per recording after the warm-up (0.001..180; default: 2; 15 with --hours)" in h
