@@ -8,9 +8,9 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, fail, guarded
-from xtrack.cli.options import given, option
+from xtrack.cli.options import deprecated, given, option
 from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
-from xtrack.pipeline.errors import reports_errors
+from xtrack.pipeline.errors import InputError, reports_errors
 from xtrack.pipeline.train_config import TrainConfig, TrainRuntime
 
 
@@ -107,7 +107,7 @@ def predict_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="predictions.parquet to write")],
     split: Annotated[str, typer.Option(help="train | val | test | all")] = "test",
     name: Annotated[str | None, typer.Option(help="model name in the output (default: run / baseline)")] = None,
-    device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "cpu",
+    device: Annotated[str, option(TrainConfig, "device")] = TrainConfig.device,
 ) -> None:
     """Predict the future of every window of a split with a trained run or a physics baseline."""
     from xtrack.pipeline.predict import PredictConfig, predict
@@ -119,16 +119,25 @@ def predict_cmd(
 @app.command("evaluate")
 @guarded
 def evaluate_cmd(
-    predictions: Annotated[list[Path], typer.Argument(help="one or more predictions.parquet files")],
-    windows: Annotated[Path, typer.Option("--windows", help="windows.parquet with the ground truth")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="report directory")],
+    windows: Annotated[Path, typer.Argument(help="windows.parquet with the ground truth")],
+    predictions: Annotated[list[Path] | None, typer.Argument(help="one or more predictions.parquet files")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="report directory")] = ...,
     protocol: Annotated[str | None, typer.Option(
         "--protocol", help="paper (the paper's tables) or cslstm (adds table L, the literature's: RMSE in m at "
         "1..5 s over every test sample, missing future steps masked, NLL per horizon; needs windows of `balance "
         "--protocol cslstm`) (default: the windows' own protocol)")] = None,
+    old_windows: Annotated[Path | None, typer.Option("--windows", hidden=True, help="deprecated: WINDOWS")] = None,
 ) -> None:
     """ADE, FDE and RMSE at 1..5 s (overall and per maneuver) and feasibility, one row per model."""
     from xtrack.pipeline.evaluate import evaluate
 
+    if old_windows is not None:  # the old spelling: every argument is a predictions file
+        windows, predictions = old_windows, [windows, *(predictions or [])]
+        if windows in predictions:
+            raise InputError("--windows", f"give the windows once: {windows} is WINDOWS already")
+    if not predictions:
+        raise InputError("PREDICTIONS", "missing: give one or more predictions.parquet files after WINDOWS")
     _, md = evaluate(predictions, windows, out, protocol=None if protocol is None else protocol.lower())
+    if old_windows is not None:  # after the work: an error stays the one line on stderr
+        deprecated("`evaluate PREDICTIONS... --windows WINDOWS`", "`xtrack evaluate WINDOWS PREDICTIONS...`")
     typer.echo(md)

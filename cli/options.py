@@ -43,5 +43,6 @@ def given(cls, values: dict) -> dict:
 
 
 def deprecated(old: str, new: str) -> None:
-    """One line on stderr for an old spelling that still works (users' scripts keep running)."""
+    """One line on stderr for an old spelling that still works (users' scripts keep running). Commands call
+    it once their work is done, so that a failed command's stderr stays its one ``error:`` line."""
     print(f"warning: {old} is deprecated and will go; use {new}", file=sys.stderr)

@@ -58,7 +58,7 @@ def run_cmd(
     max_minutes: Annotated[float | None, option(TrainConfig, "max_minutes", help=_CAP_HELP.format(""),
                                                 default="none")] = None,
     seed: Annotated[int, option(TrainConfig, "seed", help="seed of splits, balancing and training")] = _T.seed,
-    workers: Annotated[int, typer.Option(min=1, help="processes for per-recording stages")] = 1,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="processes for per-recording stages")] = 1,
     device: Annotated[str, option(TrainConfig, "device")] = _T.device,
     segment_s: Annotated[float, typer.Option(help="time-segment length of the leak-free split groups")] = _B.segment_s,
     init: Annotated[str | None, option(TrainConfig, "init", help=_INIT_HELP, default=_EACH)] = None,

@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, guarded
+from xtrack.cli.options import deprecated
 
 
 def _has_display() -> bool:
@@ -28,8 +29,8 @@ def _viewer() -> str | None:
 @app.command("viz")
 @guarded
 def viz(
-    windows: Annotated[Path, typer.Option("--windows", help="windows.parquet (from `xtrack window`)")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="the .rrd file to write")],
+    windows: Annotated[Path | None, typer.Argument(help="windows.parquet (from `xtrack window`); required")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="the .rrd file to write")] = ...,
     predictions: Annotated[
         list[Path] | None, typer.Option("--predictions", help="predictions Parquet (repeatable, one per model); "
                                         "its attention sidecar <pred>.attention.parquet is read when present")
@@ -53,6 +54,7 @@ def viz(
         bool, typer.Option("--no-sidecars", help="do not read the attention sidecars beside --predictions")
     ] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="open the Rerun viewer when a display exists")] = False,
+    old_windows: Annotated[Path | None, typer.Option("--windows", hidden=True, help="deprecated: WINDOWS")] = None,
 ) -> None:
     """Write ONE Rerun recording: road, vehicles, predicted vs true futures, attention, kinematic plots.
 
@@ -62,15 +64,25 @@ def viz(
     """
     from dataclasses import replace
 
+    from xtrack.pipeline.errors import InputError
     from xtrack.viz.recording import check_out, write_recording
     from xtrack.viz.scene import VizConfig, load_scene
 
+    # WINDOWS is optional to typer only so that the old `--windows WINDOWS` still parses
+    if old_windows is not None:
+        if windows is not None:
+            raise InputError("--windows", f"give the windows once: {windows} is WINDOWS already")
+        windows = old_windows
+    if windows is None:
+        raise InputError("WINDOWS", "missing: give the windows.parquet to show (`xtrack viz WINDOWS --out OUT`)")
     check_out(out, inputs=[windows, *(predictions or []), *(attention or []), *([tracks] if tracks else [])])
     # Unset options keep VizConfig's own defaults (stated once there).
     given = {"scenarios": scenarios, "recording": recording, "per_vehicle": per_vehicle}
     cfg = replace(VizConfig(), sidecars=not no_sidecars, **{k: v for k, v in given.items() if v is not None})
     scene = load_scene(windows, list(predictions or []), attention=list(attention or []), tracks=tracks, cfg=cfg)
     counts = write_recording(scene, out)
+    if old_windows is not None:  # after the work: an error stays the one line on stderr
+        deprecated("`viz --windows WINDOWS`", "`xtrack viz WINDOWS`")
     typer.echo(
         f"{out}: {counts['windows']} scenario(s) of recording {scene.recording.recording_id}, "
         f"{counts['vehicles']} vehicles, models: {', '.join(counts['models']) or 'none'}"
