@@ -10,6 +10,7 @@ import typer
 
 from xtrack.cli.app import app, guarded
 from xtrack.cli.options import option
+from xtrack.orchestrate.crossval import CrossvalConfig
 from xtrack.orchestrate.run import DEFAULT_MODELS, DEMO_MODELS, DemoConfig
 from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.errors import InputError
@@ -22,6 +23,7 @@ _INIT_HELP = ("start every learned model from this run / checkpoint / 'pretraine
               "'none' (random start)")
 _EACH = "each preset's recipe, see `xtrack models`"
 _B, _T, _D = BalanceConfig(), TrainConfig(), DemoConfig()
+_CV = CrossvalConfig(derived="", workdir="")  # its defaults, for the help
 _CAP_HELP = ("wall-clock safety net per learned model{}: a training it ends stops at a mini-batch boundary, says so "
              "and is marked in the report, and its result then depends on the machine's speed (budget training "
              "with --epochs instead)")
@@ -116,9 +118,10 @@ def _summary(workdir: Path) -> None:
 def crossval_cmd(
     derived: Annotated[Path, typer.Argument(help="derived.parquet from `xtrack derive`")],
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every fold's artifacts")],
-    folds: Annotated[int | None, typer.Option(help="number of group folds (>= 3; default 5)")] = None,
+    folds: Annotated[int | None, typer.Option(help=f"number of group folds (>= 3; default {_CV.folds})")] = None,
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEFAULT_MODELS),
-    stride_s: Annotated[float | None, typer.Option(help="anchor spacing, seconds (default 0.1)")] = None,
+    stride_s: Annotated[float | None, typer.Option(
+        help=f"anchor spacing, seconds (default {_CV.balance.stride_s:g})")] = None,
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="balance the train folds too, or keep every train candidate")] = _B.balance_train,
     epochs: Annotated[int | None, option(TrainConfig, "epochs", help="training epochs per model and fold",
@@ -146,7 +149,7 @@ def crossval_cmd(
 ) -> None:
     """Grouped N-fold cross-validation: every split group (map index / time segment) is tested exactly once
     by models that never saw it; the test folds together are the balanced set, evaluated in one report."""
-    from xtrack.orchestrate.crossval import CrossvalConfig, crossval
+    from xtrack.orchestrate.crossval import crossval
 
     base = CrossvalConfig(derived=str(derived), workdir=str(workdir))
     b = replace(base.balance, seed=seed, balance_train=balance_train,
