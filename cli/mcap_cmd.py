@@ -8,12 +8,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import polars as pl
 import typer
 
 from xtrack.cli.app import app, guarded
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.io import read_parquet, recordings
+from xtrack.pipeline.predictions import read_predictions
 
 
 @app.command("export-mcap")
@@ -38,14 +38,7 @@ def export_mcap_cmd(
     df, meta = read_parquet(tracks, required=S.required_names(S.TRACKS), what="tracks table")
     df = S.conform(df, S.TRACKS)
     recs = recordings(meta)
-    pred = None
-    if predictions:
-        opt = [c.name for c in S.PREDICTIONS_OPTIONAL]
-        parts = []
-        for p in predictions:
-            part, _ = read_parquet(p, required=S.names(S.PREDICTIONS), what="predictions table")
-            parts.append(part.select([c for c in part.columns if c in S.names(S.PREDICTIONS) or c in opt]))
-        pred = pl.concat(parts, how="diagonal_relaxed")
+    pred = read_predictions(predictions, "predictions table", one_file_per_model=False)[0] if predictions else None
     write_mcap(df, recs, out, predictions=pred, source=tracks)
     n_rec = df[S.RECORDING_ID].n_unique()
     n_pred = 0 if pred is None else pred.select(S.MODEL, S.RECORDING_ID, S.TRACK_ID, S.T0_FRAME).n_unique()

@@ -27,6 +27,7 @@ import torch
 from xtrack.model.constants import MANEUVERS
 from xtrack.model.metrics import paired_interval
 from xtrack.pipeline import schema
+from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.report import md_table
 
 KEYS = list(schema.WINDOW_KEY)
@@ -39,7 +40,7 @@ def onehot(labels: pl.Series) -> torch.Tensor:
 
 def model_probs(pred: Path, test: pl.DataFrame) -> torch.Tensor:
     """(N, 3) the model's lateral maneuver probabilities on the rows of ``test`` (same order)."""
-    p = (pl.read_parquet(pred, columns=[*KEYS, schema.MODE, schema.MODE_PROB, schema.MODE_MANEUVER, schema.STEP])
+    p = (read_predictions([pred])[0].select(*KEYS, schema.MODE, schema.MODE_PROB, schema.MODE_MANEUVER, schema.STEP)
          .filter(pl.col(schema.STEP) == 1)
          .group_by(*KEYS, schema.MODE_MANEUVER).agg(pl.col(schema.MODE_PROB).sum()))
     wide = test.select(KEYS)

@@ -22,6 +22,7 @@ import torch
 
 from xtrack.model.metrics import bootstrap_indices, bootstrap_interval, displacement_errors, paired_interval
 from xtrack.pipeline import schema
+from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.windows import load_windows
 
 KEYS = list(schema.WINDOW_KEY)
@@ -30,7 +31,7 @@ KEYS = list(schema.WINDOW_KEY)
 def errors(pred: Path, index: pl.DataFrame, fut_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(ADE (N,), FDE (N,)) of a predictions file on the windows of ``index`` (every window must be there)."""
     t_fut = fut_xy.shape[1]
-    df = pl.read_parquet(pred).filter(pl.col(schema.MODE) == 0)
+    df = read_predictions([pred])[0].filter(pl.col(schema.MODE) == 0)
     rows = index.select(KEYS).with_row_index("_row")
     j = rows.join(df, on=KEYS, how="inner").sort("_row", schema.STEP)
     if j.height != index.height * t_fut:

@@ -28,6 +28,7 @@ import polars as pl
 
 from xtrack.model.constants import FT_M
 from xtrack.pipeline import schema
+from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.windows import load_windows
 
 KEYS = list(schema.WINDOW_KEY)
@@ -51,7 +52,7 @@ def squared_errors(path: Path, index: pl.DataFrame, gt: np.ndarray, mask: np.nda
         if not (cnt == mask).all():
             raise SystemExit(f"error: {path}: its future steps differ from the windows' fut_mask")
         return sq
-    df = pl.read_parquet(path).filter(pl.col(schema.MODE) == 0)
+    df = read_predictions([path])[0].filter(pl.col(schema.MODE) == 0)
     j = index.select(KEYS).with_row_index("_row").join(df, on=KEYS, how="inner").sort("_row", schema.STEP)
     if j.height != n * t_fut:
         raise SystemExit(f"error: {path}: covers {j.height // t_fut} of the {n} test windows")

@@ -55,6 +55,7 @@ from xtrack.model.metrics import (
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)
+from xtrack.pipeline.predictions import read_scored, time_caps
 from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for the docs scripts)
     BASELINE_REFERENCE,
     TIME_CAP_MARK,
@@ -87,18 +88,8 @@ BOOTSTRAP_SEED = 0
 
 def _read_predictions(paths: list[Path]) -> pl.DataFrame:
     """Every file's required columns (and the optional mode columns, null where a file lacks them)."""
-    frames = []
-    cols = tuple(c for c in schema.PREDICTIONS if c.name in PRED_REQUIRED)
-    opt = tuple(c for c in schema.PREDICTIONS_OPTIONAL if c.name in PRED_MODE_OPTIONAL)
-    for i, p in enumerate(paths):
-        df, _ = io.read_parquet(p, required=PRED_REQUIRED, what="predictions file")
-        have = set(df.columns)
-        if df.height == 0:
-            raise InputError(p, "predictions file has no rows")
-        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
-        df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
-                                             if c.name not in have]), cols + opt)
-        frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
+    frames = [read_scored(p, PRED_REQUIRED, PRED_MODE_OPTIONAL).with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE))
+              for i, p in enumerate(paths)]
     return pl.concat(frames)
 
 
@@ -284,19 +275,6 @@ def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
     return protocol
 
 
-def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
-    """{model: the ``time_cap`` record its run left} for the models whose training the wall-clock cap ended
-    (``pipeline.train``; carried in the predictions' metadata by ``predict``)."""
-    out = {}
-    for p in pred_paths:
-        meta = io.read_meta(p)
-        src = meta.get("source")
-        cap = src.get("time_cap") if isinstance(src, dict) else None
-        if cap and meta.get("model"):
-            out[str(meta["model"])] = cap
-    return out
-
-
 def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
     from xtrack.pipeline.windows import load_windows
@@ -365,7 +343,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | N
         window_sets[name] = rows
     for m in models:
         m.update(_intervals(values, window_sets, BOOTSTRAP_SEED)[m["model"]])
-    caps = _time_caps(pred_paths)
+    caps = time_caps(pred_paths)
     for m in models:
         if m["model"] in caps:
             m["time_cap"] = caps[m["model"]]

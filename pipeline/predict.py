@@ -36,6 +36,7 @@ from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import local_to_source
+from xtrack.pipeline.predictions import STAGE, check_predictions_output, write_predictions
 
 PRED_SPLITS: tuple[str, ...] = (*schema.SPLITS, "all")
 
@@ -203,7 +204,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
 
     src = Path(cfg.source)
     inputs = [windows, src, *([src / BEST] if src.is_dir() else [])]
-    io.check_output(out, "predict", "predictions file", inputs=inputs)
+    check_predictions_output(out, inputs=inputs)
     io.check_output(att_out, attn.STAGE, "attention artifact", inputs=inputs)
     model, default_name, provenance, trained = resolve_model(cfg.source)
     if "run" in provenance and cfg.source != PRETRAINED:
@@ -234,7 +235,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
     dt_s = float(meta.get("dt_s", batch.dt_s))
     df = predictions_frame(index, xy, controls, dt_s, name, states, mode_cols)
     windows_hash = io.hash_file(windows)
-    pmeta = {"stage": "predict", "model": name, "windows": windows_hash, "split": cfg.split,
+    pmeta = {"stage": STAGE, "model": name, "windows": windows_hash, "split": cfg.split,
              "source": provenance, "t_fut": batch.t_fut, "dt_s": dt_s,
              "recordings": meta.get("recordings", {})}
     att = None
@@ -243,7 +244,7 @@ def predict(windows: str | Path, out: str | Path, cfg: PredictConfig) -> pl.Data
         if not all(np.isfinite(a).all() for a in att):
             raise InputError(cfg.source, "model produced NaN or inf attention weights")
         io.check_name_length(att_out)  # before the predictions are written: both or neither
-    io.write_parquet(df, out, pmeta)
+    write_predictions(df, out, pmeta)
     if att is not None:
         table = attn.attention_frame(index, att, batch.slot_valid.numpy(), name)
         attn.write_attention(table, att_out, name, windows_hash, io.hash_file(out), len(att), att[0].shape[-1])

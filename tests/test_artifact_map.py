@@ -39,9 +39,7 @@ EXPECTED: dict[str, tuple[set[str], set[str]]] = {
     "windows": ({"xtrack.pipeline.window", "xtrack.orchestrate.crossval"},
                 {"xtrack.pipeline.windows", "xtrack.pipeline.evaluate", "xtrack.pipeline.train",
                  "xtrack.orchestrate.crossval", "docs.brier_train_prior"}),
-    "predictions": ({"xtrack.pipeline.predict", "xtrack.orchestrate.crossval"},
-                    {"xtrack.pipeline.evaluate", "xtrack.viz.scene", "xtrack.cli.mcap_cmd",
-                     "xtrack.orchestrate.crossval", "docs.brier_train_prior", "docs.compare_runs"}),
+    "predictions": ({"xtrack.pipeline.predictions"}, {"xtrack.pipeline.predictions"}),
     "attention": ({"xtrack.pipeline.attention"}, {"xtrack.pipeline.attention"}),
     "checkpoint": ({"xtrack.pipeline.checkpoint"}, {"xtrack.pipeline.checkpoint"}),
     "report": ({"xtrack.pipeline.evaluate"}, {"docs.figures", "docs.results_tables"}),
@@ -52,9 +50,6 @@ GAPS = {
                             "writer should serve it",
     ("windows", "readers"): "evaluate / train read the windows' metadata with io.read_meta, crossval and "
                             "docs/brier_train_prior.py read the file themselves; pipeline.windows should be the reader",
-    ("predictions", "writers"): "crossval merges fold predictions with its own write_parquet",
-    ("predictions", "readers"): "evaluate, viz/scene, cli/mcap_cmd, crossval and docs scripts each read the file; "
-                                "one predictions module should own its reader",
     ("report", "readers"): "docs/figures.py and docs/results_tables.py parse metrics.json themselves; the report "
                            "module should offer the reader",
 }

@@ -99,8 +99,8 @@ def test_several_seeds_are_reported_each_and_as_a_spread(tmp_path):
 
 
 def test_merge_predictions_keeps_every_mode_in_window_mode_step_order(tmp_path):
-    from xtrack.orchestrate.crossval import _merge_predictions
     from xtrack.pipeline import io
+    from xtrack.pipeline.predictions import merge_predictions as _merge_predictions
 
     def fold(track: int, seed: int) -> pl.DataFrame:
         rows = [("r", track, 10, mode, (0.7, 0.3)[mode], step, 10 + step, 0.2 * step, float(step), 0.0,

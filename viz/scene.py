@@ -21,6 +21,7 @@ from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import local_to_source
+from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.windows import load_windows
 
 KEYS = list(schema.WINDOW_KEY)
@@ -121,25 +122,6 @@ class Scene:
 
 # ----------------------------------------------------------------------------------------------------
 # Predictions and attention.
-def read_predictions(paths: list[Path]) -> tuple[pl.DataFrame, dict[str, Path]]:
-    """All predictions files in one frame (optional columns kept where present) and model -> file."""
-    frames = []
-    seen: dict[str, Path] = {}
-    for p in paths:
-        df, _ = io.read_parquet(p, required=schema.names(schema.PREDICTIONS), what="predictions file")
-        for m in df[schema.MODEL].unique().to_list():
-            if m in seen:
-                raise InputError(p, f"model {m!r} also appears in {seen[m]}")
-            seen[m] = p
-        keep = schema.names(schema.PREDICTIONS) + [
-            c.name for c in schema.PREDICTIONS_OPTIONAL if c.name in df.columns
-        ]
-        frames.append(df.select(keep))
-    if not frames:
-        return pl.DataFrame(schema=schema.polars_schema(schema.PREDICTIONS)), seen
-    return pl.concat(frames, how="diagonal_relaxed"), seen
-
-
 def attention_inputs(predictions: list[Path], explicit: list[Path], windows: Path,
                      cfg: VizConfig) -> list[tuple[Path, pl.DataFrame, dict]]:
     """Read the attention artifacts to show: the sidecar beside each predictions file (when present and

@@ -32,7 +32,6 @@ size makes every run train all its epochs so that no training decision saw the w
 from __future__ import annotations
 
 import json
-import os
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -49,7 +48,7 @@ from xtrack.orchestrate.run import (
     model_stages,
     predict_stages,
 )
-from xtrack.pipeline import io, schema
+from xtrack.pipeline import io, predictions, schema
 from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
@@ -106,13 +105,6 @@ def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> 
         if n_val and n_val >= min_val:
             out.append(f"fold {k}: {run.name} ({n_val} validation windows >= min_val_windows {min_val})")
     return out
-
-
-def _merge_predictions(paths: list[Path], out: Path) -> None:
-    io.check_output(out, "predict", "predictions file", inputs=paths)
-    df = pl.concat([pl.read_parquet(p) for p in paths], how="diagonal_relaxed")
-    io.write_parquet(df.sort(*schema.WINDOW_KEY, schema.MODE, schema.STEP), out,
-                     {"stage": "predict", "crossval": [os.path.relpath(p, out.parent) for p in paths]})  # workdir-relative
 
 
 def crossval(cfg: CrossvalConfig) -> dict[str, str]:
@@ -212,8 +204,8 @@ def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds
         pred = wd / f"predictions{tag}" / f"{m}.parquet"
         merged.append(pred)
         stages.append(Stage(f"merge:{m}{tag}", pred, {f"fold{k}": p for k, p in enumerate(paths)}, {},
-                            lambda paths=paths, pred=pred: _merge_predictions(paths, pred),
-                            check=out(pred, "predict", "predictions file")))
+                            lambda paths=paths, pred=pred: predictions.merge_predictions(paths, pred),
+                            check=out(pred, predictions.STAGE, predictions.WHAT)))
     report = wd / f"report{tag}"
 
     def _eval() -> None:

@@ -87,8 +87,9 @@ def _check_train(tc: TrainConfig, run_dir: Path) -> None:
 
 def _check_predict(pred: Path) -> None:
     from xtrack.pipeline.attention import STAGE
+    from xtrack.pipeline.predictions import check_predictions_output
 
-    io.check_output(pred, "predict", "predictions file")
+    check_predictions_output(pred)
     io.check_output(sidecar_path(pred), STAGE, "attention artifact")
 
 
