@@ -29,6 +29,7 @@ from xtrack.model.metrics import paired_interval
 from xtrack.pipeline import schema
 from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.report import md_table
+from xtrack.pipeline.windows import read_windows_rows
 
 KEYS = list(schema.WINDOW_KEY)
 
@@ -61,7 +62,7 @@ def main() -> None:
     rows, pooled = [], {"model": [], "train": [], "y": []}
     for fold in folds:
         pred = fold / "predictions" / f"{a.model}.parquet"
-        w = pl.read_parquet(fold / "windows.parquet", columns=[*KEYS, schema.SPLIT, schema.MANEUVER_IDX])
+        w = read_windows_rows(fold / "windows.parquet", [*KEYS, schema.SPLIT, schema.MANEUVER_IDX])[0]
         train, test = w.filter(pl.col(schema.SPLIT) == "train"), w.filter(pl.col(schema.SPLIT) == "test")
         if not pred.exists() or test.is_empty():
             continue

@@ -277,13 +277,13 @@ def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
 
 def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
-    from xtrack.pipeline.windows import load_windows
+    from xtrack.pipeline.windows import load_windows, read_windows_meta
 
     pred_paths = [Path(p) for p in pred_paths]
     windows = Path(windows)
     if not pred_paths:
         raise InputError(None, "no predictions files given")
-    protocol = resolve_protocol(protocol, io.read_meta(windows), windows)
+    protocol = resolve_protocol(protocol, read_windows_meta(windows), windows)
     preds = _read_predictions(pred_paths)
     batch, index, meta = load_windows(windows, None)
     dt_s = float(meta.get("dt_s", batch.dt_s))

@@ -68,6 +68,7 @@ from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
     time_cap,
     time_cap_text,
 )
+from xtrack.pipeline.windows import read_windows_meta
 
 METRICS_FILE = "metrics.parquet"
 CONFIG_FILE = "train_config.json"
@@ -249,7 +250,7 @@ def train(
                              "--allow-other-data to continue on it anyway")
 
     if resume:  # a run continues on windows of its own geometry, even with --allow-other-data
-        check_geometry(load_checkpoint(out / LAST), out / LAST, io.read_meta(windows), windows)
+        check_geometry(load_checkpoint(out / LAST), out / LAST, read_windows_meta(windows), windows)
     train_b = _load_split(windows, "train")
     if train_b.batch_size == 0:
         raise InputError(windows, "no windows in the train split")
@@ -329,7 +330,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
         model.fit_normalization(train_b)  # on the train split only; saved as buffers in the state dict
     model.to(device)
-    geometry = windows_geometry(io.read_meta(windows), windows)  # recorded in every checkpoint (predict checks it)
+    geometry = windows_geometry(read_windows_meta(windows), windows)  # recorded in every checkpoint (predict checks it)
     opt = make_optimizer(model, cfg.optimizer, cfg.lr, cfg.weight_decay)
     passes = 1 if cfg.epoch_steps > 0 else epoch_passes(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps)
     n_batches = steps_per_epoch(train_b.batch_size, cfg.batch_size, cfg.min_epoch_steps, cfg.epoch_steps)

@@ -63,14 +63,18 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from xtrack.model.constants import GRID_CELL_FT, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
-from xtrack.model.grid import assign_cells, grid_row
 from xtrack.pipeline import io, schema
+from xtrack.pipeline import window_gather as wg
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import heading_to_local, source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import map_ordered
 
 GHOST, MASK = "ghost", "mask"
+#: the stage whose files these are (``io.check_output``: a windows path may only hold one of them)
+STAGE = "window"
+#: what a windows file is called in messages
+WHAT = "windows file"
 
 #: derived columns the window stage reads
 NEEDED = [
@@ -130,17 +134,6 @@ def array_shapes(t_hist: int, t_fut: int) -> dict[str, tuple[int, ...]]:
     return {k: tuple(dims.get(d, d) for d in shape) for k, (_, shape) in schema.WINDOW_ARRAYS.items()}
 
 
-def _lookup(track: np.ndarray, frame: np.ndarray, q_track: np.ndarray, q_frame: np.ndarray) -> np.ndarray:
-    """Row index of (q_track, q_frame) in rows sorted by (track, frame), -1 where absent. Any shapes."""
-    fmin, fmax = int(frame.min()), int(frame.max())
-    span = fmax - fmin + 1
-    keys = track * span + (frame - fmin)  # monotonic because rows are sorted by (track, frame)
-    inside = (q_frame >= fmin) & (q_frame <= fmax) & (q_track >= 0)  # guards against key aliasing
-    q = q_track * span + (np.clip(q_frame, fmin, fmax) - fmin)
-    i = np.clip(np.searchsorted(keys, q), 0, keys.size - 1)
-    return np.where(inside & (keys[i] == q), i, -1)
-
-
 def window_frame(
     derived: pl.DataFrame, scen: pl.DataFrame, y_axis_up: bool, d: int, t_hist: int, t_fut: int,
     ghost: bool, path=None, short_futures: bool = False,
@@ -163,7 +156,7 @@ def window_frame(
     lane = derived[schema.LANE_ID].fill_null(-(2**31)).to_numpy().astype(np.int64)
     by_frame = np.argsort(frame, kind="stable")  # the rows of every frame, for the social grid
     ys = y_sign_for(y_axis_up)
-    rows = _Rows(track, frame, feats, lane, by_frame, frame[by_frame])
+    rows = wg.Rows(track, frame, feats, lane, by_frame, frame[by_frame])
     parts = []
     for lo in range(0, scen.height, CHUNK):
         sc = scen.slice(lo, CHUNK)
@@ -171,78 +164,7 @@ def window_frame(
     return pl.concat(parts) if parts else pl.DataFrame()
 
 
-class _Rows:
-    """One recording's derived rows (sorted by track, frame) as numpy arrays, plus a by-frame order."""
-
-    def __init__(self, track, frame, feats, lane, by_frame, frame_sorted):
-        self.track, self.frame, self.feats, self.lane = track, frame, feats, lane
-        self.by_frame, self.frame_sorted = by_frame, frame_sorted
-
-
-def _hist_traj(feats, ih, origin, rot, ys):
-    """History features of rows ``ih`` (B, K, T_h) (-1 = absent) in each window's local frame.
-
-    Returns (traj (B, K, T_h, 4) local x, y (m), speed (m/s), a_lon (m/s^2), zero where masked; mask
-    (B, K, T_h) bool: the row exists and its kinematics are not null; local xy of the last step of slot 0
-    (B, 2), unmasked). The arithmetic is ``frames.source_to_local``'s, term by term (the same bits), written
-    into one preallocated array instead of stacked copies.
-    """
-    g = np.maximum(ih, 0)
-    speed = feats[schema.SPEED_MPS][g]
-    mask = (ih >= 0) & ~np.isnan(speed)
-    c, s = np.cos(rot)[:, None, None], np.sin(rot)[:, None, None]
-    dx = feats[schema.X_M][g] - origin[:, None, None, 0]
-    dy = feats[schema.Y_M][g] - origin[:, None, None, 1]
-    traj = np.empty(ih.shape + (4,))
-    np.add(c * dx, s * dy, out=traj[..., 0])
-    lx0 = traj[:, 0, -1, 0].copy()
-    np.multiply(ys, -s * dx + c * dy, out=traj[..., 1])
-    ly0 = traj[:, 0, -1, 1].copy()
-    traj[..., 2] = speed
-    traj[..., 3] = feats[schema.A_LON_MPS2][g]
-    traj[~mask] = 0.0
-    return traj, mask, np.stack([lx0, ly0], axis=1)
-
-
-def _grid_hist(rows: _Rows, grid_tid, hist_frames, origin, rot, ys):
-    """grid_hist (B, G, T_h, 4) / grid_mask (B, G, T_h) of the grid's vehicles, computed for the occupied
-    cells only (most of the 39 are empty: zeros and False, as an absent row gives). grid_hist is float32,
-    the stored dtype (the assignment rounds as ``astype`` does)."""
-    B, G = grid_tid.shape
-    t_hist = hist_frames.shape[1]
-    hist = np.zeros((B, G, t_hist, 4), np.float32)
-    mask = np.zeros((B, G, t_hist), bool)
-    bi, gi = np.nonzero(grid_tid >= 0)
-    if bi.size:
-        ig = _lookup(rows.track, rows.frame, grid_tid[bi, gi][:, None, None], hist_frames[bi][:, None, :])
-        h, m, _ = _hist_traj(rows.feats, ig, origin[bi], rot[bi], ys)
-        hist[bi, gi], mask[bi, gi] = h[:, 0], m[:, 0]
-    return hist, mask
-
-
-def _social_grid(rows: _Rows, tgt, t0, ht, origin, rot, ys, tgt_xy) -> np.ndarray:
-    """(B, G) int64 track id of the vehicle in each social-grid cell at t0 (-1 empty); see the module
-    docstring for the rule. ``ht``: target row at t0; ``tgt_xy`` (B, 2): its local position there."""
-    B = tgt.shape[0]
-    lo = np.searchsorted(rows.frame_sorted, t0, "left")
-    cnt = np.searchsorted(rows.frame_sorted, t0, "right") - lo
-    pb = np.repeat(np.arange(B), cnt)  # (P,) window of every (window, vehicle at its t0) pair
-    r = rows.by_frame[np.arange(pb.size) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
-    f = rows.feats
-    xy = np.stack([f[schema.X_M][r], f[schema.Y_M][r]], axis=-1)
-    lxy = source_to_local(xy, origin[pb], rot[pb], ys)
-    dlon, dlat = lxy[:, 0] - tgt_xy[pb, 0], lxy[:, 1] - tgt_xy[pb, 1]
-    row = grid_row(dlon)
-    dl = rows.lane[r] - rows.lane[ht[pb]]
-    col = np.where(dl == 0, 1, np.where(np.abs(dl) == 1, np.where(dlat < 0, 0, 2), -1))
-    same_dir = np.cos(f[schema.DRIVING_DIR_RAD][r] - f[schema.DRIVING_DIR_RAD][ht[pb]]) > 0
-    ok = ((rows.track[r] != tgt[pb]) & same_dir & (row >= 0) & (col >= 0)
-          & ~np.isnan(f[schema.SPEED_MPS][r]))
-    sel = np.flatnonzero(ok)
-    return assign_cells(pb[sel], row[sel], col[sel], dlon[sel], rows.track[r[sel]], B)
-
-
-def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_futures=False) -> pl.DataFrame:
+def _window_block(rows: wg.Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_futures=False) -> pl.DataFrame:
     track, frame, feats = rows.track, rows.frame, rows.feats
     B, S = sc.height, schema.N_SLOTS
     tgt = sc[schema.TRACK_ID].to_numpy()
@@ -250,17 +172,17 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     hist_frames = t0[:, None] + d * np.arange(-(t_hist - 1), 1)[None, :]  # (B, T_h)
     fut_frames = t0[:, None] + d * np.arange(1, t_fut + 1)[None, :]  # (B, T_f)
 
-    i_t0 = _lookup(track, frame, tgt, t0)
+    i_t0 = wg.lookup(track, frame, tgt, t0)
     if (i_t0 < 0).any():
         b = int(np.flatnonzero(i_t0 < 0)[0])
         raise InputError(path, f"scenario {sc[schema.SCENARIO_ID][b]} references track {tgt[b]} at frame "
                                f"{t0[b]}, which is not in the derived table")
     nb_t0 = np.stack([c.fill_null(-1).to_numpy() for c in nb[i_t0].get_columns()], axis=1)  # (B, 8)
     slot_ids = np.concatenate([tgt[:, None], nb_t0], axis=1)  # (B, S)
-    real = np.concatenate([np.ones((B, 1), bool), _lookup(track, frame, slot_ids[:, 1:], t0[:, None]) >= 0], 1)
+    real = np.concatenate([np.ones((B, 1), bool), wg.lookup(track, frame, slot_ids[:, 1:], t0[:, None]) >= 0], 1)
     slot_ids = np.where(real, slot_ids, -1)
-    ih = _lookup(track, frame, slot_ids[:, :, None], hist_frames[:, None, :])  # (B, S, T_h)
-    i_f = _lookup(track, frame, tgt[:, None], fut_frames)  # (B, T_f)
+    ih = wg.lookup(track, frame, slot_ids[:, :, None], hist_frames[:, None, :])  # (B, S, T_h)
+    i_f = wg.lookup(track, frame, tgt[:, None], fut_frames)  # (B, T_f)
     fut_mask = i_f >= 0
     if short_futures:  # a track that ends before the horizon: its missing steps are masked, not refused
         fut_mask &= ~np.isnan(feats[schema.SPEED_MPS][np.maximum(i_f, 0)])
@@ -274,7 +196,7 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
     origin = np.stack([feats[schema.X_M][ih[:, 0, 0]], feats[schema.Y_M][ih[:, 0, 0]]], axis=1)  # (B, 2)
     rot = feats[schema.DRIVING_DIR_RAD][ih[:, 0, 0]]  # (B,)
     # a real neighbour's sample with null kinematics (a too-short segment) counts as missing
-    hist_traj, mask, tgt_xy = _hist_traj(feats, ih, origin, rot, ys)
+    hist_traj, mask, tgt_xy = wg.hist_traj(feats, ih, origin, rot, ys)
     g = np.maximum(ih, 0)
     a_lon = feats[schema.A_LON_MPS2][g]
     yaw = ys * feats[schema.YAW_RATE_RPS][g]
@@ -302,8 +224,8 @@ def _window_block(rows: _Rows, nb, sc, ys, d, t_hist, t_fut, ghost, path, short_
 
     # social grid at t0 (last history step), from every vehicle in its extent
     ht = ih[:, 0, -1]  # target row at t0
-    grid_tid = _social_grid(rows, tgt, t0, ht, origin, rot, ys, tgt_xy)
-    grid_hist, grid_mask = _grid_hist(rows, grid_tid, hist_frames, origin, rot, ys)
+    grid_tid = wg.social_grid(rows, tgt, t0, ht, origin, rot, ys, tgt_xy)
+    grid_hist, grid_mask = wg.grid_hist(rows, grid_tid, hist_frames, origin, rot, ys)
     in_cell = (grid_tid[:, None, :] == slot_ids[:, 1:, None]) & real[:, 1:, None]  # (B, S-1, G)
     grid = np.concatenate([np.full((B, 1), -1), np.where(in_cell.any(-1), in_cell.argmax(-1), -1)], 1)
 
@@ -370,7 +292,7 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
     """Run the window stage; write ``out`` atomically; return its metadata."""
     cfg.validate()
     derived, scenarios, out = Path(derived), Path(scenarios), Path(out)
-    io.check_output(out, "window", "windows file", inputs=[derived, scenarios])
+    check_windows_output(out, inputs=[derived, scenarios])
     dmeta = io.read_meta(derived)
     check_columns(derived, NEEDED, "derived table (run `xtrack derive` first)")
     sc, smeta = io.read_parquet(scenarios, required=SCEN_NEEDED, what="scenarios table")
@@ -400,7 +322,7 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
         jobs.append((str(derived), sc.filter(pl.col(schema.RECORDING_ID) == r), recs[r], cfg, t_hist, t_fut, d,
                      short))
     meta = {
-        "stage": "window",
+        "stage": STAGE,
         "config": asdict(cfg),
         "recordings": {r: recs[r] for r in sorted(set(rec_order))},
         "inputs": {"derived": io.hash_file(derived), "scenarios": io.hash_file(scenarios)},
@@ -419,3 +341,27 @@ def window(derived: str | Path, scenarios: str | Path, out: str | Path, cfg: Win
     print(f"window: {n} windows, T_h={t_hist}, T_f={t_fut}, dt={1 / cfg.rate_hz:g} s, neighbours={cfg.neighbours}",
           file=sys.stderr)
     return meta
+
+
+def check_windows_output(out: str | Path, inputs=()) -> Path:
+    """``io.check_output`` for a windows file at ``out``: absent or an earlier windows file."""
+    return io.check_output(out, STAGE, WHAT, inputs=inputs)
+
+
+def merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
+    """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings) into ``out``,
+    sorted by window key and renumbered (``scenario_id`` 0..N-1); metadata: the first fold's, with
+    ``"crossval": {"folds", "split"}``."""
+    from xtrack.pipeline.windows import read_windows_rows
+
+    check_windows_output(out, inputs=paths)
+    frames, meta = [], None
+    for p in paths:
+        df, m = read_windows_rows(p)
+        meta = meta or m
+        if m.get("array_shapes") != meta.get("array_shapes"):
+            raise InputError(p, "fold windows differ in array shapes")
+        frames.append(df.filter(pl.col(schema.SPLIT) == split))
+    merged = pl.concat(frames).sort(*schema.WINDOW_KEY)
+    merged = merged.with_columns(pl.int_range(merged.height, dtype=pl.Int64).alias(schema.SCENARIO_ID))
+    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths), "split": split}))

@@ -91,3 +91,14 @@ def load_windows(path: str | Path, split: str | None = None) -> tuple[WindowBatc
         pl.Series(schema.ORIGIN_X_M, origin[:, 0]), pl.Series(schema.ORIGIN_Y_M, origin[:, 1]), df[schema.FUT_FRAMES],
         df[schema.SLOT_TRACK_ID], df[schema.GRID_TRACK_ID])
     return batch, index, meta
+
+
+def read_windows_meta(path: str | Path) -> dict:
+    """The metadata of a windows file (``pipeline.window``'s docstring; {} if it has none), without its rows."""
+    return io.read_meta(path)
+
+
+def read_windows_rows(path: str | Path, columns: list[str] | None = None) -> tuple[pl.DataFrame, dict]:
+    """The rows of a windows file as stored (array columns flat, unvalidated: for copying them, e.g. the
+    merge of fold windows, or reading a few scalar ``columns``, each required) and its metadata."""
+    return io.read_parquet(path, columns=columns, required=columns, what="windows artifact")

@@ -36,9 +36,7 @@ PATTERNS = {
 OTHER_INPUTS = r"derived|scenarios|tracks|CONFIG_FILE|train_config|stamp"
 #: artifact -> (writer modules, reader modules), as the code stands
 EXPECTED: dict[str, tuple[set[str], set[str]]] = {
-    "windows": ({"xtrack.pipeline.window", "xtrack.orchestrate.crossval"},
-                {"xtrack.pipeline.windows", "xtrack.pipeline.evaluate", "xtrack.pipeline.train",
-                 "xtrack.orchestrate.crossval", "docs.brier_train_prior"}),
+    "windows": ({"xtrack.pipeline.window"}, {"xtrack.pipeline.windows"}),
     "predictions": ({"xtrack.pipeline.predictions"}, {"xtrack.pipeline.predictions"}),
     "attention": ({"xtrack.pipeline.attention"}, {"xtrack.pipeline.attention"}),
     "checkpoint": ({"xtrack.pipeline.checkpoint"}, {"xtrack.pipeline.checkpoint"}),
@@ -46,10 +44,6 @@ EXPECTED: dict[str, tuple[set[str], set[str]]] = {
 }
 #: what the issue still wants moved, per artifact and direction
 GAPS = {
-    ("windows", "writers"): "crossval merges fold windows with its own write_parquet; the window module's "
-                            "writer should serve it",
-    ("windows", "readers"): "evaluate / train read the windows' metadata with io.read_meta, crossval and "
-                            "docs/brier_train_prior.py read the file themselves; pipeline.windows should be the reader",
     ("report", "readers"): "docs/figures.py and docs/results_tables.py parse metrics.json themselves; the report "
                            "module should offer the reader",
 }

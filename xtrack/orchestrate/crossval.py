@@ -49,10 +49,12 @@ from xtrack.orchestrate.run import (
     predict_stages,
 )
 from xtrack.pipeline import io, predictions, schema
+from xtrack.pipeline import window as window_stage
 from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
+from xtrack.pipeline.windows import read_windows_rows
 
 
 @dataclass(frozen=True)
@@ -78,25 +80,10 @@ class CrossvalConfig:
     protocol: str = schema.PROTOCOL_PAPER
 
 
-def _merge_windows(paths: list[Path], out: Path, split: str = "test") -> None:
-    """Concatenate the ``split`` rows of every fold's windows file (same shapes and recordings)."""
-    io.check_output(out, "window", "windows file", inputs=paths)
-    frames, meta = [], None
-    for p in paths:
-        df, m = io.read_parquet(p, what="windows artifact")
-        meta = meta or m
-        if m.get("array_shapes") != meta.get("array_shapes"):
-            raise InputError(p, "fold windows differ in array shapes")
-        frames.append(df.filter(pl.col(schema.SPLIT) == split))
-    merged = pl.concat(frames).sort(*schema.WINDOW_KEY)
-    merged = merged.with_columns(pl.int_range(merged.height, dtype=pl.Int64).alias(schema.SCENARIO_ID))
-    io.write_parquet(merged, out, dict(meta, crossval={"folds": len(paths), "split": split}))
-
-
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
     """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
     validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
-    val_counts = [pl.read_parquet(p, columns=[schema.SPLIT]).filter(pl.col(schema.SPLIT) == "val").height
+    val_counts = [read_windows_rows(p, [schema.SPLIT])[0].filter(pl.col(schema.SPLIT) == "val").height
                   for p in fold_windows]
     out = []
     for k, run in runs:
@@ -148,7 +135,7 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
                       check=out(scen, "balance", "scenarios table")),
                 Stage(f"window:fold{k}{p}", win, {"derived": derived, "scenarios": scen}, asdict(w_cfg),
                       lambda scen=scen, win=win: window(derived, scen, win, w_cfg),
-                      check=out(win, "window", "windows file")),
+                      check=out(win, window_stage.STAGE, window_stage.WHAT)),
             ]
         win, train_win = fold_windows[""][k], fold_windows[sets[-1]][k]
         m_stages, paths = model_stages(cfg.models, win, fd / "runs", fd / "predictions", cfg.train, f":fold{k}",
@@ -198,7 +185,8 @@ def _scored(wd: Path, split: str, tag: str, fold_windows: list[Path], fold_preds
 
     windows = wd / (windows_name or f"{split}_windows.parquet")
     stages = [Stage(f"merge:windows{tag}", windows, {f"fold{k}": p for k, p in enumerate(fold_windows)}, {},
-                    lambda: _merge_windows(fold_windows, windows, split), check=out(windows, "window", "windows file"))]
+                    lambda: window_stage.merge_windows(fold_windows, windows, split),
+                    check=out(windows, window_stage.STAGE, window_stage.WHAT))]
     merged: list[Path] = []
     for m, paths in fold_preds.items():
         pred = wd / f"predictions{tag}" / f"{m}.parquet"
