@@ -12,12 +12,12 @@ reported per seed (``NAME@seedS``, ``xtrack crossval --seeds``) are drawn with s
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from xtrack.pipeline.evaluate import SEED_SEP, plot_rmse
 from xtrack.pipeline.palette import FIXED
+from xtrack.pipeline.report import read_report
 
 #: drawn beside the ablations, so each can be read against the paper's model, the recommended one and CV
 REFERENCES = ("x-track", "x-track-ctx", "cv")
@@ -36,7 +36,7 @@ def by_name(report: dict) -> dict:
 def figures(report_path: Path, out: Path, title: str | None = None) -> dict[Path, dict]:
     """Write the README figure at ``out`` and the ablations figure beside it; returns {png: what was drawn}
     (``plot_rmse``'s summary) for each figure written (none for the ablations when the report has none)."""
-    report = by_name(json.loads(Path(report_path).read_text()))
+    report = by_name(read_report(report_path))
     names = [m["model"] for m in report["models"]]
     main = [m for m in FIXED if m in names]  # the README table's order
     others = sorted(m for m in names if m not in FIXED)

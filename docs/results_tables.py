@@ -16,9 +16,8 @@ from a report print as "-".
 from __future__ import annotations
 
 import argparse
-import json
 
-from xtrack.pipeline.report import md_table
+from xtrack.pipeline.report import md_table, read_report
 
 ORDER = (
     "x-track", "x-traj", "x-track-lstm-lstm", "x-track-lstm-slstm", "x-track-slstm-slstm", "x-track-rel",
@@ -33,8 +32,7 @@ ORDER = (
 def _models(path: str) -> dict[str, dict]:
     """Models of a report by name; of runs trained with several seeds (``NAME@seedS``) seed 0 is shown
     under ``NAME`` (the spread over seeds is metrics.md's Table F and docs/compare_runs.py's)."""
-    with open(path) as f:
-        rows = json.load(f)["models"]
+    rows = read_report(path)["models"]
     out = {}
     for m in rows:
         name, _, seed = m["model"].partition("@seed")

@@ -24,13 +24,12 @@ reference multiplies its feet by 0.3048), the number of those samples, and where
 mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
 other table is then computed on the same windows with the missing steps left out (``model.metrics``).
 
-This module computes the report (``compute``) and writes it (``evaluate``); ``pipeline.report`` renders its
-Markdown and ``pipeline.plots`` draws its figures (both re-exported here).
+This module computes the report (``compute``, ``evaluate``); ``pipeline.report`` renders its Markdown, writes
+the report directory and reads ``metrics.json`` back; ``pipeline.plots`` draws its figures.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -54,27 +53,13 @@ from xtrack.model.metrics import (
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)
+from xtrack.pipeline.plots import fitted_top, plot_rmse  # noqa: F401 (re-exported for docs/figures.py)
 from xtrack.pipeline.predictions import read_scored, time_caps
-from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for the docs scripts)
-    BASELINE_REFERENCE,
-    TIME_CAP_MARK,
-    get_path,
-    md_table,
-    render_markdown,
-)
+from xtrack.pipeline.report import BASELINE_REFERENCE, check_report_output, get_path, write_report
 
 KEYS = list(schema.WINDOW_KEY)
 _ROW = "__window_row"  # row of the window in load_windows order (internal join column)
 _FILE = "__file"
-METRICS_JSON = "metrics.json"
-METRICS_MD = "metrics.md"
-PLOT = "rmse_vs_horizon.png"
-STAGE = "evaluate"
-RELIABILITY_PLOT = "reliability.png"
-#: the files evaluate writes into its report directory (besides ``io.MANIFEST``); the reliability plot only
-#: for models that give probabilities
-REPORT_FILES = (METRICS_JSON, METRICS_MD, PLOT, RELIABILITY_PLOT)
 PRED_REQUIRED = [*KEYS, schema.MODE, schema.MODE_PROB, schema.STEP, schema.X_LOCAL_M, schema.Y_LOCAL_M, schema.MODEL]
 #: optional prediction columns evaluate reads where a file has them (multi-modal models)
 PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MODE_MANEUVER]
@@ -369,25 +354,11 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
     ``out`` must be absent, empty or an earlier report (its ``io.MANIFEST`` says so); only the report's own
     files are replaced, each atomically, and nothing else in the directory is touched."""
     out = Path(out)
-    io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
-                    inputs=[*map(Path, pred_paths), Path(windows)])
+    check_report_output(out, inputs=[*map(Path, pred_paths), Path(windows)])
     report = _round(compute(pred_paths, windows, protocol))
     n = max((m["n_windows"] for m in report["models"]), default=0)
     if n < FEW_WINDOWS:
         print(f"warning: {windows}: the report scores {n} window(s); with fewer than {FEW_WINDOWS} its figures "
               "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
               file=sys.stderr)
-    md = render_markdown(report)
-    with io.manifest_first(out, STAGE, REPORT_FILES):  # a failure before the first file: no folder left
-        with io.atomic_path(out / METRICS_JSON) as tmp:
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
-        with io.atomic_path(out / METRICS_MD) as tmp:
-            tmp.write_text(md)
-        with io.atomic_path(out / PLOT) as tmp:
-            plot_rmse(report, tmp)
-        if any(m.get("reliability") for m in report["models"]):
-            with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
-                plot_reliability(report, tmp)
-        else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
-            (out / RELIABILITY_PLOT).unlink(missing_ok=True)
-    return report, md
+    return report, write_report(report, out)

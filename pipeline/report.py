@@ -1,13 +1,28 @@
-"""The ``evaluate`` report in Markdown (``metrics.md``), rendered from the report dict ``compute`` returns
-(``pipeline.evaluate``): one table per ``model.metrics.TABLES`` entry, the bootstrap intervals (table D), the
-spread over seeds (table F) and, under the literature's protocol, table L first."""
+"""The report artifact of ``evaluate``: its writer, its reader and its output check, and its Markdown.
+
+The report dict ``compute`` returns (``pipeline.evaluate``) is written into a report directory
+(:func:`write_report`) as ``metrics.json`` (the dict, floats rounded to 1e-6) and ``metrics.md`` (one table
+per ``model.metrics.TABLES`` entry, the bootstrap intervals (table D), the spread over seeds (table F) and,
+under the literature's protocol, table L first: :func:`render_markdown`), with the figures of
+``pipeline.plots``; :func:`read_report` reads ``metrics.json`` back (the docs scripts)."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 from xtrack.model.metrics import METRICS, TABLES
-from xtrack.pipeline import schema
+from xtrack.pipeline import io, schema
+
+METRICS_JSON = "metrics.json"
+METRICS_MD = "metrics.md"
+PLOT = "rmse_vs_horizon.png"
+STAGE = "evaluate"
+RELIABILITY_PLOT = "reliability.png"
+#: the files evaluate writes into its report directory (besides ``io.MANIFEST``); the reliability plot only
+#: for models that give probabilities
+REPORT_FILES = (METRICS_JSON, METRICS_MD, PLOT, RELIABILITY_PLOT)
 
 #: the model every other is compared with (paired bootstrap differences)
 BASELINE_REFERENCE = "cv"
@@ -136,3 +151,36 @@ def render_markdown(report: dict) -> str:
     note = "" if report["same_window_set"] else "\n**Warning:** models were evaluated on different window sets.\n"
     note += "".join(f"\n**Warning:** {m['model']}{TIME_CAP_MARK}: {time_cap_text(m['time_cap'])}.\n" for m in capped)
     return f"# Evaluation on {report['windows']['file']}\n{note}\n" + "\n".join(parts)
+
+
+def check_report_output(out: str | Path, inputs=()) -> Path:
+    """``io.check_output`` for a report directory at ``out``: absent, empty or an earlier report (its
+    ``io.MANIFEST`` says so); only :data:`REPORT_FILES` are ever replaced in it."""
+    return io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES, inputs=inputs)
+
+
+def write_report(report: dict, out: Path) -> str:
+    """Write the (rounded) ``report`` into the directory ``out`` (checked with :func:`check_report_output`):
+    metrics.json, metrics.md and the figures, each atomically; the reliability diagram only when some model
+    gives probabilities (else an earlier report's is removed). Returns the Markdown."""
+    from xtrack.pipeline.plots import plot_reliability, plot_rmse
+
+    md = render_markdown(report)
+    with io.manifest_first(out, STAGE, REPORT_FILES):  # a failure before the first file: no folder left
+        with io.atomic_path(out / METRICS_JSON) as tmp:
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+        with io.atomic_path(out / METRICS_MD) as tmp:
+            tmp.write_text(md)
+        with io.atomic_path(out / PLOT) as tmp:
+            plot_rmse(report, tmp)
+        if any(m.get("reliability") for m in report["models"]):
+            with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
+                plot_reliability(report, tmp)
+        else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
+            (out / RELIABILITY_PLOT).unlink(missing_ok=True)
+    return md
+
+
+def read_report(path: str | Path) -> dict:
+    """The report dict of a ``metrics.json`` (``report/metrics.json`` of evaluate, run or crossval)."""
+    return json.loads(Path(path).read_text())

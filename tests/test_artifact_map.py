@@ -10,9 +10,9 @@ through the artifact's own module (``load_windows``, ``read_attention``, ``load_
 accesses and do not count.
 
 :data:`EXPECTED` states the map as it is; ``test_the_map_is_as_stated`` keeps the statement honest (a new
-writer or reader fails it until stated here). The one-writer / one-reader tests are ``xfail`` (strict)
-for the artifacts that still have several, with the modules the issue wants moved in the reason: the gap is
-measured, not hidden, and a fix has to remove the mark.
+writer or reader fails it until stated here). The one-writer / one-reader tests hold for every artifact;
+an artifact that gains a second writer or reader is either moved back into its module or stated in
+:data:`GAPS` (a strict ``xfail`` naming what should move): the gap is measured, not hidden.
 """
 
 from __future__ import annotations
@@ -40,13 +40,11 @@ EXPECTED: dict[str, tuple[set[str], set[str]]] = {
     "predictions": ({"xtrack.pipeline.predictions"}, {"xtrack.pipeline.predictions"}),
     "attention": ({"xtrack.pipeline.attention"}, {"xtrack.pipeline.attention"}),
     "checkpoint": ({"xtrack.pipeline.checkpoint"}, {"xtrack.pipeline.checkpoint"}),
-    "report": ({"xtrack.pipeline.evaluate"}, {"docs.figures", "docs.results_tables"}),
+    "report": ({"xtrack.pipeline.report"}, {"xtrack.pipeline.report"}),
 }
-#: what the issue still wants moved, per artifact and direction
-GAPS = {
-    ("report", "readers"): "docs/figures.py and docs/results_tables.py parse metrics.json themselves; the report "
-                           "module should offer the reader",
-}
+#: what the issue still wants moved, per artifact and direction (none now: every artifact has one writer and
+#: one reader module; a gap found later is stated here, as a strict xfail, until it is fixed)
+GAPS: dict[tuple[str, str], str] = {}
 
 
 def _sources() -> dict[str, object]:

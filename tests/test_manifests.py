@@ -164,8 +164,8 @@ def test_a_file_output_that_is_not_ours_is_not_removed(tmp_path, capsys):
 def test_stage_names_match_their_manifest_rules():
     """Every file name the stages list in their manifests is one of their own by ``io.MANIFEST_RULES``, and
     every directory-writing stage has rules."""
-    from xtrack.pipeline.evaluate import REPORT_FILES
     from xtrack.pipeline.export.mat import OUT_FILES as MAT_FILES
+    from xtrack.pipeline.report import REPORT_FILES
     from xtrack.pipeline.sim.config import SimConfig
     from xtrack.pipeline.sim.run import output_paths
     from xtrack.pipeline.train import RUN_FILES as TRAIN_FILES

@@ -94,9 +94,9 @@ def _check_predict(pred: Path) -> None:
 
 
 def check_evaluate(report: Path) -> None:
-    from xtrack.pipeline.evaluate import REPORT_FILES, STAGE
+    from xtrack.pipeline.report import check_report_output
 
-    io.check_output(report, STAGE, "report directory", kind="dir", files=REPORT_FILES)
+    check_report_output(report)
 
 
 #: a learned model trained with several seeds is reported once per seed as NAME@seedS
