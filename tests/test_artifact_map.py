@@ -20,8 +20,12 @@ from __future__ import annotations
 import ast
 import re
 
+import polars as pl
 import pytest
 from test_layers import MODULES, REPO
+
+from xtrack.pipeline import io, predictions, report, schema
+from xtrack.pipeline.errors import InputError
 
 READS = {"read_parquet", "scan_parquet", "read_meta", "read_bytes", "load", "loads"}
 WRITES = {"write_parquet", "ParquetStreamWriter", "save", "atomic_path"}
@@ -99,3 +103,53 @@ def test_one_writer(artifact, i):
 @pytest.mark.parametrize(("artifact", "i"), list(_cases("readers")))
 def test_one_reader(artifact, i):
     assert len(SCAN[artifact][i]) == 1, sorted(SCAN[artifact][i])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Each artifact module's writer and reader agree (the windows' round trip: tests/test_window.py).
+def _predictions(track: int, model: str) -> pl.DataFrame:
+    """Two modes x three steps of one window, in the schema's columns."""
+    rows = [("r", track, 10, mode, (0.7, 0.3)[mode], step, 10 + step, 0.2 * step, float(step), 0.5, float(step),
+             float(mode), model) for mode in (0, 1) for step in (1, 2, 3)]
+    return schema.conform(pl.DataFrame(rows, schema=schema.names(schema.PREDICTIONS), orient="row"),
+                          schema.PREDICTIONS)
+
+
+def test_predictions_round_trip(tmp_path):
+    p, q = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    meta = {"stage": predictions.STAGE, "model": "m"}
+    predictions.check_predictions_output(p)
+    predictions.write_predictions(_predictions(1, "m"), p, meta)
+    back, seen = predictions.read_predictions([p])
+    assert back.equals(_predictions(1, "m")) and seen == {"m": p}
+    assert predictions.read_predictions_meta(p) == meta
+    scored = predictions.read_scored(p, schema.names(schema.PREDICTIONS), [schema.SCALE_X_LOCAL_M])
+    assert scored[schema.SCALE_X_LOCAL_M].null_count() == scored.height == 6  # absent optional column: null
+    predictions.write_predictions(_predictions(2, "m"), q, meta)
+    with pytest.raises(InputError, match="model 'm' also appears in") as e:
+        predictions.read_predictions([p, q])
+    assert str(q) in str(e.value)
+    both, _ = predictions.read_predictions([p, q], one_file_per_model=False)  # (export-mcap's reading)
+    assert both.height == 12
+    predictions.write_predictions(_predictions(3, "m").head(0), q, meta)
+    with pytest.raises(InputError, match="has no rows") as e:
+        predictions.read_scored(q, schema.names(schema.PREDICTIONS), [])
+    assert str(q) in str(e.value)
+    tracks = tmp_path / "t.parquet"
+    io.write_parquet(_predictions(1, "m"), tracks, {"stage": "ingest"})
+    with pytest.raises(InputError, match="an xtrack ingest artifact, not an xtrack predictions file"):
+        predictions.check_predictions_output(tracks)  # a predictions path holds only predictions
+
+
+def test_report_round_trip(tmp_path):
+    hs = [1, 2, 3, 4, 5]
+    rep = {"windows": {"file": "w.parquet", "hash": "0"}, "dt_s": 0.2, "horizons_s": hs, "same_window_set": True,
+           "models": [{"model": "cv", "n_windows": 3, "rmse": {f"{h}s": 0.5 * h for h in hs}}]}
+    out = tmp_path / "report"
+    report.check_report_output(out)
+    md = report.write_report(rep, out)
+    assert report.read_report(out / report.METRICS_JSON) == rep
+    assert (out / report.METRICS_MD).read_text() == md == report.render_markdown(rep)
+    assert sorted(p.name for p in out.iterdir()) == sorted([io.MANIFEST, report.METRICS_JSON, report.METRICS_MD,
+                                                            report.PLOT])
+    report.check_report_output(out)  # its own earlier report may be replaced
