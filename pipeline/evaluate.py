@@ -24,13 +24,12 @@ reference multiplies its feet by 0.3048), the number of those samples, and where
 mixture NLL of the position at h; CV's row first, the sanity line to set beside a published table. Every
 other table is then computed on the same windows with the missing steps left out (``model.metrics``).
 
-This module computes the report (``compute``) and writes it (``evaluate``); ``pipeline.report`` renders its
-Markdown and ``pipeline.plots`` draws its figures (both re-exported here).
+This module computes the report (``compute``, ``evaluate``); ``pipeline.report`` renders its Markdown, writes
+the report directory and reads ``metrics.json`` back; ``pipeline.plots`` draws its figures.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -54,26 +53,13 @@ from xtrack.model.metrics import (
 )
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)
-from xtrack.pipeline.report import (  # noqa: F401 (md_table: re-exported for the docs scripts)
-    BASELINE_REFERENCE,
-    TIME_CAP_MARK,
-    get_path,
-    md_table,
-    render_markdown,
-)
+from xtrack.pipeline.plots import fitted_top, plot_rmse  # noqa: F401 (re-exported for docs/figures.py)
+from xtrack.pipeline.predictions import read_scored, time_caps
+from xtrack.pipeline.report import BASELINE_REFERENCE, check_report_output, get_path, write_report
 
 KEYS = list(schema.WINDOW_KEY)
 _ROW = "__window_row"  # row of the window in load_windows order (internal join column)
 _FILE = "__file"
-METRICS_JSON = "metrics.json"
-METRICS_MD = "metrics.md"
-PLOT = "rmse_vs_horizon.png"
-STAGE = "evaluate"
-RELIABILITY_PLOT = "reliability.png"
-#: the files evaluate writes into its report directory (besides ``io.MANIFEST``); the reliability plot only
-#: for models that give probabilities
-REPORT_FILES = (METRICS_JSON, METRICS_MD, PLOT, RELIABILITY_PLOT)
 PRED_REQUIRED = [*KEYS, schema.MODE, schema.MODE_PROB, schema.STEP, schema.X_LOCAL_M, schema.Y_LOCAL_M, schema.MODEL]
 #: optional prediction columns evaluate reads where a file has them (multi-modal models)
 PRED_MODE_OPTIONAL = [schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M, schema.MODE_MANEUVER]
@@ -87,18 +73,8 @@ BOOTSTRAP_SEED = 0
 
 def _read_predictions(paths: list[Path]) -> pl.DataFrame:
     """Every file's required columns (and the optional mode columns, null where a file lacks them)."""
-    frames = []
-    cols = tuple(c for c in schema.PREDICTIONS if c.name in PRED_REQUIRED)
-    opt = tuple(c for c in schema.PREDICTIONS_OPTIONAL if c.name in PRED_MODE_OPTIONAL)
-    for i, p in enumerate(paths):
-        df, _ = io.read_parquet(p, required=PRED_REQUIRED, what="predictions file")
-        have = set(df.columns)
-        if df.height == 0:
-            raise InputError(p, "predictions file has no rows")
-        io.refuse_non_finite(df, p, [c.name for c in cols + opt], ident=(*KEYS, schema.MODEL, schema.STEP))
-        df = schema.conform(df.with_columns([pl.lit(None, dtype=c.dtype).alias(c.name) for c in opt
-                                             if c.name not in have]), cols + opt)
-        frames.append(df.with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE)))
+    frames = [read_scored(p, PRED_REQUIRED, PRED_MODE_OPTIONAL).with_columns(pl.lit(i, dtype=pl.Int64).alias(_FILE))
+              for i, p in enumerate(paths)]
     return pl.concat(frames)
 
 
@@ -284,28 +260,15 @@ def resolve_protocol(protocol: str | None, meta: dict, windows: Path) -> str:
     return protocol
 
 
-def _time_caps(pred_paths: list[Path]) -> dict[str, dict]:
-    """{model: the ``time_cap`` record its run left} for the models whose training the wall-clock cap ended
-    (``pipeline.train``; carried in the predictions' metadata by ``predict``)."""
-    out = {}
-    for p in pred_paths:
-        meta = io.read_meta(p)
-        src = meta.get("source")
-        cap = src.get("time_cap") if isinstance(src, dict) else None
-        if cap and meta.get("model"):
-            out[str(meta["model"])] = cap
-    return out
-
-
 def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | None = None) -> dict:
     """Metrics report (a dict, not yet rounded) of the predictions files against ``windows``."""
-    from xtrack.pipeline.windows import load_windows
+    from xtrack.pipeline.windows import load_windows, read_windows_meta
 
     pred_paths = [Path(p) for p in pred_paths]
     windows = Path(windows)
     if not pred_paths:
         raise InputError(None, "no predictions files given")
-    protocol = resolve_protocol(protocol, io.read_meta(windows), windows)
+    protocol = resolve_protocol(protocol, read_windows_meta(windows), windows)
     preds = _read_predictions(pred_paths)
     batch, index, meta = load_windows(windows, None)
     dt_s = float(meta.get("dt_s", batch.dt_s))
@@ -365,7 +328,7 @@ def compute(pred_paths: list[str | Path], windows: str | Path, protocol: str | N
         window_sets[name] = rows
     for m in models:
         m.update(_intervals(values, window_sets, BOOTSTRAP_SEED)[m["model"]])
-    caps = _time_caps(pred_paths)
+    caps = time_caps(pred_paths)
     for m in models:
         if m["model"] in caps:
             m["time_cap"] = caps[m["model"]]
@@ -391,25 +354,11 @@ def evaluate(pred_paths: list[str | Path], windows: str | Path, out: str | Path,
     ``out`` must be absent, empty or an earlier report (its ``io.MANIFEST`` says so); only the report's own
     files are replaced, each atomically, and nothing else in the directory is touched."""
     out = Path(out)
-    io.check_output(out, STAGE, "report directory", kind="dir", files=REPORT_FILES,
-                    inputs=[*map(Path, pred_paths), Path(windows)])
+    check_report_output(out, inputs=[*map(Path, pred_paths), Path(windows)])
     report = _round(compute(pred_paths, windows, protocol))
     n = max((m["n_windows"] for m in report["models"]), default=0)
     if n < FEW_WINDOWS:
         print(f"warning: {windows}: the report scores {n} window(s); with fewer than {FEW_WINDOWS} its figures "
               "are mostly noise (see the intervals of Table D); `xtrack crossval` scores every window once",
               file=sys.stderr)
-    md = render_markdown(report)
-    with io.manifest_first(out, STAGE, REPORT_FILES):  # a failure before the first file: no folder left
-        with io.atomic_path(out / METRICS_JSON) as tmp:
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
-        with io.atomic_path(out / METRICS_MD) as tmp:
-            tmp.write_text(md)
-        with io.atomic_path(out / PLOT) as tmp:
-            plot_rmse(report, tmp)
-        if any(m.get("reliability") for m in report["models"]):
-            with io.atomic_path(out / RELIABILITY_PLOT) as tmp:
-                plot_reliability(report, tmp)
-        else:  # no model gives probabilities: an earlier report's diagram (ours, per the manifest) is stale
-            (out / RELIABILITY_PLOT).unlink(missing_ok=True)
-    return report, md
+    return report, write_report(report, out)

@@ -10,9 +10,9 @@ through the artifact's own module (``load_windows``, ``read_attention``, ``load_
 accesses and do not count.
 
 :data:`EXPECTED` states the map as it is; ``test_the_map_is_as_stated`` keeps the statement honest (a new
-writer or reader fails it until stated here). The one-writer / one-reader tests are ``xfail`` (strict)
-for the artifacts that still have several, with the modules the issue wants moved in the reason: the gap is
-measured, not hidden, and a fix has to remove the mark.
+writer or reader fails it until stated here). The one-writer / one-reader tests hold for every artifact;
+an artifact that gains a second writer or reader is either moved back into its module or stated in
+:data:`GAPS` (a strict ``xfail`` naming what should move): the gap is measured, not hidden.
 """
 
 from __future__ import annotations
@@ -20,8 +20,12 @@ from __future__ import annotations
 import ast
 import re
 
+import polars as pl
 import pytest
 from test_layers import MODULES, REPO
+
+from xtrack.pipeline import io, predictions, report, schema
+from xtrack.pipeline.errors import InputError
 
 READS = {"read_parquet", "scan_parquet", "read_meta", "read_bytes", "load", "loads"}
 WRITES = {"write_parquet", "ParquetStreamWriter", "save", "atomic_path"}
@@ -36,28 +40,15 @@ PATTERNS = {
 OTHER_INPUTS = r"derived|scenarios|tracks|CONFIG_FILE|train_config|stamp"
 #: artifact -> (writer modules, reader modules), as the code stands
 EXPECTED: dict[str, tuple[set[str], set[str]]] = {
-    "windows": ({"xtrack.pipeline.window", "xtrack.orchestrate.crossval"},
-                {"xtrack.pipeline.windows", "xtrack.pipeline.evaluate", "xtrack.pipeline.train",
-                 "xtrack.orchestrate.crossval", "docs.brier_train_prior"}),
-    "predictions": ({"xtrack.pipeline.predict", "xtrack.orchestrate.crossval"},
-                    {"xtrack.pipeline.evaluate", "xtrack.viz.scene", "xtrack.cli.mcap_cmd",
-                     "xtrack.orchestrate.crossval", "docs.brier_train_prior", "docs.compare_runs"}),
+    "windows": ({"xtrack.pipeline.window"}, {"xtrack.pipeline.windows"}),
+    "predictions": ({"xtrack.pipeline.predictions"}, {"xtrack.pipeline.predictions"}),
     "attention": ({"xtrack.pipeline.attention"}, {"xtrack.pipeline.attention"}),
     "checkpoint": ({"xtrack.pipeline.checkpoint"}, {"xtrack.pipeline.checkpoint"}),
-    "report": ({"xtrack.pipeline.evaluate"}, {"docs.figures", "docs.results_tables"}),
+    "report": ({"xtrack.pipeline.report"}, {"xtrack.pipeline.report"}),
 }
-#: what the issue still wants moved, per artifact and direction
-GAPS = {
-    ("windows", "writers"): "crossval merges fold windows with its own write_parquet; the window module's "
-                            "writer should serve it",
-    ("windows", "readers"): "evaluate / train read the windows' metadata with io.read_meta, crossval and "
-                            "docs/brier_train_prior.py read the file themselves; pipeline.windows should be the reader",
-    ("predictions", "writers"): "crossval merges fold predictions with its own write_parquet",
-    ("predictions", "readers"): "evaluate, viz/scene, cli/mcap_cmd, crossval and docs scripts each read the file; "
-                                "one predictions module should own its reader",
-    ("report", "readers"): "docs/figures.py and docs/results_tables.py parse metrics.json themselves; the report "
-                           "module should offer the reader",
-}
+#: what the issue still wants moved, per artifact and direction (none now: every artifact has one writer and
+#: one reader module; a gap found later is stated here, as a strict xfail, until it is fixed)
+GAPS: dict[tuple[str, str], str] = {}
 
 
 def _sources() -> dict[str, object]:
@@ -112,3 +103,53 @@ def test_one_writer(artifact, i):
 @pytest.mark.parametrize(("artifact", "i"), list(_cases("readers")))
 def test_one_reader(artifact, i):
     assert len(SCAN[artifact][i]) == 1, sorted(SCAN[artifact][i])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Each artifact module's writer and reader agree (the windows' round trip: tests/test_window.py).
+def _predictions(track: int, model: str) -> pl.DataFrame:
+    """Two modes x three steps of one window, in the schema's columns."""
+    rows = [("r", track, 10, mode, (0.7, 0.3)[mode], step, 10 + step, 0.2 * step, float(step), 0.5, float(step),
+             float(mode), model) for mode in (0, 1) for step in (1, 2, 3)]
+    return schema.conform(pl.DataFrame(rows, schema=schema.names(schema.PREDICTIONS), orient="row"),
+                          schema.PREDICTIONS)
+
+
+def test_predictions_round_trip(tmp_path):
+    p, q = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    meta = {"stage": predictions.STAGE, "model": "m"}
+    predictions.check_predictions_output(p)
+    predictions.write_predictions(_predictions(1, "m"), p, meta)
+    back, seen = predictions.read_predictions([p])
+    assert back.equals(_predictions(1, "m")) and seen == {"m": p}
+    assert predictions.read_predictions_meta(p) == meta
+    scored = predictions.read_scored(p, schema.names(schema.PREDICTIONS), [schema.SCALE_X_LOCAL_M])
+    assert scored[schema.SCALE_X_LOCAL_M].null_count() == scored.height == 6  # absent optional column: null
+    predictions.write_predictions(_predictions(2, "m"), q, meta)
+    with pytest.raises(InputError, match="model 'm' also appears in") as e:
+        predictions.read_predictions([p, q])
+    assert str(q) in str(e.value)
+    both, _ = predictions.read_predictions([p, q], one_file_per_model=False)  # (export-mcap's reading)
+    assert both.height == 12
+    predictions.write_predictions(_predictions(3, "m").head(0), q, meta)
+    with pytest.raises(InputError, match="has no rows") as e:
+        predictions.read_scored(q, schema.names(schema.PREDICTIONS), [])
+    assert str(q) in str(e.value)
+    tracks = tmp_path / "t.parquet"
+    io.write_parquet(_predictions(1, "m"), tracks, {"stage": "ingest"})
+    with pytest.raises(InputError, match="an xtrack ingest artifact, not an xtrack predictions file"):
+        predictions.check_predictions_output(tracks)  # a predictions path holds only predictions
+
+
+def test_report_round_trip(tmp_path):
+    hs = [1, 2, 3, 4, 5]
+    rep = {"windows": {"file": "w.parquet", "hash": "0"}, "dt_s": 0.2, "horizons_s": hs, "same_window_set": True,
+           "models": [{"model": "cv", "n_windows": 3, "rmse": {f"{h}s": 0.5 * h for h in hs}}]}
+    out = tmp_path / "report"
+    report.check_report_output(out)
+    md = report.write_report(rep, out)
+    assert report.read_report(out / report.METRICS_JSON) == rep
+    assert (out / report.METRICS_MD).read_text() == md == report.render_markdown(rep)
+    assert sorted(p.name for p in out.iterdir()) == sorted([io.MANIFEST, report.METRICS_JSON, report.METRICS_MD,
+                                                            report.PLOT])
+    report.check_report_output(out)  # its own earlier report may be replaced

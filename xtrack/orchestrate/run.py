@@ -87,15 +87,16 @@ def _check_train(tc: TrainConfig, run_dir: Path) -> None:
 
 def _check_predict(pred: Path) -> None:
     from xtrack.pipeline.attention import STAGE
+    from xtrack.pipeline.predictions import check_predictions_output
 
-    io.check_output(pred, "predict", "predictions file")
+    check_predictions_output(pred)
     io.check_output(sidecar_path(pred), STAGE, "attention artifact")
 
 
 def check_evaluate(report: Path) -> None:
-    from xtrack.pipeline.evaluate import REPORT_FILES, STAGE
+    from xtrack.pipeline.report import check_report_output
 
-    io.check_output(report, STAGE, "report directory", kind="dir", files=REPORT_FILES)
+    check_report_output(report)
 
 
 #: a learned model trained with several seeds is reported once per seed as NAME@seedS
