@@ -8,13 +8,14 @@ Inputs (``inputs``): every vehicle's history relative to the **target's position
 codes feed it (nachiket92/conv-social-pooling ``utils.py`` ``getHistory``: ``vehTrack - refPos``; the same
 in Xiaoyu006/SATP-with-GNN ``stp_data_pre.py``):
 
-    "xy"    [x - x_target(t0), y - y_target(t0)] / POSITION_SCALE_M          (the references: x, y only)
+    "xy"    [x - x_target(t0), y - y_target(t0)] / position_scale_m          (the references: x, y only)
     "xyva"  the same plus speed and a_lon, standardised with the model's fitted ``traj_mean`` / ``traj_std``
             (MHA-LSTM's "+f" variant adds such motion features)
     "xy-ft" [x - x_target(t0), y - y_target(t0)] in feet, unscaled: exactly the references' input
 
-The references feed raw feet (hundreds at the far end of the grid); a fixed division (25 m along the road,
-4 m across) keeps the first layer out of saturation without fitting anything. Samples outside the mask are
+The references feed raw feet (hundreds at the far end of the grid); a fixed division (the config's
+``position_scale_m``, by default 25 m along the road, 4 m across) keeps the first layer out of saturation
+without fitting anything. Samples outside the mask are
 zero.
 
 Output (``output``): the references decode the future position relative to the target's t0 position with
@@ -39,6 +40,7 @@ linear layer (sigmas in feet too), so an untrained model stands still.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -49,8 +51,24 @@ from xtrack.model.constants import FT_M, GRID_CELLS, GRID_COLS, GRID_ROWS
 
 INPUTS = {"xy": 2, "xyva": 4, "xy-ft": 2}
 OUTPUTS = ("displacement", "cv", "feet")
-#: metres per unit of relative position input (along the road, across it)
-POSITION_SCALE_M = (25.0, 4.0)
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """The fields every learned baseline's config shares (CS-LSTM, Two-Channel, MHA-LSTM, STDAN, WSiP inherit
+    them; ``arch`` and any other default are redeclared there, a redeclared field keeps its place).
+
+    inputs / output: see the module docstring. position_scale_m: metres per unit of relative position input
+    (along the road, across it; not used by inputs "xy-ft", which are feet)."""
+
+    arch: str = ""
+    inputs: str = "xy"
+    output: str = "displacement"
+    position_scale_m: tuple[float, float] = (25.0, 4.0)
+
+    def __post_init__(self) -> None:
+        # JSON round trips give lists; keep the config hashable and comparable
+        object.__setattr__(self, "position_scale_m", tuple(float(v) for v in self.position_scale_m))
 
 
 def check_choice(name: str, value: str, allowed) -> None:
@@ -83,15 +101,16 @@ def repeat_decode(lstm: nn.LSTM, head: nn.Module, context: torch.Tensor, t_fut: 
 
 
 class BaselineModel(TrajectoryModel):
-    """Base of the three baselines: relative inputs and the fitted output parameterisation (buffers
-    ``out_mean`` / ``out_std`` (2,) m/s, saved in the state dict)."""
+    """Base of the baselines, built from a :class:`BaselineConfig`: relative inputs and the fitted output
+    parameterisation (buffers ``out_mean`` / ``out_std`` (2,) m/s, saved in the state dict)."""
 
-    def __init__(self, inputs: str, output: str) -> None:
+    def __init__(self, cfg: BaselineConfig) -> None:
         super().__init__()
+        inputs, output = cfg.inputs, cfg.output
         check_choice("inputs", inputs, INPUTS)
         check_choice("output", output, OUTPUTS)
         self.inputs, self.output = inputs, output
-        scale = (FT_M, FT_M) if inputs == "xy-ft" else POSITION_SCALE_M
+        scale = (FT_M, FT_M) if inputs == "xy-ft" else cfg.position_scale_m
         self.register_buffer("pos_scale", torch.tensor(scale), persistent=False)
         self.register_buffer("out_mean", torch.zeros(2))
         self.register_buffer("out_std", torch.ones(2))

@@ -69,7 +69,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import run_rnn
-from xtrack.model.baseline_parts import encode_grid, grid_image
+from xtrack.model.baseline_parts import BaselineConfig, encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_ROWS
 from xtrack.model.maneuver_parts import (  # noqa: F401 (re-exported: CS-LSTM's definitions)
@@ -86,10 +86,10 @@ ARCH = "cs-lstm"
 
 
 @dataclass(frozen=True)
-class CSLSTMConfig:
+class CSLSTMConfig(BaselineConfig):
     """Layer sizes follow the reference code's defaults.
 
-    inputs / output: see ``model.baseline_parts`` ("xy" | "xyva" | "xy-ft"; "displacement" | "cv" | "feet").
+    inputs / output / position_scale_m: see ``model.baseline_parts.BaselineConfig``.
     pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (reference: 5).
     pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
         (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start).
@@ -97,8 +97,6 @@ class CSLSTMConfig:
     """
 
     arch: str = ARCH
-    inputs: str = "xy"
-    output: str = "displacement"
     input_embedding: int = 32
     encoder_hidden: int = 64
     dyn_embedding: int = 32
@@ -145,7 +143,7 @@ class CSLSTM(ManeuverLSTMBaseline):
     see :meth:`model.maneuver_parts.ManeuverLSTMBaseline.forward`)."""
 
     def __init__(self, cfg: CSLSTMConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output, cfg.pretrain_epochs, cfg.pretrain_steps, cfg.brake_ratio)
+        super().__init__(cfg)
         self.cfg = cfg
         self.enc = LSTMEncoder(self.n_inputs, cfg.input_embedding, cfg.encoder_hidden)
         self.dyn_emb = nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding)

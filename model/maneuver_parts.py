@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import ModelOutput, Modes
-from xtrack.model.baseline_parts import BaselineModel, repeat_decode
+from xtrack.model.baseline_parts import BaselineConfig, BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.masking import masked_mean
 
@@ -76,16 +76,16 @@ class ManeuverBaseline(BaselineModel):
     """Base of the maneuver-conditioned baselines. A subclass decodes ``raw`` (B, M, T_f, 5) for the
     maneuver one-hots it is given and calls :meth:`maneuver_output`; the loss and the schedule are here.
 
-    pretrain_epochs: epochs of MSE before NLL (the driver calls :meth:`set_epoch`); pretrain_steps: the
-    switch in training ``loss`` calls if it never does (a buffer, saved in checkpoints). ce_in_pretrain:
+    From the config (a :class:`BaselineConfig` with these fields too): pretrain_epochs: epochs of MSE before
+    NLL (the driver calls :meth:`set_epoch`); pretrain_steps: the switch in training ``loss`` calls if it
+    never does (a buffer, saved in checkpoints); brake_ratio (:func:`lon_maneuver`). ce_in_pretrain:
     the maneuver cross-entropy is also trained during the MSE phase (STDAN) or only with the NLL (CS-LSTM).
     """
 
-    def __init__(self, inputs: str, output: str, pretrain_epochs: int, pretrain_steps: int, brake_ratio: float,
-                 ce_in_pretrain: bool = False) -> None:
-        super().__init__(inputs, output)
-        self.pretrain_epochs, self.pretrain_steps = pretrain_epochs, pretrain_steps
-        self.brake_ratio, self.ce_in_pretrain = brake_ratio, ce_in_pretrain
+    def __init__(self, cfg: BaselineConfig, ce_in_pretrain: bool = False) -> None:
+        super().__init__(cfg)
+        self.pretrain_epochs, self.pretrain_steps = cfg.pretrain_epochs, cfg.pretrain_steps
+        self.brake_ratio, self.ce_in_pretrain = cfg.brake_ratio, ce_in_pretrain
         self._epoch: int | None = None
 
     def _register_schedule(self) -> None:

@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import ModelOutput
-from xtrack.model.baseline_parts import BaselineModel, encode_grid, repeat_decode
+from xtrack.model.baseline_parts import BaselineConfig, BaselineModel, encode_grid, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.cs_lstm import LSTMEncoder
 from xtrack.model.masking import masked_mean
@@ -59,13 +59,11 @@ ARCH = "mha-lstm"
 
 
 @dataclass(frozen=True)
-class MHALSTMConfig:
-    """inputs / output: see ``model.baseline_parts``; heads x head_dim: attention; multimodal: one
-    trajectory per head (the paper) or a single one."""
+class MHALSTMConfig(BaselineConfig):
+    """inputs / output / position_scale_m: see ``model.baseline_parts.BaselineConfig``; heads x head_dim:
+    attention; multimodal: one trajectory per head (the paper) or a single one."""
 
     arch: str = ARCH
-    inputs: str = "xy"
-    output: str = "displacement"
     input_embedding: int = 32
     encoder_hidden: int = 64
     heads: int = 4
@@ -89,7 +87,7 @@ class MHALSTM(BaselineModel):
     (B, M, T_f, 2), ``mode_prob`` (B, M), ``mode_logit`` (B, M); M = heads (multimodal) or 1)."""
 
     def __init__(self, cfg: MHALSTMConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output)
+        super().__init__(cfg)
         self.cfg = cfg
         H, d, C = cfg.heads, cfg.head_dim, cfg.encoder_hidden
         self.enc = LSTMEncoder(self.n_inputs, cfg.input_embedding, C)

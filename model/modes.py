@@ -16,11 +16,11 @@ exactly its single-mode preset.
 Two kinds of modes (``MODE_KINDS``):
 * ``"free"``: K learned modes. Objective: winner-takes-all regression plus mode classification (MTP /
   MultiPath-style): the mode closest to the truth under the model's own per-window loss is the winner; it
-  takes weight 1 - ``WTA_EPS`` of the model's loss, the other modes share ``WTA_EPS`` (the relaxed WTA of
+  takes weight 1 - ``mode_wta_eps`` of the model's loss, the other modes share ``mode_wta_eps`` (the relaxed WTA of
   Rupprecht et al. 2017: a mode that never wins still moves with the data instead of dying); the
   probabilities are trained by cross-entropy towards the winner, so mode k's probability estimates "mode k
   is the closest". The most likely mode (argmax of the detached probabilities) also takes a share
-  ``TOP_MODE_WEIGHT`` of the regression weight (the winner-takes-all weights are scaled by 1 - that share):
+  ``mode_top_weight`` of the regression weight (the winner-takes-all weights are scaled by 1 - that share):
   with winner-takes-all alone every mode specialises and the most likely one, the prediction a single-mode
   reader uses, was 10-14 % worse in FDE than the single-mode model on the simulated validation and test
   windows; this pulls the mode the model would report first towards the truth on every window. Chosen
@@ -36,13 +36,15 @@ Two kinds of modes (``MODE_KINDS``):
 Scales: a per-step, per-axis Laplace scale b (m, local frame) of every mode, trained by the Laplace
 negative log-likelihood of the truth under the winning (free) or true (maneuver) mode, with the mode's
 mean and the decoder states detached: the scales describe the means, they never move them.
-Total loss = regression + ``NLL_WEIGHT`` x Laplace NLL + ``CLS_WEIGHT`` x cross-entropy.
+Total loss = regression + ``mode_nll_weight`` x Laplace NLL + ``mode_cls_weight`` x cross-entropy. Every
+hyper-parameter named here is a field of :class:`ModeConfig`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -57,22 +59,37 @@ MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 #: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
 MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
                                                      for brake in (False, True))
-#: braking (CS-LSTM's longitudinal label): mean future speed below this share of the speed at t0
-BRAKE_RATIO = 0.8
-#: relaxed winner-takes-all: the share of the regression weight the non-winning modes get together
-WTA_EPS = 0.05
-#: share of the regression weight the most likely free mode takes on every window (module docstring). Chosen
-#: on the simulated validation split (seeds 11+12, 654 windows) from {0, 0.25, 0.5}: 0.25 and 0.5 both brought
-#: the most likely mode's FDE to the single-mode model's; 0.25 kept minFDE_6 lower (0.94 vs 1.18 m)
-TOP_MODE_WEIGHT = 0.25
-NLL_WEIGHT = 0.1
-CLS_WEIGHT = 0.5
-#: std of the initial weights of a K-mode control head: a head of zeros would give K identical modes
-#: that receive identical gradients forever (no winner-takes-all split could ever start); this small
-#: spread breaks the tie while every mode still starts within centimetres of constant velocity
-MODE_HEAD_INIT_STD = 1e-3
-#: floor of the Laplace scale, m (an exact fit must not send the NLL to -inf)
-MIN_SCALE_M = 0.02
+@dataclass(frozen=True)
+class ModeConfig:
+    """The multi-modal fields of a kinematic model's config: ``xnet.XNetConfig`` and ``xtrack_ctx.CtxConfig``
+    inherit them, so each default is stated here once and every checkpoint carries the values it was
+    trained with (a checkpoint written before a field existed loads with its default: today's behaviour).
+    ``arch`` is the subclass's (redeclared there; it stays the first field).
+
+    modes / mode_kind: 1 = single-mode (no ``ModeHead``: the fields below change nothing); K > 1 = K modes
+    of kind "free" | "maneuver". brake_ratio: braking (CS-LSTM's longitudinal label) when the mean future
+    speed is below this share of the speed at t0. mode_wta_eps: relaxed winner-takes-all, the share of the
+    regression weight the non-winning modes get together. mode_top_weight: the share of the regression
+    weight the most likely free mode takes on every window (module docstring; chosen on the simulated
+    validation split, seeds 11+12, 654 windows, from {0, 0.25, 0.5}: 0.25 and 0.5 both brought the most
+    likely mode's FDE to the single-mode model's; 0.25 kept minFDE_6 lower, 0.94 vs 1.18 m).
+    mode_nll_weight / mode_cls_weight: weights of the Laplace NLL and the cross-entropy in the total loss.
+    mode_head_init_std: std of the initial weights of a K-mode control head (a head of zeros would give K
+    identical modes that receive identical gradients forever, so no winner-takes-all split could ever
+    start; this small spread breaks the tie while every mode still starts within centimetres of constant
+    velocity). mode_min_scale_m: floor of the Laplace scale, m (an exact fit must not send the NLL to -inf).
+    """
+
+    arch: str = ""
+    modes: int = 1
+    mode_kind: str = "free"
+    brake_ratio: float = 0.8
+    mode_wta_eps: float = 0.05
+    mode_top_weight: float = 0.25
+    mode_nll_weight: float = 0.1
+    mode_cls_weight: float = 0.5
+    mode_head_init_std: float = 1e-3
+    mode_min_scale_m: float = 0.02
 
 
 def check_modes(modes: int, kind: str) -> None:
@@ -86,7 +103,7 @@ def check_modes(modes: int, kind: str) -> None:
                          f"brake/hold), not {modes}")
 
 
-def braking_label(batch: WindowBatch, ratio: float = BRAKE_RATIO) -> torch.Tensor:
+def braking_label(batch: WindowBatch, ratio: float = ModeConfig.brake_ratio) -> torch.Tensor:
     """(B,) bool: the target brakes (mean future speed < ratio x speed at t0). A target standing still at t0
     (speed <= 0.1 m/s) does not: the ratio is undefined there."""
     v0 = batch.init_state[:, 2]
@@ -106,10 +123,11 @@ class ModeHead(nn.Module):
     "braking_logits" (B, 2) for maneuver modes; the model returns them in ``ModelOutput.extra``);
     log_prob(logits) -> (B, K); scale(dec (B, T_f, D)) -> (B, K, T_f, 2) m."""
 
-    def __init__(self, ctx_size: int, decoder_size: int, modes: int, kind: str):
+    def __init__(self, ctx_size: int, decoder_size: int, cfg: ModeConfig):
         super().__init__()
+        modes, kind = cfg.modes, cfg.mode_kind
         check_modes(modes, kind)
-        self.modes, self.kind = modes, kind
+        self.cfg, self.modes, self.kind = cfg, modes, kind
         self.scale_head = nn.Sequential(nn.Linear(decoder_size, 64), nn.GELU(), nn.Linear(64, 2 * modes))
         nn.init.zeros_(self.scale_head[2].weight)
         nn.init.constant_(self.scale_head[2].bias, math.log(math.e - 1.0))  # softplus -> 1 m at the start
@@ -126,10 +144,9 @@ class ModeHead(nn.Module):
             self.register_buffer("mode_lateral", torch.tensor(lat, dtype=torch.int64), persistent=False)
             self.register_buffer("mode_braking", torch.tensor(brake, dtype=torch.bool), persistent=False)
 
-    @staticmethod
-    def init_control_head(head: nn.Linear) -> None:
-        """Initialise a K-mode control head (``MODE_HEAD_INIT_STD``, zero bias)."""
-        nn.init.normal_(head.weight, std=MODE_HEAD_INIT_STD)
+    def init_control_head(self, head: nn.Linear) -> None:
+        """Initialise a K-mode control head (``mode_head_init_std``, zero bias)."""
+        nn.init.normal_(head.weight, std=self.cfg.mode_head_init_std)
         nn.init.zeros_(head.bias)
 
     def forward(self, ctx: torch.Tensor, batch: WindowBatch,
@@ -154,7 +171,7 @@ class ModeHead(nn.Module):
 
     def loss(self, out: ModelOutput, batch: WindowBatch,
              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> tuple[torch.Tensor, dict]:
-        return mode_loss(out.modes, out.extra, batch, self.kind, window_loss)
+        return mode_loss(out.modes, out.extra, batch, self.kind, window_loss, self.cfg)
 
     def logits(self, ctx: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.kind == "free":
@@ -172,28 +189,30 @@ class ModeHead(nn.Module):
         """(B, T_f, D) decoder states (detached: the NLL trains the scales only) -> (B, K, T_f, 2) m."""
         B, T = dec.shape[:2]
         raw = self.scale_head(dec.detach()).view(B, T, self.modes, 2).transpose(1, 2)
-        return F.softplus(raw) + MIN_SCALE_M
+        return F.softplus(raw) + self.cfg.mode_min_scale_m
 
 
 def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch, kind: str,
-              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], cfg: ModeConfig = ModeConfig(),
               ) -> tuple[torch.Tensor, dict[str, float]]:
     """The multi-modal objective (module docstring). logits: ``ModeHead.logits``. window_loss(xy (B, K, T_f, 2), controls (B, K, T_f, 2))
-    -> (B, K): the model's own single-mode loss per window and mode."""
+    -> (B, K): the model's own single-mode loss per window and mode. cfg: the model's config (its loss
+    weights and ``brake_ratio``; the mode kind is ``kind``)."""
     B, K = modes.prob.shape
     b = torch.arange(B, device=modes.xy.device)
     dist = window_loss(modes.xy, modes.controls)  # (B, K)
     if kind == "free":
         win = dist.detach().argmin(1)
-        w = torch.full_like(dist, WTA_EPS / max(K - 1, 1))
-        w[b, win] = 1.0 - WTA_EPS if K > 1 else 1.0
+        eps, top_w = cfg.mode_wta_eps, cfg.mode_top_weight
+        w = torch.full_like(dist, eps / max(K - 1, 1))
+        w[b, win] = 1.0 - eps if K > 1 else 1.0
         top = logits["mode_logits"].detach().argmax(1)
-        w = (1.0 - TOP_MODE_WEIGHT) * w
-        w[b, top] += TOP_MODE_WEIGHT
+        w = (1.0 - top_w) * w
+        w[b, top] += top_w
         reg = (w * dist).sum(1).mean()
         cls = F.cross_entropy(logits["mode_logits"], win)
     else:
-        brake = braking_label(batch)
+        brake = braking_label(batch, cfg.brake_ratio)
         win = batch.maneuver * 2 + brake.long()  # index into MANEUVER_MODES
         reg = dist[b, win].mean()
         cls = (F.cross_entropy(logits["lateral_logits"], batch.maneuver)
@@ -201,7 +220,7 @@ def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch,
     scale = modes.scale[b, win]  # (B, T_f, 2)
     err = (batch.fut_xy - modes.xy[b, win].detach()).abs()
     nll = masked_mean(torch.log(2.0 * scale) + err / scale, batch.fut_mask)
-    total = reg + NLL_WEIGHT * nll + CLS_WEIGHT * cls
+    total = reg + cfg.mode_nll_weight * nll + cfg.mode_cls_weight * cls
     parts = {"reg": float(reg.detach()), "nll": float(nll.detach()), "cls": float(cls.detach()),
              "loss": float(total.detach())}
     return total, parts

@@ -67,7 +67,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import ModelOutput, run_rnn
-from xtrack.model.baseline_parts import check_choice, encode_grid
+from xtrack.model.baseline_parts import BaselineConfig, check_choice, encode_grid
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import T_FUT, T_HIST
 from xtrack.model.maneuver_parts import N_LAT, N_LON, ManeuverBaseline
@@ -78,9 +78,9 @@ INTENTIONS = ("predicted", "maneuver")
 
 
 @dataclass(frozen=True)
-class STDANConfig:
-    """Sizes follow the released ``config.py``. inputs / output: see ``model.baseline_parts``.
-    heads x head_dim: both attentions. use_spatial: also add the spatial attention's output to the fused
+class STDANConfig(BaselineConfig):
+    """Sizes follow the released ``config.py``. inputs / output / position_scale_m: see
+    ``model.baseline_parts.BaselineConfig``. heads x head_dim: both attentions. use_spatial: also add the spatial attention's output to the fused
     sum (released: False). intention: "predicted" (one trajectory decoded with the predicted maneuver;
     released) | "maneuver" (the six maneuvers; trained on the true one). pretrain_epochs: MSE epochs
     before NLL (``pre_epoch``); pretrain_steps: the fallback switch in training steps
@@ -90,7 +90,6 @@ class STDANConfig:
 
     arch: str = ARCH
     inputs: str = "xyva"
-    output: str = "displacement"
     input_embedding: int = 32
     encoder_hidden: int = 64
     heads: int = 4
@@ -134,8 +133,7 @@ class STDAN(ManeuverBaseline):
     ``intention="maneuver"``, extra: ``model.maneuver_parts.ManeuverBaseline.maneuver_output``)."""
 
     def __init__(self, cfg: STDANConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output, cfg.pretrain_epochs, cfg.pretrain_steps, cfg.brake_ratio,
-                         ce_in_pretrain=True)
+        super().__init__(cfg, ce_in_pretrain=True)
         check_choice("intention", cfg.intention, INTENTIONS)
         self.cfg = cfg
         C, HD = cfg.encoder_hidden, cfg.heads * cfg.head_dim

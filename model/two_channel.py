@@ -45,7 +45,7 @@ from torch import nn
 from torch_geometric.nn import GATConv
 
 from xtrack.model.base import ModelOutput, run_rnn
-from xtrack.model.baseline_parts import BaselineModel, repeat_decode
+from xtrack.model.baseline_parts import BaselineConfig, BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
 from xtrack.model.masking import masked_mean
 from xtrack.model.recipe import TrainRecipe
@@ -54,13 +54,12 @@ ARCH = "two-channel"
 
 
 @dataclass(frozen=True)
-class TwoChannelConfig:
-    """Sizes follow the reference's ``train.py`` (single target). inputs / output: see
-    ``model.baseline_parts``. loss_weight_lon / _lat: weights of the squared longitudinal / lateral error."""
+class TwoChannelConfig(BaselineConfig):
+    """Sizes follow the reference's ``train.py`` (single target). inputs / output / position_scale_m: see
+    ``model.baseline_parts.BaselineConfig``. loss_weight_lon / _lat: weights of the squared longitudinal /
+    lateral error."""
 
     arch: str = ARCH
-    inputs: str = "xy"
-    output: str = "displacement"
     input_embedding: int = 16
     encoder_hidden: int = 32
     dyn_embedding: int = 32
@@ -111,7 +110,7 @@ class TwoChannel(BaselineModel):
     """forward(batch) -> ModelOutput(xy (B, T_f, 2) m, attention [(B, S, 3)] * 2)."""
 
     def __init__(self, cfg: TwoChannelConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output)
+        super().__init__(cfg)
         self.cfg = cfg
         self.ip_emb = nn.Linear(self.n_inputs, cfg.input_embedding)
         self.enc = nn.GRU(cfg.input_embedding, cfg.encoder_hidden, batch_first=True)

@@ -56,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.baseline_parts import encode_grid, grid_image
+from xtrack.model.baseline_parts import BaselineConfig, encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_COLS, GRID_ROWS
 from xtrack.model.cs_lstm import LSTMEncoder
@@ -69,13 +69,11 @@ CENTRE = (GRID_ROWS // 2, GRID_COLS // 2)
 
 
 @dataclass(frozen=True)
-class WSiPConfig:
-    """Sizes follow the public ``train.py``. inputs / output: see ``model.baseline_parts``. mlp_ratio: the
-    WaveBlock MLP's hidden width / C. pretrain_epochs / pretrain_steps / brake_ratio: as CS-LSTM's."""
+class WSiPConfig(BaselineConfig):
+    """Sizes follow the public ``train.py``. inputs / output / position_scale_m: see
+    ``model.baseline_parts.BaselineConfig``. mlp_ratio: the WaveBlock MLP's hidden width / C. pretrain_epochs / pretrain_steps / brake_ratio: as CS-LSTM's."""
 
     arch: str = ARCH
-    inputs: str = "xy"
-    output: str = "displacement"
     input_embedding: int = 32
     encoder_hidden: int = 64
     dyn_embedding: int = 32
@@ -144,7 +142,7 @@ class WSiP(ManeuverLSTMBaseline):
     forward / loss / modes as CS-LSTM's (:class:`model.maneuver_parts.ManeuverLSTMBaseline`)."""
 
     def __init__(self, cfg: WSiPConfig) -> None:
-        super().__init__(cfg.inputs, cfg.output, cfg.pretrain_epochs, cfg.pretrain_steps, cfg.brake_ratio)
+        super().__init__(cfg)
         self.cfg = cfg
         self.enc = LSTMEncoder(self.n_inputs, cfg.input_embedding, cfg.encoder_hidden)
         self.dyn_emb = nn.Linear(cfg.encoder_hidden, cfg.dyn_embedding)

@@ -50,7 +50,7 @@ from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
 from xtrack.model.kinematic import KinematicLayer, rollout
 from xtrack.model.masking import masked_mean
-from xtrack.model.modes import ModeHead, check_modes
+from xtrack.model.modes import ModeConfig, ModeHead, check_modes
 from xtrack.model.slstm import FORGET_GATES, SLSTM
 
 RNN_KINDS = ("slstm", "lstm")
@@ -59,7 +59,7 @@ XY_OUTPUTS = ("abs", "delta")
 
 
 @dataclass(frozen=True)
-class XNetConfig:
+class XNetConfig(ModeConfig):
     """Every hyper-parameter of X-TRACK / X-TRAJ. Round-trips through ``dataclasses.asdict`` / ``XNetConfig(**d)``.
 
     encoder / decoder: "slstm" | "lstm".  kinematic: X-TRACK (controls + kinematic layer) vs X-TRAJ (xy).
@@ -68,8 +68,9 @@ class XNetConfig:
     slstm_heads / forget_gate: sLSTM block-diagonal heads and forget-gate kind ("sigmoid" | "exp").
     beta_x, beta_y, alpha_dyn: loss weights.  output_activation: LeakyReLU after the output layer.
     xy_output: X-TRAJ output read as "abs" positions or per-step "delta" displacements.
-    modes / mode_kind: 1 = single-mode (the paper); K > 1 = K modes of kind "free" | "maneuver"
-    (``model.modes``; X-TRACK only: every mode goes through the kinematic layer).
+    modes / mode_kind and the multi-modal objective's fields (inherited, ``model.modes.ModeConfig``): 1 =
+    single-mode (the paper); K > 1 = K modes of kind "free" | "maneuver" (X-TRACK only: every mode goes
+    through the kinematic layer).
     """
 
     arch: str = "xnet"
@@ -91,8 +92,6 @@ class XNetConfig:
     output_activation: bool = False
     xy_output: str = "delta"
     negative_slope: float = 0.1
-    modes: int = 1
-    mode_kind: str = "free"
 
     def __post_init__(self) -> None:
         if self.arch != "xnet":
@@ -157,7 +156,7 @@ class XNet(TrajectoryModel):
         self.interaction = StarGAT(cfg.encoder_size, cfg.gat_channels, cfg.gat_heads, cfg.interaction_size,
                                    cfg.negative_slope)
         ctx_size = cfg.encoder_size + cfg.interaction_size
-        self.mode_head = ModeHead(ctx_size, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
+        self.mode_head = ModeHead(ctx_size, cfg.decoder_size, cfg) if cfg.modes > 1 else None
         self.decoder = _rnn(cfg.decoder, ctx_size, cfg.decoder_size, cfg)
         self.head = nn.Linear(cfg.decoder_size, 2 * cfg.modes)  # 2 outputs per mode
         self.kinematic = KinematicLayer() if cfg.kinematic else None

@@ -9,8 +9,8 @@ Shapes: B windows, S = 9 slots (0 = target), T_h history steps, T_f future steps
 H encoder width, K attention heads.
 
 Per slot and history step, in the window's local frame (x along the road, y to the right of travel),
-each feature divided by a fixed scale (``FEATURE_SCALES``; fixed, not fitted, so a model pretrained on one
-data set reads another one's inputs on the same scale):
+each feature divided by a fixed scale (``CtxConfig.feature_scales``, by default the divisors below; fixed,
+not fitted, so a model pretrained on one data set reads another one's inputs on the same scale):
 
     0  x - x_target(t0)            longitudinal position relative to the target at t0       / 25 m
     1  y - y_target(t0)            lateral position relative to the target at t0             / 4 m
@@ -61,26 +61,26 @@ from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
 from xtrack.model.masking import last_step, masked_mean
-from xtrack.model.modes import ModeHead, check_modes
+from xtrack.model.modes import ModeConfig, ModeHead, check_modes
 from xtrack.model.recipe import TrainRecipe
 from xtrack.model.slstm import SLSTM
 
 ARCH = "x-track-ctx"
 N_FEATURES = 15
-#: fixed divisors of the 15 input features (see the module docstring)
-FEATURE_SCALES = (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0)
 EDGE_FEATURES = (2, 3, 6, 7)
 INTERACTIONS = ("attention", "gat", "none")
 ENCODERS = ("lstm", "slstm")
 
 
 @dataclass(frozen=True)
-class CtxConfig:
+class CtxConfig(ModeConfig):
     """Every hyper-parameter of X-TRACK-ctx. embed / encoder / decoder sizes; heads: attention heads;
     interaction_layers: stacked target-query attention layers; dropout on the context; control_scales:
     (a_lon m/s^2, yaw rate rad/s) per unit of head output; fde_weight, alpha_dyn: loss weights
-    (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth. modes / mode_kind:
-    1 = single-mode; K > 1 = K modes of kind "free" | "maneuver" (``model.modes``)."""
+    (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth. feature_scales: the
+    fixed divisors of the 15 input features (module docstring). modes / mode_kind and the multi-modal
+    objective's fields (inherited, ``model.modes.ModeConfig``): 1 = single-mode; K > 1 = K modes of kind
+    "free" | "maneuver"."""
 
     arch: str = ARCH
     encoder: str = "lstm"
@@ -95,8 +95,7 @@ class CtxConfig:
     fde_weight: float = 0.5
     alpha_dyn: float = 0.0
     smooth_m: float = 0.1
-    modes: int = 1
-    mode_kind: str = "free"
+    feature_scales: tuple[float, ...] = (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0)
 
     def __post_init__(self) -> None:
         if self.arch != ARCH:
@@ -108,8 +107,11 @@ class CtxConfig:
             raise ValueError(f"interaction {self.interaction!r}: expected one of {INTERACTIONS}")
         if self.encoder_size % self.heads:
             raise ValueError(f"encoder_size {self.encoder_size} not divisible by heads {self.heads}")
+        if len(self.feature_scales) != N_FEATURES:
+            raise ValueError(f"feature_scales: {len(self.feature_scales)} values for {N_FEATURES} features")
         # JSON round trips give lists; keep the config hashable and comparable
-        object.__setattr__(self, "control_scales", tuple(float(v) for v in self.control_scales))
+        for name in ("control_scales", "feature_scales"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
 
 _CTX = CtxConfig()
@@ -145,8 +147,9 @@ RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
 RECIPES["x-track-ctx-mm"] = RECIPES["x-track-ctx-man"] = RECIPES["x-track-ctx"]
 
 
-def context_features(batch: WindowBatch) -> torch.Tensor:
-    """(B, S, T_h, 15) scaled input features (module docstring), zero where ``hist_mask`` is False."""
+def context_features(batch: WindowBatch, scales: tuple[float, ...] = CtxConfig.feature_scales) -> torch.Tensor:
+    """(B, S, T_h, 15) input features (module docstring) divided by ``scales`` (15,), zero where
+    ``hist_mask`` is False."""
     traj = batch.hist_traj  # (B, S, T_h, 4): x, y, v, a_lon
     m = batch.hist_mask[..., None].to(traj.dtype)  # (B, S, T_h, 1)
     xy = traj[..., :2]
@@ -158,7 +161,7 @@ def context_features(batch: WindowBatch) -> torch.Tensor:
         batch.hist_kin[..., 1:], batch.hist_lane_offset[..., None] * known, known,
         batch.slot_size[:, :, None, :].expand(-1, -1, traj.shape[2], -1), m,
     ], -1)
-    return feats / feats.new_tensor(FEATURE_SCALES) * m
+    return feats / feats.new_tensor(scales) * m
 
 
 class _TargetAttention(nn.Module):
@@ -255,7 +258,7 @@ class XTrackCtx(TrajectoryModel):
         self.gat = _StarGATEdges(H, cfg.heads, len(EDGE_FEATURES)) if cfg.interaction == "gat" else None
         self.drop = nn.Dropout(cfg.dropout)
         ctx = H + (H if n_layers or self.gat is not None else 0)
-        self.mode_head = ModeHead(ctx, cfg.decoder_size, cfg.modes, cfg.mode_kind) if cfg.modes > 1 else None
+        self.mode_head = ModeHead(ctx, cfg.decoder_size, cfg) if cfg.modes > 1 else None
         self.decoder = nn.LSTM(ctx, cfg.decoder_size, batch_first=True)
         self.head = nn.Linear(cfg.decoder_size, 2 * cfg.modes)  # (a_lon, yaw rate) per mode
         nn.init.zeros_(self.head.weight)  # residual controls: untrained = zero controls = constant velocity
@@ -268,7 +271,7 @@ class XTrackCtx(TrajectoryModel):
     def encode(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """(slot encodings (B, S, H), features (B, S, T_h, F)); slots without data encode to 0."""
         B, S, T_h = batch.hist_mask.shape
-        feats = context_features(batch)
+        feats = context_features(batch, self.cfg.feature_scales)
         present = batch.hist_mask.any(-1)  # (B, S)
         rows = present.reshape(B * S).nonzero().squeeze(1)
         # time-major from the narrow features on (N_FEATURES columns are cheap to transpose); the slot's

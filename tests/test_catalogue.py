@@ -8,6 +8,7 @@ shipped one and ``tests/data/checkpoint_d9c6c66/``) predict what they predicted.
 from __future__ import annotations
 
 import importlib
+import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -227,3 +228,54 @@ def test_init_from_a_run_of_the_old_alias_name_trains_todays_entry():
         assert cfg.model == "x-track" and ck is not None and info["init"] == str(OLD_CKPT)
     with pytest.raises(InputError, match="differs from the model of --init"):
         _init_source(TrainConfig(model="x-traj", init=str(OLD_CKPT)), {"model", "init"})
+
+
+#: the hyper-parameters that were module constants before they became config fields (model/modes.py,
+#: xtrack_ctx.FEATURE_SCALES, baseline_parts.POSITION_SCALE_M), with the values they had: a checkpoint written
+#: before then has no such key and means exactly these (a new default here would change what it predicts)
+FORMER_CONSTANTS = {
+    "brake_ratio": 0.8, "mode_wta_eps": 0.05, "mode_top_weight": 0.25, "mode_nll_weight": 0.1,
+    "mode_cls_weight": 0.5, "mode_head_init_std": 1e-3, "mode_min_scale_m": 0.02,
+    "feature_scales": (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0),
+    "position_scale_m": (25.0, 4.0),
+}
+
+
+@pytest.mark.parametrize("name", registry.preset_names())
+def test_a_config_without_the_former_constants_loads_with_their_values(name):
+    """Every preset's config without the fields that were module constants (as a checkpoint written before
+    them stores it) loads as the preset itself, those fields at the constants' values; a model built from
+    it computes to the bit what one built from the preset computes, with the same weights."""
+    from test_model_equivalence import fill_weights
+
+    cfg = registry.preset(name)
+    old = {k: v for k, v in asdict(cfg).items() if k not in FORMER_CONSTANTS}
+    loaded = registry.config_from_dict(old)
+    assert loaded == cfg
+    had = {k: getattr(loaded, k) for k in FORMER_CONSTANTS if hasattr(loaded, k)}
+    assert had == {k: FORMER_CONSTANTS[k] for k in had}
+    assert registry.config_from_dict(json.loads(json.dumps(asdict(cfg)))) == cfg  # JSON lists -> tuples
+    batch = synthetic_batch(6, seed=4)
+    models = []
+    for c in (cfg, loaded):
+        torch.manual_seed(0)
+        m = registry.build_model(c)
+        fill_weights(m)
+        m.fit_normalization(batch)
+        models.append(m)
+    a, b = (_predict(m, batch) for m in models)
+    assert torch.equal(a.xy, b.xy)
+
+
+@pytest.mark.parametrize("ckpt", ["shipped", "d9c6c66"])
+def test_old_checkpoints_carry_none_of_the_former_constants_and_load_their_values(ckpt):
+    """The shipped checkpoint and the one d9c6c66 wrote store no such field; loaded, their configs hold the
+    constants' values (so the predictions compared above are the constants' predictions)."""
+    from xtrack.pipeline.checkpoint import load_checkpoint
+
+    path = resolve(registry.PRETRAINED).checkpoint if ckpt == "shipped" else OLD_CKPT
+    d = load_checkpoint(path)["config"]
+    assert not set(d) & set(FORMER_CONSTANTS)
+    cfg = registry.config_from_dict(dict(d))
+    had = {k: getattr(cfg, k) for k in FORMER_CONSTANTS if hasattr(cfg, k)}
+    assert had and had == {k: FORMER_CONSTANTS[k] for k in had}

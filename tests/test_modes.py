@@ -12,7 +12,7 @@ from xtrack.model.base import Modes
 from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, YAW_RATE_MAX_RPS
 from xtrack.model.kinematic import rollout
 from xtrack.model.metrics import EvalInputs, feasibility_flags, per_window_values, reliability
-from xtrack.model.modes import MANEUVER_MODES, TOP_MODE_WEIGHT, WTA_EPS, braking_label, mode_loss
+from xtrack.model.modes import MANEUVER_MODES, ModeConfig, braking_label, mode_loss
 from xtrack.model.registry import build_model, preset
 from xtrack.model.xnet import synthetic_batch
 
@@ -145,7 +145,7 @@ def test_free_mode_regression_weights_by_hand():
     total, _ = mode_loss(modes, logits, batch, "free", lambda xy, u: dist)
     # dist enters the loss only through the regression term, reg = mean over windows of sum_k w_k dist_k
     w = torch.autograd.grad(total, dist)[0] * dist.shape[0]
-    top, eps, other = TOP_MODE_WEIGHT, WTA_EPS, WTA_EPS / (K - 1)
+    top, eps, other = ModeConfig.mode_top_weight, ModeConfig.mode_wta_eps, ModeConfig.mode_wta_eps / (K - 1)
     expect = torch.tensor([[(1 - top) * (1 - eps), (1 - top) * other, (1 - top) * other + top],
                            [(1 - top) * other, (1 - top) * (1 - eps) + top, (1 - top) * other]])
     assert torch.allclose(w, expect)

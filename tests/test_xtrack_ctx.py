@@ -20,7 +20,7 @@ from xtrack.model.physics import predict_baseline
 from xtrack.model.recipe import TrainRecipe, epoch_passes
 from xtrack.model.training import epoch_order, lr_lambda, train_epoch
 from xtrack.model.xnet import synthetic_batch
-from xtrack.model.xtrack_ctx import FEATURE_SCALES, PRESETS, context_features
+from xtrack.model.xtrack_ctx import PRESETS, CtxConfig, context_features
 from xtrack.pipeline import schema
 from xtrack.pipeline.checkpoint import load_checkpoint, model_from_checkpoint
 from xtrack.pipeline.windows import load_windows
@@ -44,7 +44,7 @@ def test_untrained_model_is_constant_velocity_on_real_windows(name, us101_window
     if out.modes is None:
         assert (out.xy - cv.xy).abs().max() < 1e-5
         assert out.controls.abs().max() == 0.0
-    else:  # multi-modal: a small random control head (MODE_HEAD_INIT_STD) splits the modes; each within cm of CV
+    else:  # multi-modal: a small random control head (mode_head_init_std) splits the modes; each within cm of CV
         assert (out.modes.xy - cv.xy[:, None]).abs().max() < 0.1
         assert (out.modes.xy[:, 0] - out.modes.xy[:, 1]).abs().max() > 1e-4
 
@@ -91,7 +91,7 @@ def _one_window() -> WindowBatch:
 
 def test_context_features_by_hand():
     f = context_features(_one_window())[0]  # (S, T_h, 15)
-    sc = torch.tensor(FEATURE_SCALES)
+    sc = torch.tensor(CtxConfig.feature_scales)
     pre = f[1, -1] * sc  # the preceding vehicle at t0, unscaled
     assert pre[0].item() == pytest.approx(30.0)  # 30 m ahead of the target's t0 position
     assert pre[1].item() == pytest.approx(0.5)
