@@ -74,7 +74,8 @@ ENCODERS = ("lstm", "slstm")
 
 @dataclass(frozen=True)
 class CtxConfig(ModeConfig):
-    """Every hyper-parameter of X-TRACK-ctx. embed / encoder / decoder sizes; heads: attention heads;
+    """Every hyper-parameter of X-TRACK-ctx. encoder: "lstm" | "slstm" (slstm_heads: its block-diagonal heads);
+    embed / encoder / decoder sizes; heads: attention heads;
     interaction_layers: stacked target-query attention layers; dropout on the context; control_scales:
     (a_lon m/s^2, yaw rate rad/s) per unit of head output; fde_weight, alpha_dyn: loss weights
     (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth. feature_scales: the
@@ -84,6 +85,7 @@ class CtxConfig(ModeConfig):
 
     arch: str = ARCH
     encoder: str = "lstm"
+    slstm_heads: int = 4
     embed_size: int = 64
     encoder_size: int = 64
     decoder_size: int = 128
@@ -251,7 +253,7 @@ class XTrackCtx(TrajectoryModel):
             # time-major (T_h, N, E): batch_first would make nn.LSTM transpose its input and output again
             self.encoder = nn.LSTM(E, H)
         else:
-            self.encoder = SLSTM(E, H, num_heads=4)
+            self.encoder = SLSTM(E, H, num_heads=cfg.slstm_heads)
         n_layers = cfg.interaction_layers if cfg.interaction == "attention" else 0
         self.interaction = nn.ModuleList(
             _TargetAttention(H, cfg.heads, len(EDGE_FEATURES), cfg.dropout) for _ in range(n_layers))

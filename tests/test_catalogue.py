@@ -231,13 +231,14 @@ def test_init_from_a_run_of_the_old_alias_name_trains_todays_entry():
 
 
 #: the hyper-parameters that were module constants before they became config fields (model/modes.py,
-#: xtrack_ctx.FEATURE_SCALES, baseline_parts.POSITION_SCALE_M), with the values they had: a checkpoint written
-#: before then has no such key and means exactly these (a new default here would change what it predicts)
+#: xtrack_ctx.FEATURE_SCALES, baseline_parts.POSITION_SCALE_M, X-TRACK-ctx's sLSTM heads), with the values they
+#: had: a checkpoint written before then has no such key and means exactly these (a new default here would
+#: change what it predicts)
 FORMER_CONSTANTS = {
     "brake_ratio": 0.8, "mode_wta_eps": 0.05, "mode_top_weight": 0.25, "mode_nll_weight": 0.1,
     "mode_cls_weight": 0.5, "mode_head_init_std": 1e-3, "mode_min_scale_m": 0.02,
     "feature_scales": (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0),
-    "position_scale_m": (25.0, 4.0),
+    "position_scale_m": (25.0, 4.0), "slstm_heads": 4,
 }
 
 
@@ -275,7 +276,7 @@ def test_old_checkpoints_carry_none_of_the_former_constants_and_load_their_value
 
     path = resolve(registry.PRETRAINED).checkpoint if ckpt == "shipped" else OLD_CKPT
     d = load_checkpoint(path)["config"]
-    assert not set(d) & set(FORMER_CONSTANTS)
+    assert not set(d) & (set(FORMER_CONSTANTS) - {"slstm_heads"})  # (X-TRACK's config always had that one)
     cfg = registry.config_from_dict(dict(d))
     had = {k: getattr(cfg, k) for k in FORMER_CONSTANTS if hasattr(cfg, k)}
     assert had and had == {k: FORMER_CONSTANTS[k] for k in had}
