@@ -42,6 +42,11 @@ PRESET, BASELINE, SHIPPED = "preset", "baseline", "shipped"
 #: name of X-TRACK itself (sLSTM encoder, LSTM decoder: the same config object as "x-track"); runs and
 #: work directories written before it left the catalogue may still name it (train_config.json, --models).
 ALIASES: dict[str, str] = {"x-track-slstm-lstm": "x-track"}
+#: config fields earlier versions had and this one does not, per arch, with the one value it still computes:
+#: a saved config (a checkpoint) that carries such a field at that value loads without it; any other value
+#: asks for a variant that is gone, and is refused. X-TRACK / X-TRAJ's LeakyReLU after the output layer and
+#: X-TRAJ's output read as absolute positions (``model.xnet``'s docstring: measured worse; no preset used them).
+RETIRED_FIELDS: dict[str, dict[str, Any]] = {"xnet": {"output_activation": False, "xy_output": "delta"}}
 
 
 @dataclass(frozen=True)
@@ -138,12 +143,20 @@ def recipe(name: str) -> TrainRecipe:
 
 def config_from_dict(d: dict):
     """Rebuild a config from ``dataclasses.asdict`` output (e.g. a checkpoint), dispatching on d["arch"].
-    Unknown keys raise ValueError (a checkpoint from a different version should not load silently)."""
+    Fields it lacks take their defaults; :data:`RETIRED_FIELDS` at their one value are dropped. Unknown keys
+    raise ValueError (a checkpoint from a different version should not load silently), as does a retired
+    field at another value."""
     table = _arch_table()
     arch = d.get("arch")
     if arch not in table:
         raise ValueError(f"unknown model arch {arch!r}; known: {', '.join(sorted(table))}")
     cls = table[arch][0]
+    d = dict(d)
+    for name, value in RETIRED_FIELDS.get(arch, {}).items():
+        given = d.pop(name, value)
+        if given != value:
+            raise ValueError(f"config for arch {arch!r} asks for {name}={given!r}, a variant this version no longer "
+                             f"has (only {name}={value!r})")
     known = {f.name for f in fields(cls)}
     extra = set(d) - known
     if extra:

@@ -16,12 +16,11 @@ the reference xLSTM implementation the first step uses m_1 = log i_1 (so i'_1 = 
 max(i', f') = 1 at every step, hence n_t >= 1 and h never divides by ~0, and every exp() argument is <= 0:
 the cell stays finite for arbitrarily large pre-activations.
 
-Two exactly equivalent formulations (``formulation``), both tested against a literal implementation:
-    "stabilised": the equations above, states c, n, m.
-    "normalised" (default, fewer ops per step): tracks q_t = c_t / n_t and l_t = m_t + log n_t instead,
-        lam_t = f'_t n_{t-1} / n_t = sigmoid(log f_t + l_{t-1} - log i_t),  q_t = lam_t q_{t-1} + (1 - lam_t) z_t,
-        l_t = logaddexp(log f_t + l_{t-1}, log i_t),  h_t = sigmoid(o~) * q_t.
-    The stabiliser cancels out of q (c and n share it); logaddexp and sigmoid are stable for any input.
+Computed in an exactly equivalent "normalised" form with fewer ops per step (tested against a literal
+implementation of the equations above, states c, n, m): it tracks q_t = c_t / n_t and l_t = m_t + log n_t,
+    lam_t = f'_t n_{t-1} / n_t = sigmoid(log f_t + l_{t-1} - log i_t),  q_t = lam_t q_{t-1} + (1 - lam_t) z_t,
+    l_t = logaddexp(log f_t + l_{t-1}, log i_t),  h_t = sigmoid(o~) * q_t.
+The stabiliser cancels out of q (c and n share it); logaddexp and sigmoid are stable for any input.
 
 Speed layout: the input projection for all gates and all steps is one matmul; the state is kept head-major
 (NH, B, d_h) so the recurrent update is one ``torch.baddbmm`` per step over (NH, d_h, 4 d_h) that also adds
@@ -44,7 +43,6 @@ import torch.nn.functional as F
 from torch import nn
 
 FORGET_GATES = ("sigmoid", "exp")
-FORMULATIONS = ("normalised", "stabilised")
 
 
 class SLSTM(nn.Module):
@@ -60,8 +58,7 @@ class SLSTM(nn.Module):
         r:     (NH, d_h, 4 * d_h)                                  block-diagonal recurrent matrices R_z,i,f,o
     """
 
-    def __init__(self, input_size: int, hidden_size: int, num_heads: int = 4, forget_gate: str = "sigmoid",
-                 formulation: str = "normalised"):
+    def __init__(self, input_size: int, hidden_size: int, num_heads: int = 4, forget_gate: str = "sigmoid"):
         super().__init__()
         if hidden_size % num_heads:
             raise ValueError(f"hidden_size {hidden_size} is not divisible by num_heads {num_heads}")
@@ -72,9 +69,6 @@ class SLSTM(nn.Module):
         self.num_heads = num_heads
         self.head_size = hidden_size // num_heads
         self.forget_gate = forget_gate
-        if formulation not in FORMULATIONS:
-            raise ValueError(f"formulation {formulation!r}: expected one of {FORMULATIONS}")
-        self.formulation = formulation
         nh, dh = num_heads, self.head_size
         self.w_in = nn.Parameter(torch.empty(input_size, nh * 4 * dh))
         self.b_in = nn.Parameter(torch.zeros(nh * 4 * dh))
@@ -107,8 +101,7 @@ class SLSTM(nn.Module):
         B, T_in, _ = x.shape
         if steps is not None and T_in != 1:
             raise ValueError("steps= needs an input of shape (B, 1, F)")
-        if (self.formulation == "normalised" and x.device.type == "cpu" and x.dtype == self.w_in.dtype
-                and not torch.is_autocast_enabled("cpu")):
+        if x.device.type == "cpu" and x.dtype == self.w_in.dtype and not torch.is_autocast_enabled("cpu"):
             # the fast paths write into preallocated buffers (out=), which autocast does not cast: under
             # autocast, for inputs of another dtype than the weights and on GPUs, the general path runs
             if torch.is_grad_enabled():
@@ -123,7 +116,7 @@ class SLSTM(nn.Module):
         return self._general(x, steps, sequence)
 
     def _general(self, x: torch.Tensor, steps: int | None, sequence: bool):
-        """Both formulations in plain autograd ops (any device and dtype, autocast): the reference the fast
+        """The normalised form in plain autograd ops (any device and dtype, autocast): the reference the fast
         paths are tested against."""
         B, T_in, _ = x.shape
         nh, dh = self.num_heads, self.head_size
@@ -136,34 +129,20 @@ class SLSTM(nn.Module):
         # full-size gradient per step).
         wx_t = [w.transpose(0, 1) for w in wx.unbind(0)]
         sig_forget = self.forget_gate == "sigmoid"
-        stabilised = self.formulation == "stabilised"
         r = self.r
         hs = []
         # First step: h_0 = 0 so there is no recurrent term; m_1 = log i_1, i' = 1, c_1 = z_1, n_1 = 1.
         z, i_t, _, o = self._gates(wx_t[0])
-        c = torch.tanh(z)  # normalised form: c holds q = c / n, and m holds l = m + log n
+        c = torch.tanh(z)  # c holds q = c / n, and m holds l = m + log n
         m = i_t
-        n = torch.ones_like(c)
         h = torch.sigmoid(o) * c
         hs.append(h)
         for t in range(1, T):
             z, i_t, f_t, o = self._gates(torch.baddbmm(wx_t[t if steps is None else 0], h, r))
             logf_m = (F.logsigmoid(f_t) if sig_forget else f_t) + m  # log f_t + m_{t-1}
-            if stabilised:
-                # m_t = max(log f + m, log i) as log i + relu(d): relu's backward is one cheap op where
-                # torch.maximum's handles ties in several. i' = exp(-relu(d)), f' = exp(d - relu(d)).
-                d = logf_m - i_t
-                rd = torch.relu(d)
-                m = i_t + rd
-                i_p = torch.exp(-rd)
-                f_p = torch.exp(d - rd)
-                c = torch.addcmul(f_p * c, i_p, torch.tanh(z))
-                n = torch.addcmul(i_p, f_p, n)
-                h = torch.sigmoid(o) * (c / n)
-            else:
-                # tracks q = c / n and l = m + log n: the same h as above in 9 instead of 16 ops
-                c, m = _normalised_update(z, i_t, logf_m, c)
-                h = torch.sigmoid(o) * c
+            # tracks q = c / n and l = m + log n: the h of the equations in 9 instead of 16 ops
+            c, m = _normalised_update(z, i_t, logf_m, c)
+            h = torch.sigmoid(o) * c
             if sequence:
                 hs.append(h)
         return _pack(hs, h, sequence)

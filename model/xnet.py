@@ -8,11 +8,11 @@ Data flow (B scenarios, S = 9 slots, T_h history steps, T_f future steps):
         -> last hidden state per slot (B, S, 64)
     StarGAT (2 x GATConv, 4 heads concat, target + its valid neighbours) -> interaction (B, 64)
     decoder LSTM | sLSTM (hidden 128) over T_f steps, input [target encoding ; interaction] repeated
-    Linear(128, 2) [+ LeakyReLU(0.1) if ``output_activation``]
+    Linear(128, 2)
         X-TRACK (kinematic=True):  (a_lon m/s^2, yaw rate rad/s) -> KinematicLayer -> xy (B, T_f, 2)
-        X-TRAJ  (kinematic=False): positions in the local frame, m; ``xy_output="abs"`` reads the output as
-                                   the position itself (the paper), ``"delta"`` (default) as the per-step
-                                   displacement, xy_k = init xy + sum_{j<=k} out_j, which fits far faster.
+        X-TRAJ  (kinematic=False): positions in the local frame, m, read as the per-step displacement (the
+                                   paper: the position itself), xy_k = init xy + sum_{j<=k} out_j, which
+                                   fits far faster.
 
 Input features (``features``), all normalised with the base-class buffers fitted on the train split:
     "traj":    [x, y, v, a_lon] per slot (X-TRAJ, the paper's)           -> norm_traj
@@ -22,15 +22,18 @@ Input features (``features``), all normalised with the base-class buffers fitted
 History samples without data (``hist_mask`` False) are zeroed after normalisation; invalid slots take no
 part in the interaction (see ``model.interaction``).
 
-Output activation: the paper puts a LeakyReLU after the output layer. Measured on 64 synthetic
-constant-acceleration / constant-turn windows (``synthetic_batch(64, seed=5)``, Adam lr 3e-3, seed 0, 1 CPU
-thread), loss relative to step 0 after 50 / 150 / 300 steps:
+Two departures from the paper's text, both measured on 64 synthetic constant-acceleration / constant-turn
+windows (``synthetic_batch(64, seed=5)``, Adam lr 3e-3, seed 0, 1 CPU thread), loss relative to step 0
+after 50 / 150 / 300 steps:
+* no LeakyReLU after the output layer (the paper has one):
     X-TRACK  without 0.0060 / 0.0012 / 0.0004    with 0.1256 / 0.0017 / 0.0003
     X-TRAJ (delta) without 0.0063 / 0.0006 / 0.0003    with 0.0065 / 0.0007 / 0.0004
-It never helps and slows X-TRACK's start (it scales negative accelerations and right turns by 0.1 before the
-kinematic layer), so the default is ``output_activation=False``; the flag keeps the paper's variant.
-X-TRAJ's ``xy_output``: the same run with "abs" (the raw output is the position, up to ~150 m) only got to
-0.17 after 300 steps, so the default is "delta"; "abs" remains available.
+  it never helps and slows X-TRACK's start (it scales negative accelerations and right turns by 0.1 before
+  the kinematic layer);
+* X-TRAJ's output is the per-step displacement: read as the position itself (up to ~150 m) the same run
+  only got to 0.17 after 300 steps.
+No preset used either variant, so neither is an option any more (``model.registry.RETIRED_FIELDS``: a saved
+config that carries the old flags at these values still loads).
 
 Loss: L = beta_x MSE(x) + beta_y MSE(y) + alpha_dyn (MSE(a_lon) + MSE(yaw rate)), the dynamics term against
 ``fut_kin`` on the (bounded) predicted controls; alpha_dyn = 0.1 for X-TRACK, 0 for X-TRAJ.
@@ -55,7 +58,6 @@ from xtrack.model.slstm import FORGET_GATES, SLSTM
 
 RNN_KINDS = ("slstm", "lstm")
 FEATURES = {"traj": 4, "kin": 2, "kin+rel": 4}
-XY_OUTPUTS = ("abs", "delta")
 
 
 @dataclass(frozen=True)
@@ -66,8 +68,7 @@ class XNetConfig(ModeConfig):
     features: "traj" | "kin" | "kin+rel" (see module docstring).  Sizes: embedding, encoder hidden, decoder
     hidden, GAT heads and channels per head (concatenated: heads * channels), interaction feature size.
     slstm_heads / forget_gate: sLSTM block-diagonal heads and forget-gate kind ("sigmoid" | "exp").
-    beta_x, beta_y, alpha_dyn: loss weights.  output_activation: LeakyReLU after the output layer.
-    xy_output: X-TRAJ output read as "abs" positions or per-step "delta" displacements.
+    beta_x, beta_y, alpha_dyn: loss weights.  negative_slope: of the LeakyReLUs (embedding, GAT).
     modes / mode_kind and the multi-modal objective's fields (inherited, ``model.modes.ModeConfig``): 1 =
     single-mode (the paper); K > 1 = K modes of kind "free" | "maneuver" (X-TRACK only: every mode goes
     through the kinematic layer).
@@ -89,8 +90,6 @@ class XNetConfig(ModeConfig):
     beta_x: float = 20.0
     beta_y: float = 0.5
     alpha_dyn: float = 0.1
-    output_activation: bool = False
-    xy_output: str = "delta"
     negative_slope: float = 0.1
 
     def __post_init__(self) -> None:
@@ -101,8 +100,7 @@ class XNetConfig(ModeConfig):
             raise ValueError("modes > 1 needs kinematic=True (every mode goes through the kinematic layer)")
         for name, val, ok in (("encoder", self.encoder, RNN_KINDS), ("decoder", self.decoder, RNN_KINDS),
                               ("features", self.features, tuple(FEATURES)),
-                              ("forget_gate", self.forget_gate, FORGET_GATES),
-                              ("xy_output", self.xy_output, XY_OUTPUTS)):
+                              ("forget_gate", self.forget_gate, FORGET_GATES)):
             if val not in ok:
                 raise ValueError(f"{name} {val!r}: expected one of {ok}")
 
@@ -160,7 +158,7 @@ class XNet(TrajectoryModel):
         self.decoder = _rnn(cfg.decoder, ctx_size, cfg.decoder_size, cfg)
         self.head = nn.Linear(cfg.decoder_size, 2 * cfg.modes)  # 2 outputs per mode
         self.kinematic = KinematicLayer() if cfg.kinematic else None
-        # X-TRAJ "delta": the head's output is a standardised per-step displacement (target normalisation
+        # X-TRAJ: the head's output is a standardised per-step displacement (target normalisation
         # fitted on the train split), so an untrained net starts at the data's mean motion instead of
         # standing still; without it, highway speeds (6 m per 0.2 s step) take many epochs to reach.
         self.register_buffer("delta_mean", torch.zeros(2))
@@ -210,17 +208,13 @@ class XNet(TrajectoryModel):
         if self.kinematic is not None:
             xy, states, controls = self.kinematic(out, batch.init_state, batch.dt_s)
             return ModelOutput(xy=xy, controls=controls, attention=att, extra={"states": states})
-        if cfg.xy_output == "delta":
-            out = batch.init_state[:, None, :2] + torch.cumsum(out * self.delta_std + self.delta_mean, 1)
-        return ModelOutput(xy=out, attention=att)
+        xy = batch.init_state[:, None, :2] + torch.cumsum(out * self.delta_std + self.delta_mean, 1)
+        return ModelOutput(xy=xy, attention=att)
 
     def _decode(self, ctx: torch.Tensor, t_fut: int) -> tuple[torch.Tensor, torch.Tensor]:
         """ctx (B, 1, C) -> (decoder states (B, T_f, H_dec), head output (B, T_f, 2 * modes))."""
         dec, _ = self.decoder(ctx, steps=t_fut)
-        out = self.head(dec)
-        if self.cfg.output_activation:
-            out = F.leaky_relu(out, self.cfg.negative_slope)
-        return dec, out
+        return dec, self.head(dec)
 
     def window_loss(self, xy: torch.Tensor, controls: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
         """The single-mode loss of every window and mode: xy / controls (B, K, T_f, 2) -> (B, K)."""

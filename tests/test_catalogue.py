@@ -168,7 +168,7 @@ def test_old_checkpoint_predicts_as_before():
     assert (name, path, prov["run"]) == (OLD_CKPT.stem, OLD_CKPT, str(OLD_CKPT))
     assert ck["train_config"]["model"] == "x-track-slstm-lstm"
     assert model.cfg == registry.preset("x-track")
-    direct = xnet.build(xnet.XNetConfig(**load_checkpoint(OLD_CKPT)["config"]))
+    direct = xnet.build(registry.config_from_dict(load_checkpoint(OLD_CKPT)["config"]))
     direct.load_state_dict(ck["state_dict"])
     batch = synthetic_batch(40, seed=23)
     got, ref = _predict(model, batch), _predict(direct, batch)
@@ -280,3 +280,22 @@ def test_old_checkpoints_carry_none_of_the_former_constants_and_load_their_value
     cfg = registry.config_from_dict(dict(d))
     had = {k: getattr(cfg, k) for k in FORMER_CONSTANTS if hasattr(cfg, k)}
     assert had and had == {k: FORMER_CONSTANTS[k] for k in had}
+
+
+def test_retired_fields_load_at_their_one_value_and_refuse_any_other(tmp_path):
+    """d9c6c66's X-TRACK config carries output_activation / xy_output, options this version no longer has: at
+    the value it still computes they are dropped on loading; a checkpoint asking for the removed variant is one
+    clear error naming the field."""
+    from xtrack.pipeline.checkpoint import load_checkpoint
+    from xtrack.pipeline.predict import resolve_model
+
+    ck = load_checkpoint(OLD_CKPT)
+    assert {k: ck["config"][k] for k in registry.RETIRED_FIELDS["xnet"]} == registry.RETIRED_FIELDS["xnet"]
+    assert registry.config_from_dict(ck["config"]) == registry.preset("x-track")
+    for name, value in (("output_activation", True), ("xy_output", "abs")):
+        with pytest.raises(ValueError, match=f"asks for {name}={value!r}"):
+            registry.config_from_dict({**ck["config"], name: value})
+        bad = tmp_path / f"{name}.pt"
+        torch.save({**ck, "config": {**ck["config"], name: value}}, bad)
+        with pytest.raises(InputError, match=f"{name}={value!r}, a variant this version no longer has"):
+            resolve_model(str(bad))

@@ -46,11 +46,10 @@ def reference_slstm(x: torch.Tensor, cell: SLSTM) -> torch.Tensor:
     return torch.stack(out, 1)
 
 
-@pytest.mark.parametrize("formulation", ["normalised", "stabilised"])
 @pytest.mark.parametrize("forget_gate", ["sigmoid", "exp"])
-def test_matches_reference(forget_gate, formulation):
+def test_matches_reference(forget_gate):
     torch.manual_seed(1)
-    cell = SLSTM(5, 16, num_heads=4, forget_gate=forget_gate, formulation=formulation)
+    cell = SLSTM(5, 16, num_heads=4, forget_gate=forget_gate)
     with torch.no_grad():  # random weights everywhere, incl. the bias, so every gate matters
         for p in cell.parameters():
             p.normal_(0.0, 0.7)
@@ -84,11 +83,10 @@ def test_repeated_input_equals_expanded_sequence():
     assert torch.allclose(a, b, atol=1e-6)
 
 
-@pytest.mark.parametrize("formulation", ["normalised", "stabilised"])
 @pytest.mark.parametrize("forget_gate", ["sigmoid", "exp"])
-def test_finite_for_huge_preactivations(forget_gate, formulation):
+def test_finite_for_huge_preactivations(forget_gate):
     torch.manual_seed(4)
-    cell = SLSTM(4, 16, forget_gate=forget_gate, formulation=formulation)
+    cell = SLSTM(4, 16, forget_gate=forget_gate)
     with torch.no_grad():
         for p in cell.parameters():
             p.normal_(0.0, 1.0).mul_(100.0)
