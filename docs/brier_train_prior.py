@@ -25,7 +25,7 @@ import polars as pl
 import torch
 
 from xtrack.model.constants import MANEUVERS
-from xtrack.model.metrics import paired_interval
+from xtrack.model.intervals import paired_interval
 from xtrack.pipeline import schema
 from xtrack.pipeline.report import md_table
 

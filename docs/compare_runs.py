@@ -20,7 +20,8 @@ from pathlib import Path
 import polars as pl
 import torch
 
-from xtrack.model.metrics import bootstrap_indices, bootstrap_interval, displacement_errors, paired_interval
+from xtrack.model.intervals import bootstrap_indices, bootstrap_interval, paired_interval
+from xtrack.model.metrics import displacement_errors
 from xtrack.pipeline import schema
 from xtrack.pipeline.windows import load_windows
 

@@ -39,19 +39,9 @@ import numpy as np
 import polars as pl
 import torch
 
-from xtrack.model.metrics import (
-    BOOTSTRAP_SAMPLES,
-    HORIZONS_S,
-    METRICS,
-    EvalInputs,
-    aggregate,
-    bootstrap_interval,
-    defined,
-    horizon_step,
-    paired_interval,
-    per_window_values,
-    reliabilities,
-)
+from xtrack.model.intervals import BOOTSTRAP_SAMPLES, aggregate, bootstrap_interval, defined, paired_interval
+from xtrack.model.metric_registry import METRICS, EvalInputs, per_window_values, reliabilities
+from xtrack.model.metrics import HORIZONS_S, horizon_step
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.plots import fitted_top, plot_reliability, plot_rmse  # noqa: F401 (fitted_top: re-exported)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from xtrack.model.metrics import METRICS, TABLES
+from xtrack.model.metric_registry import METRICS, TABLES
 from xtrack.pipeline import schema
 
 #: the model every other is compared with (paired bootstrap differences)

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from xtrack.model.masking import last_step, masked_mean
-from xtrack.model.metrics import EvalInputs, ade, fde, per_window_values
+from xtrack.model.metric_registry import EvalInputs, per_window_values
+from xtrack.model.metrics import ade, fde
 from xtrack.model.registry import build_model, preset, preset_names
 from xtrack.model.xnet import synthetic_batch
 from xtrack.pipeline.evaluate import model_metrics

@@ -7,15 +7,14 @@ import math
 import pytest
 import torch
 
+from xtrack.model.intervals import bootstrap_interval, paired_interval
 from xtrack.model.metrics import (
-    bootstrap_interval,
     displacement_errors,
     displacement_summary,
     feasibility,
     feasibility_flags,
     horizon_step,
     implied_kinematics,
-    paired_interval,
     rmse_at,
 )
 from xtrack.model.physics import ctra_rollout
@@ -139,7 +138,7 @@ def test_bootstrap_interval_contains_the_mean_and_narrows_with_n():
 
 
 def test_attention_entropy_is_normalised_over_the_valid_slots():
-    from xtrack.model.metrics import EvalInputs
+    from xtrack.model.metric_registry import EvalInputs
 
     a = torch.zeros(3, 1, 9, 2)  # 3 windows, 1 layer, 9 slots, 2 heads
     a[0, 0, :3] = 1 / 3  # uniform over 3 valid slots -> 1
@@ -166,7 +165,7 @@ def test_bootstrap_matches_scipy_given_the_same_resamples(agg, monkeypatch):
     import numpy as np
     from scipy import stats
 
-    from xtrack.model import metrics
+    from xtrack.model import intervals as metrics
 
     g = np.random.default_rng(7)
     v, w = g.lognormal(0.5, 0.6, 273), g.lognormal(0.4, 0.6, 273)

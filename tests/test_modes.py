@@ -11,7 +11,8 @@ import torch
 from xtrack.model.base import Modes
 from xtrack.model.constants import A_LON_MAX_MPS2, MANEUVERS, YAW_RATE_MAX_RPS
 from xtrack.model.kinematic import rollout
-from xtrack.model.metrics import EvalInputs, feasibility_flags, per_window_values, reliability
+from xtrack.model.metric_registry import EvalInputs, per_window_values, reliability
+from xtrack.model.metrics import feasibility_flags
 from xtrack.model.modes import MANEUVER_MODES, ModeConfig, braking_label, mode_loss
 from xtrack.model.registry import build_model, preset
 from xtrack.model.xnet import synthetic_batch
