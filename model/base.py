@@ -1,6 +1,6 @@
 """The interface every trajectory model implements (X-TRACK, X-TRAJ, ablations and learned baselines).
 
-A model is an ``nn.Module`` built from one frozen config dataclass. It consumes a :class:`WindowBatch`
+A model is an ``nn.Module`` built from one frozen config dataclass (a :class:`ModelConfig`). It consumes a :class:`WindowBatch`
 (raw physical units; the model normalises its inputs itself with buffers fitted on the train split, so the
 normalisation is saved inside the state dict) and returns a :class:`ModelOutput`.
 """
@@ -9,11 +9,45 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
+from typing import ClassVar
 
 import torch
 from torch import nn
 
 from xtrack.model.batch import WindowBatch
+
+
+def check_choice(name: str, value: str, allowed) -> None:
+    """ValueError unless ``value`` (of option ``name``) is one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{name} {value!r}: expected one of {', '.join(allowed)}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The base of every model config (frozen; round-trips through ``dataclasses.asdict`` and
+    ``model.registry.config_from_dict``). What they all check on construction is here:
+
+    * ``arch``, the catalogue key of the module that builds the config: each config redeclares it with its
+      own value as the default (a redeclared field keeps its place: arch stays the first field) and
+      refuses any other;
+    * ``CHOICES`` (a class attribute, not a field): field name -> the values it may take;
+    * tuple-of-float fields come back from JSON (a checkpoint's config) as lists: stored as tuples again, so
+      the config stays hashable and equal to the preset it was saved from.
+    """
+
+    arch: str = ""
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {}
+
+    def __post_init__(self) -> None:
+        want = type(self).__dataclass_fields__["arch"].default
+        if self.arch != want:
+            raise ValueError(f"arch {self.arch!r}: {type(self).__name__} needs {want!r}")
+        for f in fields(self):
+            if isinstance(f.default, tuple) and all(isinstance(v, float) for v in f.default):
+                object.__setattr__(self, f.name, tuple(float(v) for v in getattr(self, f.name)))
+        for name, allowed in self.CHOICES.items():
+            check_choice(name, getattr(self, name), allowed)
 
 
 @dataclass

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from xtrack.model.base import TrajectoryModel, run_rnn
+from xtrack.model.base import ModelConfig, TrajectoryModel, run_rnn
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import FT_M, GRID_CELLS, GRID_COLS, GRID_ROWS
 
@@ -54,26 +54,22 @@ OUTPUTS = ("displacement", "cv", "feet")
 
 
 @dataclass(frozen=True)
-class BaselineConfig:
+class BaselineConfig(ModelConfig):
     """The fields every learned baseline's config shares (CS-LSTM, Two-Channel, MHA-LSTM, STDAN, WSiP inherit
-    them; ``arch`` and any other default are redeclared there, a redeclared field keeps its place).
+    them; ``arch`` (``model.base.ModelConfig``) and any other default are redeclared there, a redeclared field
+    keeps its place).
 
-    inputs / output: see the module docstring. position_scale_m: metres per unit of relative position input
-    (along the road, across it; not used by inputs "xy-ft", which are feet)."""
+    inputs / output: see the module docstring. input_embedding / encoder_hidden: widths of the input
+    embedding and of the recurrent history encoder. position_scale_m: metres per unit of relative position
+    input (along the road, across it; not used by inputs "xy-ft", which are feet)."""
 
-    arch: str = ""
     inputs: str = "xy"
     output: str = "displacement"
+    input_embedding: int = 32
+    encoder_hidden: int = 64
     position_scale_m: tuple[float, float] = (25.0, 4.0)
 
-    def __post_init__(self) -> None:
-        # JSON round trips give lists; keep the config hashable and comparable
-        object.__setattr__(self, "position_scale_m", tuple(float(v) for v in self.position_scale_m))
-
-
-def check_choice(name: str, value: str, allowed) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name} {value!r}: expected one of {', '.join(allowed)}")
+    CHOICES = {"inputs": tuple(INPUTS), "output": OUTPUTS}
 
 
 def step_times(batch: WindowBatch) -> torch.Tensor:
@@ -106,9 +102,7 @@ class BaselineModel(TrajectoryModel):
 
     def __init__(self, cfg: BaselineConfig) -> None:
         super().__init__()
-        inputs, output = cfg.inputs, cfg.output
-        check_choice("inputs", inputs, INPUTS)
-        check_choice("output", output, OUTPUTS)
+        inputs, output = cfg.inputs, cfg.output  # (checked by the config)
         self.inputs, self.output = inputs, output
         scale = (FT_M, FT_M) if inputs == "xy-ft" else cfg.position_scale_m
         self.register_buffer("pos_scale", torch.tensor(scale), persistent=False)

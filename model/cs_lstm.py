@@ -69,13 +69,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import run_rnn
-from xtrack.model.baseline_parts import BaselineConfig, encode_grid, grid_image
+from xtrack.model.baseline_parts import encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_ROWS
 from xtrack.model.maneuver_parts import (  # noqa: F401 (re-exported: CS-LSTM's definitions)
     LOG_2PI,
     N_LAT,
     N_LON,
+    ManeuverConfig,
     ManeuverLSTMBaseline,
     bivariate_nll,
     lon_maneuver,
@@ -86,26 +87,18 @@ ARCH = "cs-lstm"
 
 
 @dataclass(frozen=True)
-class CSLSTMConfig(BaselineConfig):
+class CSLSTMConfig(ManeuverConfig):
     """Layer sizes follow the reference code's defaults.
 
-    inputs / output / position_scale_m: see ``model.baseline_parts.BaselineConfig``.
-    pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (reference: 5).
-    pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
-        (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start).
-    brake_ratio: braking when mean future speed < brake_ratio x speed at t0 (reference: 0.8).
+    inputs / output / input_embedding / encoder_hidden / position_scale_m, pretrain_epochs / pretrain_steps /
+    brake_ratio (the reference's 5 epochs, 0.8): see ``model.maneuver_parts.ManeuverConfig``.
     """
 
     arch: str = ARCH
-    input_embedding: int = 32
-    encoder_hidden: int = 64
     dyn_embedding: int = 32
     soc_conv_depth: int = 64
     conv_3x1_depth: int = 16
     decoder_hidden: int = 128
-    pretrain_epochs: int = 5
-    pretrain_steps: int = 2000
-    brake_ratio: float = 0.8
 
 
 _REF = CSLSTMConfig()

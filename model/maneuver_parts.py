@@ -18,6 +18,7 @@ missing future steps applies).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +35,23 @@ N_MODES = N_LAT * N_LON
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def lon_maneuver(batch: WindowBatch, brake_ratio: float = 0.8) -> torch.Tensor:
+@dataclass(frozen=True)
+class ManeuverConfig(BaselineConfig):
+    """The fields the maneuver-conditioned baselines' configs share (CS-LSTM, STDAN, WSiP inherit them; a
+    redeclared default keeps the field's place).
+
+    pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (CS-LSTM's reference: 5).
+    pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
+    (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start). brake_ratio: braking when the mean
+    future speed < brake_ratio x the speed at t0 (:func:`lon_maneuver`; CS-LSTM's reference: 0.8).
+    """
+
+    pretrain_epochs: int = 5
+    pretrain_steps: int = 2000
+    brake_ratio: float = 0.8
+
+
+def lon_maneuver(batch: WindowBatch, brake_ratio: float = ManeuverConfig.brake_ratio) -> torch.Tensor:
     """(B,) int64: 1 (braking) where mean future speed < brake_ratio x speed at t0, else 0 (normal).
 
     A target standing still at t0 (speed <= 0.1 m/s) is "normal": the ratio is undefined there.
@@ -76,13 +93,13 @@ class ManeuverBaseline(BaselineModel):
     """Base of the maneuver-conditioned baselines. A subclass decodes ``raw`` (B, M, T_f, 5) for the
     maneuver one-hots it is given and calls :meth:`maneuver_output`; the loss and the schedule are here.
 
-    From the config (a :class:`BaselineConfig` with these fields too): pretrain_epochs: epochs of MSE before
-    NLL (the driver calls :meth:`set_epoch`); pretrain_steps: the switch in training ``loss`` calls if it
-    never does (a buffer, saved in checkpoints); brake_ratio (:func:`lon_maneuver`). ce_in_pretrain:
+    From the :class:`ManeuverConfig`: pretrain_epochs: epochs of MSE before NLL (the driver calls
+    :meth:`set_epoch`); pretrain_steps: the switch in training ``loss`` calls if it never does (a buffer,
+    saved in checkpoints); brake_ratio (:func:`lon_maneuver`). ce_in_pretrain:
     the maneuver cross-entropy is also trained during the MSE phase (STDAN) or only with the NLL (CS-LSTM).
     """
 
-    def __init__(self, cfg: BaselineConfig, ce_in_pretrain: bool = False) -> None:
+    def __init__(self, cfg: ManeuverConfig, ce_in_pretrain: bool = False) -> None:
         super().__init__(cfg)
         self.pretrain_epochs, self.pretrain_steps = cfg.pretrain_epochs, cfg.pretrain_steps
         self.brake_ratio, self.ce_in_pretrain = cfg.brake_ratio, ce_in_pretrain

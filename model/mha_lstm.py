@@ -60,12 +60,11 @@ ARCH = "mha-lstm"
 
 @dataclass(frozen=True)
 class MHALSTMConfig(BaselineConfig):
-    """inputs / output / position_scale_m: see ``model.baseline_parts.BaselineConfig``; heads x head_dim:
-    attention; multimodal: one trajectory per head (the paper) or a single one."""
+    """inputs / output / input_embedding / encoder_hidden / position_scale_m: see
+    ``model.baseline_parts.BaselineConfig``; heads x head_dim: attention; multimodal: one trajectory per head
+    (the paper) or a single one."""
 
     arch: str = ARCH
-    input_embedding: int = 32
-    encoder_hidden: int = 64
     heads: int = 4
     head_dim: int = 32
     decoder_hidden: int = 128

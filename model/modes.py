@@ -50,9 +50,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.base import ModelOutput, Modes
+from xtrack.model.base import ModelConfig, ModelOutput, Modes
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import MANEUVERS
+from xtrack.model.maneuver_parts import ManeuverConfig, lon_maneuver
 from xtrack.model.masking import masked_mean
 
 MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
@@ -60,11 +61,11 @@ MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
                                                      for brake in (False, True))
 @dataclass(frozen=True)
-class ModeConfig:
+class ModeConfig(ModelConfig):
     """The multi-modal fields of a kinematic model's config: ``xnet.XNetConfig`` and ``xtrack_ctx.CtxConfig``
     inherit them, so each default is stated here once and every checkpoint carries the values it was
     trained with (a checkpoint written before a field existed loads with its default: today's behaviour).
-    ``arch`` is the subclass's (redeclared there; it stays the first field).
+    ``arch`` is the subclass's (``model.base.ModelConfig``).
 
     modes / mode_kind: 1 = single-mode (no ``ModeHead``: the fields below change nothing); K > 1 = K modes
     of kind "free" | "maneuver". brake_ratio: braking (CS-LSTM's longitudinal label) when the mean future
@@ -80,16 +81,19 @@ class ModeConfig:
     velocity). mode_min_scale_m: floor of the Laplace scale, m (an exact fit must not send the NLL to -inf).
     """
 
-    arch: str = ""
     modes: int = 1
     mode_kind: str = "free"
-    brake_ratio: float = 0.8
+    brake_ratio: float = ManeuverConfig.brake_ratio  # the maneuver baselines' label, one definition
     mode_wta_eps: float = 0.05
     mode_top_weight: float = 0.25
     mode_nll_weight: float = 0.1
     mode_cls_weight: float = 0.5
     mode_head_init_std: float = 1e-3
     mode_min_scale_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_modes(self.modes, self.mode_kind)
 
 
 def check_modes(modes: int, kind: str) -> None:
@@ -104,10 +108,9 @@ def check_modes(modes: int, kind: str) -> None:
 
 
 def braking_label(batch: WindowBatch, ratio: float = ModeConfig.brake_ratio) -> torch.Tensor:
-    """(B,) bool: the target brakes (mean future speed < ratio x speed at t0). A target standing still at t0
-    (speed <= 0.1 m/s) does not: the ratio is undefined there."""
-    v0 = batch.init_state[:, 2]
-    return (v0 > 0.1) & (masked_mean(batch.fut_state[:, :, 0], batch.fut_mask, 1) < ratio * v0)
+    """(B,) bool: the target brakes (mean future speed < ratio x speed at t0; CS-LSTM's longitudinal label,
+    ``maneuver_parts.lon_maneuver``). A target standing still at t0 (speed <= 0.1 m/s) does not."""
+    return lon_maneuver(batch, ratio).bool()
 
 
 class ModeHead(nn.Module):

@@ -67,10 +67,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from xtrack.model.base import ModelOutput, run_rnn
-from xtrack.model.baseline_parts import BaselineConfig, check_choice, encode_grid
+from xtrack.model.baseline_parts import encode_grid
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import T_FUT, T_HIST
-from xtrack.model.maneuver_parts import N_LAT, N_LON, ManeuverBaseline
+from xtrack.model.maneuver_parts import N_LAT, N_LON, ManeuverBaseline, ManeuverConfig
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "stdan"
@@ -78,29 +78,27 @@ INTENTIONS = ("predicted", "maneuver")
 
 
 @dataclass(frozen=True)
-class STDANConfig(BaselineConfig):
-    """Sizes follow the released ``config.py``. inputs / output / position_scale_m: see
-    ``model.baseline_parts.BaselineConfig``. heads x head_dim: both attentions. use_spatial: also add the spatial attention's output to the fused
-    sum (released: False). intention: "predicted" (one trajectory decoded with the predicted maneuver;
-    released) | "maneuver" (the six maneuvers; trained on the true one). pretrain_epochs: MSE epochs
-    before NLL (``pre_epoch``); pretrain_steps: the fallback switch in training steps
-    (``model.maneuver_parts``). brake_ratio: see ``model.maneuver_parts.lon_maneuver``. t_hist / t_fut:
-    the window's history / future steps (``in_length`` / ``out_length``: the intention mapping is learned per
-    (history step, future step))."""
+class STDANConfig(ManeuverConfig):
+    """Sizes follow the released ``config.py``. inputs / output / input_embedding / encoder_hidden /
+    position_scale_m, pretrain_epochs / pretrain_steps / brake_ratio: see
+    ``model.maneuver_parts.ManeuverConfig`` (pretrain_epochs: the released ``pre_epoch``, 6). heads x
+    head_dim: both attentions. use_spatial: also add the spatial attention's output to the fused sum
+    (released: False). intention: "predicted" (one trajectory decoded with the predicted maneuver; released)
+    | "maneuver" (the six maneuvers; trained on the true one). t_hist / t_fut: the window's history / future
+    steps (``in_length`` / ``out_length``: the intention mapping is learned per (history step, future
+    step))."""
 
     arch: str = ARCH
     inputs: str = "xyva"
-    input_embedding: int = 32
-    encoder_hidden: int = 64
     heads: int = 4
     head_dim: int = 48
     use_spatial: bool = False
     intention: str = "predicted"
     pretrain_epochs: int = 6
-    pretrain_steps: int = 2000
-    brake_ratio: float = 0.8
     t_hist: int = T_HIST
     t_fut: int = T_FUT
+
+    CHOICES = {**ManeuverConfig.CHOICES, "intention": INTENTIONS}
 
 
 class GLU(nn.Module):
@@ -134,7 +132,6 @@ class STDAN(ManeuverBaseline):
 
     def __init__(self, cfg: STDANConfig) -> None:
         super().__init__(cfg, ce_in_pretrain=True)
-        check_choice("intention", cfg.intention, INTENTIONS)
         self.cfg = cfg
         C, HD = cfg.encoder_hidden, cfg.heads * cfg.head_dim
         self.ip_emb = nn.Linear(self.n_inputs, cfg.input_embedding)

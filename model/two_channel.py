@@ -55,8 +55,8 @@ ARCH = "two-channel"
 
 @dataclass(frozen=True)
 class TwoChannelConfig(BaselineConfig):
-    """Sizes follow the reference's ``train.py`` (single target). inputs / output / position_scale_m: see
-    ``model.baseline_parts.BaselineConfig``. loss_weight_lon / _lat: weights of the squared longitudinal /
+    """Sizes follow the reference's ``train.py`` (single target). inputs / output / input_embedding /
+    encoder_hidden / position_scale_m: see ``model.baseline_parts.BaselineConfig``. loss_weight_lon / _lat: weights of the squared longitudinal /
     lateral error."""
 
     arch: str = ARCH

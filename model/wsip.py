@@ -56,11 +56,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xtrack.model.baseline_parts import BaselineConfig, encode_grid, grid_image
+from xtrack.model.baseline_parts import encode_grid, grid_image
 from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import GRID_COLS, GRID_ROWS
 from xtrack.model.cs_lstm import LSTMEncoder
-from xtrack.model.maneuver_parts import ManeuverLSTMBaseline
+from xtrack.model.maneuver_parts import ManeuverConfig, ManeuverLSTMBaseline
 from xtrack.model.recipe import TrainRecipe
 
 ARCH = "wsip"
@@ -69,19 +69,16 @@ CENTRE = (GRID_ROWS // 2, GRID_COLS // 2)
 
 
 @dataclass(frozen=True)
-class WSiPConfig(BaselineConfig):
-    """Sizes follow the public ``train.py``. inputs / output / position_scale_m: see
-    ``model.baseline_parts.BaselineConfig``. mlp_ratio: the WaveBlock MLP's hidden width / C. pretrain_epochs / pretrain_steps / brake_ratio: as CS-LSTM's."""
+class WSiPConfig(ManeuverConfig):
+    """Sizes follow the public ``train.py``. inputs / output / input_embedding / encoder_hidden /
+    position_scale_m, pretrain_epochs (the public code's 4) / pretrain_steps / brake_ratio: see
+    ``model.maneuver_parts.ManeuverConfig``. mlp_ratio: the WaveBlock MLP's hidden width / C."""
 
     arch: str = ARCH
-    input_embedding: int = 32
-    encoder_hidden: int = 64
     dyn_embedding: int = 32
     decoder_hidden: int = 128
     mlp_ratio: float = 4.0
     pretrain_epochs: int = 4
-    pretrain_steps: int = 2000
-    brake_ratio: float = 0.8
 
 
 class ChannelMLP(nn.Module):

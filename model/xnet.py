@@ -53,7 +53,7 @@ from xtrack.model.constants import N_SLOTS
 from xtrack.model.interaction import StarGAT
 from xtrack.model.kinematic import KinematicLayer, rollout
 from xtrack.model.masking import masked_mean
-from xtrack.model.modes import ModeConfig, ModeHead, check_modes
+from xtrack.model.modes import ModeConfig, ModeHead
 from xtrack.model.slstm import FORGET_GATES, SLSTM
 
 RNN_KINDS = ("slstm", "lstm")
@@ -92,17 +92,12 @@ class XNetConfig(ModeConfig):
     alpha_dyn: float = 0.1
     negative_slope: float = 0.1
 
+    CHOICES = {"encoder": RNN_KINDS, "decoder": RNN_KINDS, "features": tuple(FEATURES), "forget_gate": FORGET_GATES}
+
     def __post_init__(self) -> None:
-        if self.arch != "xnet":
-            raise ValueError(f"arch {self.arch!r}: XNetConfig needs 'xnet'")
-        check_modes(self.modes, self.mode_kind)
+        super().__post_init__()
         if self.modes > 1 and not self.kinematic:
             raise ValueError("modes > 1 needs kinematic=True (every mode goes through the kinematic layer)")
-        for name, val, ok in (("encoder", self.encoder, RNN_KINDS), ("decoder", self.decoder, RNN_KINDS),
-                              ("features", self.features, tuple(FEATURES)),
-                              ("forget_gate", self.forget_gate, FORGET_GATES)):
-            if val not in ok:
-                raise ValueError(f"{name} {val!r}: expected one of {ok}")
 
 
 _X_TRACK = XNetConfig()

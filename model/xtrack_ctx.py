@@ -61,7 +61,7 @@ from xtrack.model.batch import WindowBatch
 from xtrack.model.constants import N_SLOTS
 from xtrack.model.kinematic import KinematicLayer
 from xtrack.model.masking import last_step, masked_mean
-from xtrack.model.modes import ModeConfig, ModeHead, check_modes
+from xtrack.model.modes import ModeConfig, ModeHead
 from xtrack.model.recipe import TrainRecipe
 from xtrack.model.slstm import SLSTM
 
@@ -99,21 +99,14 @@ class CtxConfig(ModeConfig):
     smooth_m: float = 0.1
     feature_scales: tuple[float, ...] = (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0)
 
+    CHOICES = {"encoder": ENCODERS, "interaction": INTERACTIONS}
+
     def __post_init__(self) -> None:
-        if self.arch != ARCH:
-            raise ValueError(f"arch {self.arch!r}: CtxConfig needs {ARCH!r}")
-        check_modes(self.modes, self.mode_kind)
-        if self.encoder not in ENCODERS:
-            raise ValueError(f"encoder {self.encoder!r}: expected one of {ENCODERS}")
-        if self.interaction not in INTERACTIONS:
-            raise ValueError(f"interaction {self.interaction!r}: expected one of {INTERACTIONS}")
+        super().__post_init__()
         if self.encoder_size % self.heads:
             raise ValueError(f"encoder_size {self.encoder_size} not divisible by heads {self.heads}")
         if len(self.feature_scales) != N_FEATURES:
             raise ValueError(f"feature_scales: {len(self.feature_scales)} values for {N_FEATURES} features")
-        # JSON round trips give lists; keep the config hashable and comparable
-        for name in ("control_scales", "feature_scales"):
-            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
 
 _CTX = CtxConfig()
