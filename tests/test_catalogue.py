@@ -242,20 +242,25 @@ FORMER_CONSTANTS = {
 }
 
 
-@pytest.mark.parametrize("name", registry.preset_names())
-def test_a_config_without_the_former_constants_loads_with_their_values(name):
-    """Every preset's config without the fields that were module constants (as a checkpoint written before
-    them stores it) loads as the preset itself, those fields at the constants' values; a model built from
-    it computes to the bit what one built from the preset computes, with the same weights."""
+#: every preset's config as the code before these fields wrote it (asdict at 9d4393f; JSON: tuples as lists)
+CONFIGS_9D4393F = json.loads((Path(__file__).parent / "data" / "configs_9d4393f.json").read_text())["configs"]
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS_9D4393F))
+def test_a_config_saved_before_the_former_constants_loads_as_the_preset(name):
+    """Every preset's config as 9d4393f saved it (without the fields that were module constants; X-TRACK's with
+    the retired output_activation / xy_output) loads as today's preset itself (the presets are what they were),
+    the missing fields at the constants' values; a model built from it computes to the bit what one built from the
+    preset computes, with the same weights."""
     from test_model_equivalence import fill_weights
 
     cfg = registry.preset(name)
-    old = {k: v for k, v in asdict(cfg).items() if k not in FORMER_CONSTANTS}
+    old = CONFIGS_9D4393F[name]
     loaded = registry.config_from_dict(old)
     assert loaded == cfg
-    had = {k: getattr(loaded, k) for k in FORMER_CONSTANTS if hasattr(loaded, k)}
-    assert had == {k: FORMER_CONSTANTS[k] for k in had}
-    assert registry.config_from_dict(json.loads(json.dumps(asdict(cfg)))) == cfg  # JSON lists -> tuples
+    filled = {k: getattr(loaded, k) for k in FORMER_CONSTANTS if hasattr(loaded, k) and k not in old}
+    assert filled and filled == {k: FORMER_CONSTANTS[k] for k in filled}
+    assert registry.config_from_dict(json.loads(json.dumps(asdict(cfg)))) == cfg  # today's round trip
     batch = synthetic_batch(6, seed=4)
     models = []
     for c in (cfg, loaded):
