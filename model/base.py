@@ -1,8 +1,8 @@
 """The interface every trajectory model implements (X-TRACK, X-TRAJ, ablations and learned baselines).
 
-A model is an ``nn.Module`` built from one frozen config dataclass (a :class:`ModelConfig`). It consumes a :class:`WindowBatch`
-(raw physical units; the model normalises its inputs itself with buffers fitted on the train split, so the
-normalisation is saved inside the state dict) and returns a :class:`ModelOutput`.
+A model is an ``nn.Module`` built from one frozen config dataclass (a :class:`ModelConfig`). It consumes a
+:class:`WindowBatch` (raw physical units; the model normalises its inputs itself with buffers fitted on the
+train split, so the normalisation is saved inside the state dict) and returns a :class:`ModelOutput`.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ exactly its single-mode preset.
 Two kinds of modes (``MODE_KINDS``):
 * ``"free"``: K learned modes. Objective: winner-takes-all regression plus mode classification (MTP /
   MultiPath-style): the mode closest to the truth under the model's own per-window loss is the winner; it
-  takes weight 1 - ``mode_wta_eps`` of the model's loss, the other modes share ``mode_wta_eps`` (the relaxed WTA of
-  Rupprecht et al. 2017: a mode that never wins still moves with the data instead of dying); the
+  takes weight 1 - ``mode_wta_eps`` of the model's loss, the other modes share ``mode_wta_eps`` (the relaxed
+  WTA of Rupprecht et al. 2017: a mode that never wins still moves with the data instead of dying); the
   probabilities are trained by cross-entropy towards the winner, so mode k's probability estimates "mode k
   is the closest". The most likely mode (argmax of the detached probabilities) also takes a share
   ``mode_top_weight`` of the regression weight (the winner-takes-all weights are scaled by 1 - that share):
@@ -60,6 +60,8 @@ MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 #: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
 MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
                                                      for brake in (False, True))
+
+
 @dataclass(frozen=True)
 class ModeConfig(ModelConfig):
     """The multi-modal fields of a kinematic model's config: ``xnet.XNetConfig`` and ``xtrack_ctx.CtxConfig``
@@ -196,8 +198,8 @@ class ModeHead(nn.Module):
 
 
 def mode_loss(modes: Modes, logits: dict[str, torch.Tensor], batch: WindowBatch, kind: str,
-              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], cfg: ModeConfig = ModeConfig(),
-              ) -> tuple[torch.Tensor, dict[str, float]]:
+              window_loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+              cfg: ModeConfig = ModeConfig()) -> tuple[torch.Tensor, dict[str, float]]:
     """The multi-modal objective (module docstring). logits: ``ModeHead.logits``. window_loss(xy (B, K, T_f, 2), controls (B, K, T_f, 2))
     -> (B, K): the model's own single-mode loss per window and mode. cfg: the model's config (its loss
     weights and ``brake_ratio``; the mode kind is ``kind``)."""

@@ -155,8 +155,8 @@ def config_from_dict(d: dict):
     for name, value in RETIRED_FIELDS.get(arch, {}).items():
         given = d.pop(name, value)
         if given != value:
-            raise ValueError(f"config for arch {arch!r} asks for {name}={given!r}, a variant this version no longer "
-                             f"has (only {name}={value!r})")
+            raise ValueError(f"config for arch {arch!r} asks for {name}={given!r}, a variant this version no "
+                             f"longer has (only {name}={value!r})")
     known = {f.name for f in fields(cls)}
     extra = set(d) - known
     if extra:

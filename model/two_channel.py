@@ -56,8 +56,8 @@ ARCH = "two-channel"
 @dataclass(frozen=True)
 class TwoChannelConfig(BaselineConfig):
     """Sizes follow the reference's ``train.py`` (single target). inputs / output / input_embedding /
-    encoder_hidden / position_scale_m: see ``model.baseline_parts.BaselineConfig``. loss_weight_lon / _lat: weights of the squared longitudinal /
-    lateral error."""
+    encoder_hidden / position_scale_m: see ``model.baseline_parts.BaselineConfig``. loss_weight_lon / _lat:
+    weights of the squared longitudinal / lateral error."""
 
     arch: str = ARCH
     input_embedding: int = 16

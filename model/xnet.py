@@ -92,7 +92,8 @@ class XNetConfig(ModeConfig):
     alpha_dyn: float = 0.1
     negative_slope: float = 0.1
 
-    CHOICES = {"encoder": RNN_KINDS, "decoder": RNN_KINDS, "features": tuple(FEATURES), "forget_gate": FORGET_GATES}
+    CHOICES = {"encoder": RNN_KINDS, "decoder": RNN_KINDS, "features": tuple(FEATURES),
+               "forget_gate": FORGET_GATES}
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -74,14 +74,13 @@ ENCODERS = ("lstm", "slstm")
 
 @dataclass(frozen=True)
 class CtxConfig(ModeConfig):
-    """Every hyper-parameter of X-TRACK-ctx. encoder: "lstm" | "slstm" (slstm_heads: its block-diagonal heads);
-    embed / encoder / decoder sizes; heads: attention heads;
-    interaction_layers: stacked target-query attention layers; dropout on the context; control_scales:
-    (a_lon m/s^2, yaw rate rad/s) per unit of head output; fde_weight, alpha_dyn: loss weights
-    (module docstring); smooth_m: the distance loss is sqrt(d^2 + smooth^2) - smooth. feature_scales: the
-    fixed divisors of the 15 input features (module docstring). modes / mode_kind and the multi-modal
-    objective's fields (inherited, ``model.modes.ModeConfig``): 1 = single-mode; K > 1 = K modes of kind
-    "free" | "maneuver"."""
+    """Every hyper-parameter of X-TRACK-ctx. encoder: "lstm" | "slstm" (slstm_heads: its block-diagonal
+    heads); embed / encoder / decoder sizes; heads: attention heads; interaction_layers: stacked target-query
+    attention layers; dropout on the context; control_scales: (a_lon m/s^2, yaw rate rad/s) per unit of head
+    output; fde_weight, alpha_dyn: loss weights (module docstring); smooth_m: the distance loss is
+    sqrt(d^2 + smooth^2) - smooth. feature_scales: the fixed divisors of the 15 input features (module
+    docstring). modes / mode_kind and the multi-modal objective's fields (inherited,
+    ``model.modes.ModeConfig``): 1 = single-mode; K > 1 = K modes of kind "free" | "maneuver"."""
 
     arch: str = ARCH
     encoder: str = "lstm"
@@ -97,7 +96,8 @@ class CtxConfig(ModeConfig):
     fde_weight: float = 0.5
     alpha_dyn: float = 0.0
     smooth_m: float = 0.1
-    feature_scales: tuple[float, ...] = (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0)
+    feature_scales: tuple[float, ...] = (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0,
+                                         1.0)
 
     CHOICES = {"encoder": ENCODERS, "interaction": INTERACTIONS}
 
