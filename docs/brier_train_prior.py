@@ -13,7 +13,7 @@ probability of class c is the summed ``mode_prob`` of its modes whose ``mode_man
 (``fold*/predictions/MODEL.parquet``). Prints a markdown table: per fold and pooled over all test windows,
 the model's Brier, the training-frequency Brier, the test windows' own class-frequency Brier, and the
 pooled paired difference model - training frequencies with a 95 % percentile bootstrap interval over
-windows (``model.metrics.paired_interval``, 2000 resamples, seed 0).
+windows (``model.intervals.paired_interval``, 2000 resamples, seed 0).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import polars as pl
 import torch
 
 from xtrack.model.constants import MANEUVERS
-from xtrack.model.metrics import paired_interval
+from xtrack.model.intervals import paired_interval
 from xtrack.pipeline import schema
 from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.report import md_table

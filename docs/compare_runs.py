@@ -6,7 +6,7 @@
 
 Per window, each run's ADE / FDE is the mean over its prediction files (training seeds); the table gives
 each run's mean, its ratio to CV on the same windows (both with 95 % intervals), and the paired difference to ``--reference``
-(another run) with a 95 % percentile bootstrap interval over windows (``model.metrics.paired_interval``,
+(another run) with a 95 % percentile bootstrap interval over windows (``model.intervals.paired_interval``,
 2000 resamples, seed 0). Mode 0 of multi-modal files is used. ``--recordings`` / ``--not-recordings`` keep
 the windows of some recordings only (e.g. ``--not-recordings US101-22_``: US-101's maps other than 22).
 Prints a markdown table.
@@ -20,7 +20,8 @@ from pathlib import Path
 import polars as pl
 import torch
 
-from xtrack.model.metrics import bootstrap_indices, bootstrap_interval, displacement_errors, paired_interval
+from xtrack.model.intervals import bootstrap_indices, bootstrap_interval, paired_interval
+from xtrack.model.metrics import displacement_errors
 from xtrack.pipeline import schema
 from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.windows import load_windows

@@ -9,7 +9,7 @@ Report directory (written atomically)::
 
     metrics.json          {"windows", "dt_s", "horizons_s", "same_window_set", "bootstrap", "models": [row per
                           model: its ``model_metrics`` entry + "intervals" and "vs_cv"]}
-    metrics.md            one table per ``model.metrics.TABLES`` entry (A: RMSE at 1..5 s, B: ADE / FDE
+    metrics.md            one table per ``model.metric_registry.TABLES`` entry (A: RMSE at 1..5 s, B: ADE / FDE
                           overall and per maneuver, C: feasibility within / at the junction) and table D:
                           95 % bootstrap intervals and paired differences to CV
     rmse_vs_horizon.png   RMSE against horizon, one line per model (its palette colour, ``pipeline.palette``)
@@ -38,19 +38,9 @@ import numpy as np
 import polars as pl
 import torch
 
-from xtrack.model.metrics import (
-    BOOTSTRAP_SAMPLES,
-    HORIZONS_S,
-    METRICS,
-    EvalInputs,
-    aggregate,
-    bootstrap_interval,
-    defined,
-    horizon_step,
-    paired_interval,
-    per_window_values,
-    reliabilities,
-)
+from xtrack.model.intervals import BOOTSTRAP_SAMPLES, aggregate, bootstrap_interval, defined, paired_interval
+from xtrack.model.metric_registry import METRICS, EvalInputs, per_window_values, reliabilities
+from xtrack.model.metrics import HORIZONS_S, horizon_step
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.plots import fitted_top, plot_rmse  # noqa: F401 (re-exported for docs/figures.py)
@@ -107,9 +97,9 @@ def model_metrics(pred_xy: torch.Tensor, true_xy: torch.Tensor, init_state: torc
     fut_mask (N, T_f) the true step exists (None: every step does; else windows where a metric is undefined
     are left out of its aggregate).
 
-    Returns (the model's metrics.json entry: {"n_windows", one key path per ``model.metrics.METRICS``
+    Returns (the model's metrics.json entry: {"n_windows", one key path per ``model.metric_registry.METRICS``
     entry (e.g. "ade", "rmse": {"1s".."5s"}, "feasibility": {...}), "per_maneuver": {name: {"n", ...}},
-    "reliability" (where the model gives probabilities, ``model.metrics.reliabilities``)}, the per-window
+    "reliability" (where the model gives probabilities, ``model.metric_registry.reliabilities``)}, the per-window
     values {metric name: (N,)} for intervals).
     """
     inputs = EvalInputs(pred_xy, true_xy, init_state, torch.as_tensor(maneuver), dt_s, attention, modes_xy,

@@ -2,7 +2,7 @@
 
 The report dict ``compute`` returns (``pipeline.evaluate``) is written into a report directory
 (:func:`write_report`) as ``metrics.json`` (the dict, floats rounded to 1e-6) and ``metrics.md`` (one table
-per ``model.metrics.TABLES`` entry, the bootstrap intervals (table D), the spread over seeds (table F) and,
+per ``model.metric_registry.TABLES`` entry, the bootstrap intervals (table D), the spread over seeds (table F) and,
 under the literature's protocol, table L first: :func:`render_markdown`), with the figures of
 ``pipeline.plots``; :func:`read_report` reads ``metrics.json`` back (the docs scripts)."""
 
@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from xtrack.model.metrics import METRICS, TABLES
+from xtrack.model.metric_registry import METRICS, TABLES
 from xtrack.pipeline import io, schema
 
 METRICS_JSON = "metrics.json"
@@ -87,7 +87,7 @@ def render_literature(report: dict) -> str:
 
 
 def render_markdown(report: dict) -> str:
-    """The paper's tables, one per ``model.metrics.TABLES`` entry, built from the metric registry, and the
+    """The paper's tables, one per ``model.metric_registry.TABLES`` entry, built from the metric registry, and the
     bootstrap intervals (table D) of the metrics that have them; under the cslstm protocol table L first."""
     from xtrack.pipeline.train_config import time_cap_text
 

@@ -8,6 +8,7 @@ shipped one and ``tests/data/checkpoint_d9c6c66/``) predict what they predicted.
 from __future__ import annotations
 
 import importlib
+import json
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -167,7 +168,7 @@ def test_old_checkpoint_predicts_as_before():
     assert (name, path, prov["run"]) == (OLD_CKPT.stem, OLD_CKPT, str(OLD_CKPT))
     assert ck["train_config"]["model"] == "x-track-slstm-lstm"
     assert model.cfg == registry.preset("x-track")
-    direct = xnet.build(xnet.XNetConfig(**load_checkpoint(OLD_CKPT)["config"]))
+    direct = xnet.build(registry.config_from_dict(load_checkpoint(OLD_CKPT)["config"]))
     direct.load_state_dict(ck["state_dict"])
     batch = synthetic_batch(40, seed=23)
     got, ref = _predict(model, batch), _predict(direct, batch)
@@ -227,3 +228,79 @@ def test_init_from_a_run_of_the_old_alias_name_trains_todays_entry():
         assert cfg.model == "x-track" and ck is not None and info["init"] == str(OLD_CKPT)
     with pytest.raises(InputError, match="differs from the model of --init"):
         _init_source(TrainConfig(model="x-traj", init=str(OLD_CKPT)), {"model", "init"})
+
+
+#: the hyper-parameters that were module constants before they became config fields (model/modes.py,
+#: xtrack_ctx.FEATURE_SCALES, baseline_parts.POSITION_SCALE_M, X-TRACK-ctx's sLSTM heads), with the values they
+#: had: a checkpoint written before then has no such key and means exactly these (a new default here would
+#: change what it predicts)
+FORMER_CONSTANTS = {
+    "brake_ratio": 0.8, "mode_wta_eps": 0.05, "mode_top_weight": 0.25, "mode_nll_weight": 0.1,
+    "mode_cls_weight": 0.5, "mode_head_init_std": 1e-3, "mode_min_scale_m": 0.02,
+    "feature_scales": (25.0, 4.0, 25.0, 4.0, 10.0, 1.0, 5.0, 1.0, 2.0, 0.1, 1.0, 1.0, 5.0, 2.0, 1.0),
+    "position_scale_m": (25.0, 4.0), "slstm_heads": 4,
+}
+
+
+#: every preset's config as the code before these fields wrote it (asdict at 9d4393f; JSON: tuples as lists)
+CONFIGS_9D4393F = json.loads((Path(__file__).parent / "data" / "configs_9d4393f.json").read_text())["configs"]
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS_9D4393F))
+def test_a_config_saved_before_the_former_constants_loads_as_the_preset(name):
+    """Every preset's config as 9d4393f saved it (without the fields that were module constants; X-TRACK's with
+    the retired output_activation / xy_output) loads as today's preset itself (the presets are what they were),
+    the missing fields at the constants' values; a model built from it computes to the bit what one built from the
+    preset computes, with the same weights."""
+    from test_model_equivalence import fill_weights
+
+    cfg = registry.preset(name)
+    old = CONFIGS_9D4393F[name]
+    loaded = registry.config_from_dict(old)
+    assert loaded == cfg
+    filled = {k: getattr(loaded, k) for k in FORMER_CONSTANTS if hasattr(loaded, k) and k not in old}
+    assert filled and filled == {k: FORMER_CONSTANTS[k] for k in filled}
+    assert registry.config_from_dict(json.loads(json.dumps(asdict(cfg)))) == cfg  # today's round trip
+    batch = synthetic_batch(6, seed=4)
+    models = []
+    for c in (cfg, loaded):
+        torch.manual_seed(0)
+        m = registry.build_model(c)
+        fill_weights(m)
+        m.fit_normalization(batch)
+        models.append(m)
+    a, b = (_predict(m, batch) for m in models)
+    assert torch.equal(a.xy, b.xy)
+
+
+@pytest.mark.parametrize("ckpt", ["shipped", "d9c6c66"])
+def test_old_checkpoints_carry_none_of_the_former_constants_and_load_their_values(ckpt):
+    """The shipped checkpoint and the one d9c6c66 wrote store no such field; loaded, their configs hold the
+    constants' values (so the predictions compared above are the constants' predictions)."""
+    from xtrack.pipeline.checkpoint import load_checkpoint
+
+    path = resolve(registry.PRETRAINED).checkpoint if ckpt == "shipped" else OLD_CKPT
+    d = load_checkpoint(path)["config"]
+    assert not set(d) & (set(FORMER_CONSTANTS) - {"slstm_heads"})  # (X-TRACK's config always had that one)
+    cfg = registry.config_from_dict(dict(d))
+    had = {k: getattr(cfg, k) for k in FORMER_CONSTANTS if hasattr(cfg, k)}
+    assert had and had == {k: FORMER_CONSTANTS[k] for k in had}
+
+
+def test_retired_fields_load_at_their_one_value_and_refuse_any_other(tmp_path):
+    """d9c6c66's X-TRACK config carries output_activation / xy_output, options this version no longer has: at
+    the value it still computes they are dropped on loading; a checkpoint asking for the removed variant is one
+    clear error naming the field."""
+    from xtrack.pipeline.checkpoint import load_checkpoint
+    from xtrack.pipeline.predict import resolve_model
+
+    ck = load_checkpoint(OLD_CKPT)
+    assert {k: ck["config"][k] for k in registry.RETIRED_FIELDS["xnet"]} == registry.RETIRED_FIELDS["xnet"]
+    assert registry.config_from_dict(ck["config"]) == registry.preset("x-track")
+    for name, value in (("output_activation", True), ("xy_output", "abs")):
+        with pytest.raises(ValueError, match=f"asks for {name}={value!r}"):
+            registry.config_from_dict({**ck["config"], name: value})
+        bad = tmp_path / f"{name}.pt"
+        torch.save({**ck, "config": {**ck["config"], name: value}}, bad)
+        with pytest.raises(InputError, match=f"{name}={value!r}, a variant this version no longer has"):
+            resolve_model(str(bad))
