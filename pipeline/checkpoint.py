@@ -1,9 +1,9 @@
-"""The one checkpoint writer and loader (train writes, predict / train --init read).
+"""The checkpoint artifact: :class:`Checkpoint`, its one writer and loader (train writes, predict / train
+--init read), and the run references that name one.
 
-A checkpoint is a plain dict of tensors / dicts / lists / numbers / strings, loadable with
-``torch.load(p, weights_only=True)`` (no code runs from the file): {"state_dict", "config" (model config,
-``asdict``), "train_config", "epoch" (epochs completed), "optimizer", "scheduler", "metrics" (list of
-per-epoch rows), "best_val_ade", "best_epoch", "bad_epochs", "rng", "stop_reason"}.
+A checkpoint file is a plain dict of tensors / dicts / lists / numbers / strings (the fields of
+:class:`Checkpoint` present, in their order), loadable with ``torch.load(p, weights_only=True)``: no code
+runs from the file.
 
 A *run reference* names a checkpoint: a run directory (its ``best.pt``), a ``.pt`` file, or
 ``pretrained`` (the model shipped with the package, ``pipeline/pretrained/``).
@@ -12,8 +12,11 @@ A *run reference* names a checkpoint: a run directory (its ``best.pt``), a ``.pt
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field, fields
 from io import BytesIO
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -27,13 +30,84 @@ LAST = "last.pt"
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 
 
-def save_checkpoint(obj: dict, path: Path) -> None:
-    """Write ``obj`` to ``path`` atomically (a crash never leaves a half-written checkpoint).
+@dataclass(frozen=True, eq=False)
+class Checkpoint(Mapping):
+    """One checkpoint: what ``train`` writes as ``best.pt`` / ``last.pt`` each epoch, and what every reader
+    loads (:func:`load_checkpoint`).
 
-    Same object, same bytes: ``torch.save`` to a path names the zip's record folder after the file (here
+    The fields are the file's keys, in the file's order (the order is part of the bytes: ``torch.save``
+    pickles the dict in it). ``None`` means absent from the file: a shipped checkpoint (:data:`SHIPPED_KEYS`)
+    has no resume state, and one written before a field existed lacks it. Read-only, it is also a Mapping of
+    the keys present (``ck["config"]``, ``"window" in ck``, ``dict(ck)``: the file's dict)."""
+
+    #: the weights that predict (with a weight average, the average's), input normalisation buffers included
+    state_dict: dict[str, torch.Tensor]
+    #: the model config, ``dataclasses.asdict`` (with "arch"): ``model.registry.config_from_dict`` rebuilds it
+    config: dict[str, Any]
+    #: ``TrainConfig`` as resolved (every recipe field filled), ``asdict``
+    train_config: dict[str, Any] | None = None
+    #: epochs completed
+    epoch: int | None = None
+    #: the optimiser's ``state_dict`` (resume only)
+    optimizer: dict[str, Any] | None = None
+    #: the LambdaLR scheduler's ``state_dict`` (resume only)
+    scheduler: dict[str, Any] | None = None
+    #: one row per epoch completed, ``schema.RUN_METRICS`` columns
+    metrics: list[dict[str, float | int]] | None = None
+    #: the lowest validation ADE so far, m, and the epoch (1-based) that reached it
+    best_val_ade: float | None = None
+    best_epoch: int | None = None
+    #: epochs since the best one (early stopping's count; resume only)
+    bad_epochs: int | None = None
+    #: RNG states, {"torch": ByteTensor, "cuda": ByteTensor (CUDA runs)} (resume only)
+    rng: dict[str, torch.Tensor] | None = None
+    #: the training windows' geometry, {GEOMETRY_KEYS}: see :func:`checkpoint_geometry`
+    window: dict[str, float | int] | None = None
+    #: "epochs", "early_stopping", "max_minutes", or "running" (a run that has epochs left)
+    stop_reason: str | None = None
+    #: with a weight average (``ema_epochs > 0``): the raw weights, and the ``AveragedModel`` state (resume)
+    train_state_dict: dict[str, torch.Tensor] | None = None
+    ema: dict[str, torch.Tensor] | None = None
+    #: keys of the file this version does not know, kept as read (they mean nothing to it)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Checkpoint:
+        """The checkpoint of a file's dict (``state_dict`` and ``config`` required: KeyError without)."""
+        return cls(**{k: d[k] for k in _KEYS if k in d}, extra={k: v for k, v in d.items() if k not in _KEYS})
+
+    def to_dict(self, keys: tuple[str, ...] | None = None) -> dict[str, Any]:
+        """The file's dict: the keys present, in ``keys``' order (default: the fields' order)."""
+        return {k: self[k] for k in (self if keys is None else keys) if k in self}
+
+    def __getitem__(self, key: str) -> Any:
+        if key in _KEYS:
+            value = getattr(self, key)
+            if value is None:
+                raise KeyError(key)
+            return value
+        return self.extra[key]
+
+    def __iter__(self) -> Iterator[str]:
+        yield from (k for k in _KEYS if getattr(self, k) is not None)
+        yield from self.extra
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+
+#: the file keys, in order (every field but ``extra``)
+_KEYS = tuple(f.name for f in fields(Checkpoint) if f.name != "extra")
+
+
+def save_checkpoint(ck: Checkpoint, path: Path, keys: tuple[str, ...] | None = None) -> None:
+    """Write ``ck`` to ``path`` atomically (a crash never leaves a half-written checkpoint); ``keys``: only
+    those, in that order (:meth:`Checkpoint.to_dict`).
+
+    Same checkpoint, same bytes: ``torch.save`` to a path names the zip's record folder after the file (here
     the temporary's random name); saved to a buffer, the folder is always ``archive``."""
     buf = BytesIO()
-    torch.save(obj, buf)
+    torch.save(ck.to_dict(keys), buf)
     with io.atomic_path(path) as tmp:
         tmp.write_bytes(buf.getbuffer())
 
@@ -55,8 +129,8 @@ def resolve_run(ref: str | Path) -> Path:
     raise InputError(p, "not a run directory, a .pt checkpoint or 'pretrained'")
 
 
-def load_checkpoint(path: str | Path) -> dict:
-    """A checkpoint dict (weights_only load: no code runs from the file).
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """The checkpoint in file ``path`` (weights_only load: no code runs from the file).
 
     The file is read once; its zip archive is checked member by member against the CRCs it records
     before torch sees it (``torch.load`` does not check them: a flipped bit would load and predict
@@ -81,10 +155,10 @@ def load_checkpoint(path: str | Path) -> dict:
         raise InputError(path, f"not a readable xtrack checkpoint ({type(e).__name__})") from None
     if not isinstance(ck, dict) or "state_dict" not in ck or "config" not in ck:
         raise InputError(path, "not an xtrack checkpoint (no state_dict / config)")
-    return ck
+    return Checkpoint.from_dict(ck)
 
 
-def model_from_checkpoint(ckpt: dict, path: str | Path = "checkpoint") -> TrajectoryModel:
+def model_from_checkpoint(ckpt: Checkpoint, path: str | Path = "checkpoint") -> TrajectoryModel:
     """Rebuild the model of a checkpoint from its saved config and weights."""
     from xtrack.model.registry import config_from_dict
 
@@ -103,8 +177,8 @@ def model_from_checkpoint(ckpt: dict, path: str | Path = "checkpoint") -> Trajec
     return model
 
 
-#: what a shipped (inference / fine-tuning) checkpoint keeps of a run's best.pt: no optimiser, scheduler or
-#: RNG state (those only resume a run, and are two thirds of the file)
+#: what a shipped (inference / fine-tuning) checkpoint keeps of a run's best.pt, in its files' order: no
+#: optimiser, scheduler or RNG state (those only resume a run, and are two thirds of the file)
 SHIPPED_KEYS = ("state_dict", "config", "train_config", "epoch", "metrics", "best_val_ade", "best_epoch",
                 "stop_reason", "window")
 
@@ -128,9 +202,9 @@ def windows_geometry(meta: dict, path: str | Path | None = None) -> dict:
         raise InputError(path, "not a windows artifact (no rate_hz / t_hist / t_fut / array_shapes metadata)") from None
 
 
-def checkpoint_geometry(ck: dict) -> dict:
+def checkpoint_geometry(ck: Checkpoint) -> dict:
     """The window geometry a checkpoint was trained on (:data:`LEGACY_WINDOW` for one that predates it)."""
-    g = ck.get("window")
+    g = ck.window
     return {k: g[k] for k in GEOMETRY_KEYS} if isinstance(g, dict) and set(GEOMETRY_KEYS) <= set(g) else dict(LEGACY_WINDOW)
 
 
@@ -138,7 +212,7 @@ def _geometry_text(g: dict) -> str:
     return f"{g['rate_hz']:g} Hz, {g['t_hist']} history / {g['t_fut']} future steps, {g['slots']} slots"
 
 
-def check_geometry(ck: dict, ck_path: str | Path, meta: dict, windows: str | Path) -> None:
+def check_geometry(ck: Checkpoint, ck_path: str | Path, meta: dict, windows: str | Path) -> None:
     """InputError unless the windows of ``meta`` have the geometry the checkpoint was trained on."""
     want, have = checkpoint_geometry(ck), windows_geometry(meta, windows)
     same = abs(want["rate_hz"] - have["rate_hz"]) <= 1e-9 * want["rate_hz"] and all(
@@ -155,9 +229,8 @@ def export_weights(src: str | Path, dst: str | Path) -> dict:
     path = resolve_run(src)
     ck = load_checkpoint(path)
     model_from_checkpoint(ck, path)  # refuse a checkpoint that does not rebuild before writing anything
-    slim = {k: ck[k] for k in SHIPPED_KEYS if k in ck}
-    save_checkpoint(slim, Path(dst))
-    return slim
+    save_checkpoint(ck, Path(dst), SHIPPED_KEYS)
+    return ck.to_dict(SHIPPED_KEYS)
 
 
 def one_line(e: BaseException, limit: int = 200) -> str:

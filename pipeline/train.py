@@ -49,6 +49,7 @@ from xtrack.pipeline import distributed, io
 from xtrack.pipeline.checkpoint import (
     BEST,
     LAST,
+    Checkpoint,
     build,
     check_geometry,
     load_checkpoint,
@@ -128,7 +129,7 @@ def _write_metrics(rows: list[dict], out: Path, meta: dict) -> None:
     io.write_parquet(df, out / METRICS_FILE, meta)
 
 
-def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None, dict]:
+def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, Checkpoint | None, dict]:
     """(config with the init run's model and ``init`` filled in, its checkpoint, provenance), the starting
     weights being ``cfg.init`` or, when None, the preset's recipe's; (config, None, {}) for "none"."""
     if cfg.init is None:
@@ -141,21 +142,21 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict |
     from xtrack.model.registry import ALIASES
 
     # a run of an older name (``registry.ALIASES``) starts today's entry of the same config
-    src_model = (ck.get("train_config") or {}).get("model")
+    src_model = (ck.train_config or {}).get("model")
     src_model = ALIASES.get(src_model, src_model)
     if cfg.model in ALIASES:
         cfg = replace(cfg, model=ALIASES[cfg.model])
     info = {"init": str(cfg.init), "init_checkpoint": io.hash_file(path)}
     heads = "model" in given or named_by_recipe or bool({"modes", "mode_kind"} & given) \
         or (cfg.modes, cfg.mode_kind) != (None, None)
-    if src_model is not None and heads and heads_differ_only(cfg.model_config(), ck.get("config") or {}):
+    if src_model is not None and heads and heads_differ_only(cfg.model_config(), ck.config or {}):
         # another head on the same network (a multi-modal preset, or --modes, from the single-mode weights)
         return cfg, ck, {**info, "init_shared": True}
     if "model" in given and src_model is not None and cfg.model != src_model:
         raise InputError("--model", f"{cfg.model!r} differs from the model of --init {cfg.init} ({src_model!r})")
     if src_model is not None:
         cfg = replace(cfg, model=src_model)
-    src_cfg = ck.get("config") or {}
+    src_cfg = ck.config or {}
     for f in ("modes", "mode_kind"):
         if f in given and getattr(cfg, f) is not None and getattr(cfg, f) != src_cfg.get(f, getattr(cfg, f)):
             raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
@@ -187,12 +188,12 @@ def heads_differ_only(model_cfg, src_cfg: dict) -> bool:
         any(mine[f] != src_cfg[f] for f in HEAD_FIELDS if f in mine)
 
 
-def shared_init(model: torch.nn.Module, ck: dict, path: str | Path = "checkpoint") -> list[str]:
+def shared_init(model: torch.nn.Module, ck: Checkpoint, path: str | Path = "checkpoint") -> list[str]:
     """Copy every tensor of checkpoint ``ck`` into ``model`` except its heads (:data:`HEAD_PREFIXES`),
     which keep the model's own initialisation; returns the names left so. The rest (encoder, interaction,
     decoder, input normalisation) must fit exactly (InputError otherwise)."""
     own = model.state_dict()
-    src = ck["state_dict"]
+    src = ck.state_dict
     body = {k for k in own if not k.startswith(HEAD_PREFIXES)}
     missing = sorted(k for k in body if k not in src or src[k].shape != own[k].shape)
     if missing:
@@ -293,6 +294,11 @@ def _kept_on_success(bar: Progress) -> Iterator[Progress]:
     bar.stop()
 
 
+def _on_cpu(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``module``'s state dict, detached, on the CPU (what a checkpoint stores)."""
+    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+
+
 def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
     """The whole split on ``device`` once: through page-locked memory and asynchronous copies on CUDA."""
     if device.type == "cuda":
@@ -302,7 +308,7 @@ def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
 
 def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: TrainRuntime,
          worker: distributed.Worker | None, device: torch.device, train_b: WindowBatch, val_b: WindowBatch,
-         val_name: str, select_last: bool, init_ck: dict | None, init_info: dict, windows_hash: str,
+         val_name: str, select_last: bool, init_ck: Checkpoint | None, init_info: dict, windows_hash: str,
          bar: Progress) -> dict:
     """The training loop of :func:`train` (inputs validated; inside the job's process group, if any)."""
     rank, world = (0, 1) if worker is None else (worker.rank, worker.world)
@@ -321,9 +327,9 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         # fine-tuning: the source's weights and fitted input normalisation; resuming: the run's own
         src = init_ck if last_ck is None else last_ck
         model = model_from_checkpoint(src, cfg.init if last_ck is None else out / LAST)
-        model_cfg = config_from_dict(dict(src["config"]))
-        if last_ck is not None and "train_state_dict" in last_ck:  # with a weight average: the raw weights
-            model.load_state_dict(last_ck["train_state_dict"])
+        model_cfg = config_from_dict(dict(src.config))
+        if last_ck is not None and last_ck.train_state_dict is not None:  # with a weight average: the raw weights
+            model.load_state_dict(last_ck.train_state_dict)
     else:
         model_cfg = cfg.model_config()  # the preset, with --modes / --mode-kind applied
         model = build(model_cfg)  # (checkpoint.build: registry.build_model without PyG temp files)
@@ -354,14 +360,14 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
     if last_ck is not None:
         ck = last_ck
         if ema is not None:
-            ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optimizer"])
-        if "scheduler" in ck:
-            sched.load_state_dict(ck["scheduler"])
+            ema.load_state_dict(ck.ema)
+        opt.load_state_dict(ck.optimizer)
+        if ck.scheduler is not None:
+            sched.load_state_dict(ck.scheduler)
         # (rows of runs saved before RUN_METRICS lost its wall-clock column keep only the columns it has)
-        history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck["metrics"]]
-        start_epoch, best_ade, best_epoch, bad = ck["epoch"], ck["best_val_ade"], ck["best_epoch"], ck["bad_epochs"]
-        _set_rng_state(ck["rng"], device)
+        history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck.metrics]
+        start_epoch, best_ade, best_epoch, bad = ck.epoch, ck.best_val_ade, ck.best_epoch, ck.bad_epochs
+        _set_rng_state(ck.rng, device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
                      if k in ("init", "init_checkpoint", "init_shared")}
 
@@ -421,15 +427,13 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         elif bad >= cfg.patience:
             stop = "early_stopping"
         if writer:
-            ck = {"state_dict": {k: v.detach().cpu() for k, v in scored.state_dict().items()},
-                  "config": asdict(model_cfg), "train_config": asdict(cfg), "epoch": epoch,
-                  "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "metrics": history,
-                  "best_val_ade": best_ade, "best_epoch": best_epoch, "bad_epochs": bad,
-                  "rng": _rng_state(device), "window": geometry,
-                  "stop_reason": stop if stop != "epochs" or epoch == cfg.epochs else "running"}
-            if ema is not None:
-                ck["train_state_dict"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-                ck["ema"] = {k: v.detach().cpu() for k, v in ema.state_dict().items()}
+            ck = Checkpoint(
+                state_dict=_on_cpu(scored), config=asdict(model_cfg), train_config=asdict(cfg), epoch=epoch,
+                optimizer=opt.state_dict(), scheduler=sched.state_dict(), metrics=history, best_val_ade=best_ade,
+                best_epoch=best_epoch, bad_epochs=bad, rng=_rng_state(device), window=geometry,
+                stop_reason=stop if stop != "epochs" or epoch == cfg.epochs else "running",
+                train_state_dict=None if ema is None else _on_cpu(model),
+                ema=None if ema is None else _on_cpu(ema))
             if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
                 save_checkpoint(ck, out / BEST)
             save_checkpoint(ck, out / LAST)
