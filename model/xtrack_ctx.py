@@ -141,7 +141,7 @@ RECIPES: dict[str, TrainRecipe] = dict.fromkeys(PRESETS, _RECIPE)
 # On the simulated highway's validation split (654 windows, seed 0): 0.534 / 1.368 m vs 0.616 / 1.613 m.
 RECIPES["x-track-ctx"] = replace(_RECIPE, init="pretrained")
 # The multi-modal presets start from the same weights: the shipped single-mode network's encoder,
-# interaction and decoder, with their own (new) mode heads (``pipeline.train.shared_init``).
+# interaction and decoder, with their own (new) mode heads (``pipeline.finetune.shared_init``).
 RECIPES["x-track-ctx-mm"] = RECIPES["x-track-ctx-man"] = RECIPES["x-track-ctx"]
 
 

@@ -112,6 +112,26 @@ def save_checkpoint(ck: Checkpoint, path: Path, keys: tuple[str, ...] | None = N
         tmp.write_bytes(buf.getbuffer())
 
 
+def cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``module``'s state dict, detached, on the CPU: what a checkpoint's weight fields hold."""
+    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+
+
+def rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    """The process's RNG states, as a checkpoint's ``rng`` holds them (CUDA's too on a CUDA device)."""
+    st = {"torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        st["cuda"] = torch.cuda.get_rng_state(device)
+    return st
+
+
+def restore_rng(st: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Set the RNG states :func:`rng_state` recorded (resume continues the run's random draws)."""
+    torch.set_rng_state(st["torch"])
+    if device.type == "cuda" and "cuda" in st:
+        torch.cuda.set_rng_state(st["cuda"], device)
+
+
 def resolve_run(ref: str | Path) -> Path:
     """The checkpoint file a run reference names (InputError when there is none)."""
     if str(ref) == PRETRAINED:

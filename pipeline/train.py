@@ -52,13 +52,17 @@ from xtrack.pipeline.checkpoint import (
     Checkpoint,
     build,
     check_geometry,
+    cpu_state,
     load_checkpoint,
     model_from_checkpoint,
     resolve_run,
+    restore_rng,
+    rng_state,
     save_checkpoint,
     windows_geometry,
 )
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.finetune import heads_differ_only, shared_init
 from xtrack.pipeline.runner import progress as progress_bar
 from xtrack.pipeline.schema import EPOCH, LR, RUN_METRICS, TRAIN_LOSS, VAL_ADE, VAL_FDE
 from xtrack.pipeline.train_config import (  # noqa: F401 (re-exported)
@@ -110,19 +114,6 @@ def _load_split(windows: Path, split: str) -> WindowBatch:
     return batch
 
 
-def _rng_state(device: torch.device) -> dict:
-    st = {"torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        st["cuda"] = torch.cuda.get_rng_state(device)
-    return st
-
-
-def _set_rng_state(st: dict, device: torch.device) -> None:
-    torch.set_rng_state(st["torch"])
-    if device.type == "cuda" and "cuda" in st:
-        torch.cuda.set_rng_state(st["cuda"], device)
-
-
 def _write_metrics(rows: list[dict], out: Path, meta: dict) -> None:
     cols = [c.name for c in RUN_METRICS]
     df = pl.DataFrame({c: [r[c] for r in rows] for c in cols}, schema={c.name: c.dtype for c in RUN_METRICS})
@@ -162,45 +153,6 @@ def _init_source(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, Checkp
             raise InputError(f"--{f.replace('_', '-')}", f"{getattr(cfg, f)!r} differs from the model of --init "
                              f"{cfg.init} ({src_cfg.get(f)!r})")
     return cfg, ck, info
-
-
-#: model-config fields that only shape a model's heads: a checkpoint that differs from a model in these
-#: alone initialises the rest of it (:func:`shared_init`)
-HEAD_FIELDS = ("modes", "mode_kind")
-#: parameter-name prefixes of those heads (``XTrackCtx.head``: the control head, K times wider with K modes;
-#: ``mode_head``: the mode probabilities and scales)
-HEAD_PREFIXES = ("head.", "mode_head.")
-
-
-def heads_differ_only(model_cfg, src_cfg: dict) -> bool:
-    """Whether model config ``model_cfg`` equals the checkpoint's (``src_cfg``, asdict) but for
-    :data:`HEAD_FIELDS` (and differs in one of them)."""
-    from xtrack.model.registry import config_from_dict
-
-    mine = json.loads(json.dumps(asdict(model_cfg)))
-    try:  # the checkpoint's config as its model sees it: fields added since it was saved take their defaults
-        src_cfg = json.loads(json.dumps(asdict(config_from_dict(dict(src_cfg)))))
-    except (KeyError, ValueError, TypeError):
-        return False
-    if set(mine) != set(src_cfg) or not any(f in mine for f in HEAD_FIELDS):
-        return False
-    return all(mine[k] == src_cfg[k] for k in mine if k not in HEAD_FIELDS) and \
-        any(mine[f] != src_cfg[f] for f in HEAD_FIELDS if f in mine)
-
-
-def shared_init(model: torch.nn.Module, ck: Checkpoint, path: str | Path = "checkpoint") -> list[str]:
-    """Copy every tensor of checkpoint ``ck`` into ``model`` except its heads (:data:`HEAD_PREFIXES`),
-    which keep the model's own initialisation; returns the names left so. The rest (encoder, interaction,
-    decoder, input normalisation) must fit exactly (InputError otherwise)."""
-    own = model.state_dict()
-    src = ck.state_dict
-    body = {k for k in own if not k.startswith(HEAD_PREFIXES)}
-    missing = sorted(k for k in body if k not in src or src[k].shape != own[k].shape)
-    if missing:
-        raise InputError(path, f"checkpoint weights do not fit the model apart from its heads ({len(missing)} "
-                               f"tensors, first: {missing[0]})")
-    model.load_state_dict({**own, **{k: src[k] for k in body}})
-    return sorted(set(own) - body)
 
 
 def train(
@@ -294,11 +246,6 @@ def _kept_on_success(bar: Progress) -> Iterator[Progress]:
     bar.stop()
 
 
-def _on_cpu(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """``module``'s state dict, detached, on the CPU (what a checkpoint stores)."""
-    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
-
-
 def _to_device(batch: WindowBatch, device: torch.device) -> WindowBatch:
     """The whole split on ``device`` once: through page-locked memory and asynchronous copies on CUDA."""
     if device.type == "cuda":
@@ -367,7 +314,7 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
         # (rows of runs saved before RUN_METRICS lost its wall-clock column keep only the columns it has)
         history = [{c.name: r[c.name] for c in RUN_METRICS} for r in ck.metrics]
         start_epoch, best_ade, best_epoch, bad = ck.epoch, ck.best_val_ade, ck.best_epoch, ck.bad_epochs
-        _set_rng_state(ck.rng, device)
+        restore_rng(ck.rng, device)
         init_info = {k: v for k, v in json.loads((out / CONFIG_FILE).read_text()).items()
                      if k in ("init", "init_checkpoint", "init_shared")}
 
@@ -428,12 +375,12 @@ def _fit(windows: Path, out: Path, cfg: TrainConfig, resume: bool, runtime: Trai
             stop = "early_stopping"
         if writer:
             ck = Checkpoint(
-                state_dict=_on_cpu(scored), config=asdict(model_cfg), train_config=asdict(cfg), epoch=epoch,
+                state_dict=cpu_state(scored), config=asdict(model_cfg), train_config=asdict(cfg), epoch=epoch,
                 optimizer=opt.state_dict(), scheduler=sched.state_dict(), metrics=history, best_val_ade=best_ade,
-                best_epoch=best_epoch, bad_epochs=bad, rng=_rng_state(device), window=geometry,
+                best_epoch=best_epoch, bad_epochs=bad, rng=rng_state(device), window=geometry,
                 stop_reason=stop if stop != "epochs" or epoch == cfg.epochs else "running",
-                train_state_dict=None if ema is None else _on_cpu(model),
-                ema=None if ema is None else _on_cpu(ema))
+                train_state_dict=None if ema is None else cpu_state(model),
+                ema=None if ema is None else cpu_state(ema))
             if improved or not (out / BEST).exists():  # a NaN val ADE never "improves"; keep a best.pt anyway
                 save_checkpoint(ck, out / BEST)
             save_checkpoint(ck, out / LAST)

@@ -70,7 +70,7 @@ class TrainConfig:
             raise InputError("--model", str(e)) from None
         over = {f: getattr(self, f) for f in RECIPE_FIELDS if getattr(self, f) is not None}
         # --modes / --mode-kind keep the preset's starting weights: a multi-modal head starts new on the
-        # single-mode network's encoder, interaction and decoder (``pipeline.train.shared_init``)
+        # single-mode network's encoder, interaction and decoder (``pipeline.finetune.shared_init``)
         try:
             return replace(base, **over)
         except ValueError as e:  # TrainRecipe names the field first: "optimizer 'sgd': expected one of ..."

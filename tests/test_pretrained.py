@@ -107,7 +107,8 @@ def test_multimodal_presets_start_from_the_shipped_network_with_new_heads(us101_
     heads (control head, K modes wide; mode probabilities and scales) is the shipped one, the heads are the
     model's own initialisation (zero controls: every mode starts at constant velocity)."""
     from xtrack.pipeline.checkpoint import build
-    from xtrack.pipeline.train import HEAD_PREFIXES, TrainConfig, _init_source, shared_init
+    from xtrack.pipeline.finetune import HEAD_PREFIXES, shared_init
+    from xtrack.pipeline.train import TrainConfig, _init_source
 
     shipped = load_model("pretrained").state_dict()
     for preset in ("x-track-ctx-mm", "x-track-ctx-man"):
