@@ -205,7 +205,7 @@ def lane_widths(df: pl.DataFrame, rec: dict) -> np.ndarray:
             kk = np.clip(k, 0, m.size - 2)
             out = np.where(inside, m[kk + 1] - m[kk], out)
     elif "lanelets" in geo:
-        from xtrack.pipeline.ingest.commonroad import nearest_on_polyline
+        from xtrack.pipeline.ingest.lanelets import nearest_on_polyline
 
         per_lane: dict[int, list[float]] = {}
         for ll in geo["lanelets"]:

@@ -13,6 +13,7 @@ import pytest
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest import commonroad as cr
+from xtrack.pipeline.ingest import lanelets
 
 THETA = 0.5  # road direction, rad (diagonal in the map frame)
 U = np.array([math.cos(THETA), math.sin(THETA)])  # along the road
@@ -173,9 +174,9 @@ def test_hand_written_scene_neighbours(scene: Path):
 def test_point_in_polygon_and_nearest_segment():
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
     pts = np.array([[1.0, 1.0], [3.0, 1.0], [-0.5, 1.0], [1.0, 1.999], [1.0, 2.5]])
-    assert cr.points_in_polygon(pts, square).tolist() == [True, False, False, True, False]
+    assert lanelets.points_in_polygon(pts, square).tolist() == [True, False, False, True, False]
     line = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
-    dist, ang, side = cr.nearest_on_polyline(np.array([[5.0, 3.0], [12.0, 7.0], [-3.0, -4.0]]), line)
+    dist, ang, side = lanelets.nearest_on_polyline(np.array([[5.0, 3.0], [12.0, 7.0], [-3.0, -4.0]]), line)
     np.testing.assert_allclose(dist, [3.0, 2.0, 5.0])
     np.testing.assert_allclose(ang, [0.0, math.pi / 2, 0.0])
     # left of an eastbound segment (y up) is negative; right of the northbound one positive; the last
@@ -234,8 +235,8 @@ def us101(us101_dir: Path):
         lls = meta.lane_geometry["lanelets"]
         geo = [dict(ll, left=np.array(ll["left"]), right=np.array(ll["right"])) for ll in lls]
         for ll in geo:
-            ll["centre"] = cr.centreline(ll["left"], ll["right"])
-        best, _, _, _ = cr.assign_lanelets(df.select(S.X_M, S.Y_M).to_numpy(), geo)
+            ll["centre"] = lanelets.centreline(ll["left"], ll["right"])
+        best, _, _, _ = lanelets.assign_lanelets(df.select(S.X_M, S.Y_M).to_numpy(), geo)
         lanelet_rows.append(pl.Series("lanelet", np.array([ll["id"] for ll in lls])[best]))
     return frames, metas, lanelet_rows
 
@@ -336,7 +337,7 @@ def test_real_fixture_file():
     for k, ll in lls.items():
         pts = df.filter(pl.col(S.LANE_ID) == k).select(S.X_M, S.Y_M).to_numpy()
         poly = np.concatenate([np.array(ll["left"]), np.array(ll["right"])[::-1]])
-        assert cr.points_in_polygon(pts, poly).all()
+        assert lanelets.points_in_polygon(pts, poly).all()
 
 
 def test_us101_spot_check_obstacle_against_xml(us101, us101_dir: Path):
