@@ -24,7 +24,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-from xtrack.pipeline import regime
+from xtrack.pipeline import regime, regime_compare
 from xtrack.pipeline.sim.corpus import SPECS, V1, CorpusConfig, CorpusSpec, Range, simulate_corpus
 
 
@@ -175,8 +175,8 @@ def per_recording(derived: Path) -> list[dict]:
             "recording": rid, "seed": cfg.get("seed"), "lanes": cfg.get("lanes"),
             "layout": cfg.get("location_id"), "drop": cfg.get("drop_lanes"),
             "flow": cfg.get("flow_per_lane_veh_h"), "limit_kmh": round(cfg.get("speed_limit_mps", math.nan) * 3.6),
-            "speed_median": regime.summary(s, "speed_mps")["median"],
-            "thw_median": regime.summary(s, "thw_s")["median"],
+            "speed_median": regime_compare.summary(s, "speed_mps")["median"],
+            "thw_median": regime_compare.summary(s, "thw_s")["median"],
             "lc_per_km": s.totals["lane_changes_per_km"],
             "frames": s.totals["frames"],
         })

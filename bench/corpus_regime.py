@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xtrack.pipeline import regime
+from xtrack.pipeline import regime, regime_compare
 
 
 def speed_figures(sample: regime.RegimeSample, parts_median: list[float], band: tuple[float, float]) -> dict:
@@ -54,7 +54,7 @@ def report(sets: list[tuple[str, str]], workers: int = 1, cfg: regime.RegimeConf
     samples = {name: regime.regime_stats(path, cfg, workers) for name, path in sets}
     ref_name = sets[0][0]
     ref = samples[ref_name]
-    band = (regime.summary(ref, "speed_mps")["p10"], regime.summary(ref, "speed_mps")["p90"])
+    band = (regime_compare.summary(ref, "speed_mps")["p10"], regime_compare.summary(ref, "speed_mps")["p90"])
     out: dict = {"sets": {}, "distances": {}}
     for name, path in sets:
         s = samples[name]
@@ -62,11 +62,11 @@ def report(sets: list[tuple[str, str]], workers: int = 1, cfg: regime.RegimeConf
             "derived": str(path),
             "totals": s.totals,
             "speed": speed_figures(s, recording_medians(path, workers), band),
-            "summary": {st: regime.summary(s, st) for st in regime.STAT_NAMES},
+            "summary": {st: regime_compare.summary(s, st) for st in regime.STAT_NAMES},
         }
         if name != ref_name:
-            out["distances"][name] = regime.distances(ref, s)
-    out["table"] = regime.markdown_table(ref, {n: samples[n] for n, _ in sets[1:]}, ref_name)
+            out["distances"][name] = regime_compare.distances(ref, s)
+    out["table"] = regime_compare.markdown_table(ref, {n: samples[n] for n, _ in sets[1:]}, ref_name)
     return out
 
 

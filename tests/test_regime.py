@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import ks_2samp, wasserstein_distance
 from test_derive import make_tracks, write_tracks
 
-from xtrack.pipeline import io, regime, schema
+from xtrack.pipeline import io, regime, regime_compare, schema
 from xtrack.pipeline.derive import derive
 from xtrack.pipeline.schema import RecordingMeta
 
@@ -114,9 +114,9 @@ def test_regime_stats_weights_and_repeated_scenes(derived):
     assert one.totals["cv_windows_lane_change_right"] == 10 and one.totals["cv_windows_lane_change_left"] == 3
     assert fw.sum() == pytest.approx(3.0) and fw.max() == pytest.approx(1 / 3)
     # a set against itself is at distance 0; the table names every statistic
-    d = regime.distances(s, one)
+    d = regime_compare.distances(s, one)
     assert all(v["w1"] == pytest.approx(0, abs=1e-9) and v["ks"] == pytest.approx(0, abs=1e-9) for v in d.values())
-    table = regime.markdown_table(one, {"twice": s}, "one")
+    table = regime_compare.markdown_table(one, {"twice": s}, "one")
     assert all(f"`{st.name}`" in table for st in regime.STATISTICS)
 
 
@@ -132,16 +132,16 @@ def test_stretch_rates_by_hand():
 def test_distances_against_scipy_and_by_hand():
     rng = np.random.default_rng(0)
     u, v = rng.normal(0, 1, 300), rng.normal(0.5, 2, 200)
-    assert regime.ks_statistic(u, v) == pytest.approx(ks_2samp(u, v).statistic)
-    assert regime.wasserstein(u, v) == pytest.approx(wasserstein_distance(u, v))
+    assert regime_compare.ks_statistic(u, v) == pytest.approx(ks_2samp(u, v).statistic)
+    assert regime_compare.wasserstein(u, v) == pytest.approx(wasserstein_distance(u, v))
     # integer weights = repeated values
     a, wa = np.array([0.0, 1.0, 3.0]), np.array([2.0, 1.0, 3.0])
     b = np.array([0.5, 2.0])
     rep = np.repeat(a, wa.astype(int))
-    assert regime.ks_statistic(a, b, wa) == pytest.approx(ks_2samp(rep, b).statistic)
-    assert regime.wasserstein(a, b, wa) == pytest.approx(wasserstein_distance(rep, b))
+    assert regime_compare.ks_statistic(a, b, wa) == pytest.approx(ks_2samp(rep, b).statistic)
+    assert regime_compare.wasserstein(a, b, wa) == pytest.approx(wasserstein_distance(rep, b))
     # point masses: W1 is their distance, KS 1; identical samples 0
-    assert regime.wasserstein([2.0], [5.0]) == 3.0 and regime.ks_statistic([2.0], [5.0]) == 1.0
-    assert regime.ks_statistic(u, u) == 0.0
-    assert regime.weighted_quantile(a, 0.5, wa) == 1.0 and regime.weighted_quantile(a, 0.6, wa) == 3.0
-    assert np.isnan(regime.wasserstein([], [1.0])) and np.isnan(regime.ks_statistic([1.0], []))
+    assert regime_compare.wasserstein([2.0], [5.0]) == 3.0 and regime_compare.ks_statistic([2.0], [5.0]) == 1.0
+    assert regime_compare.ks_statistic(u, u) == 0.0
+    assert regime_compare.weighted_quantile(a, 0.5, wa) == 1.0 and regime_compare.weighted_quantile(a, 0.6, wa) == 3.0
+    assert np.isnan(regime_compare.wasserstein([], [1.0])) and np.isnan(regime_compare.ks_statistic([1.0], []))
