@@ -51,12 +51,13 @@ from xtrack.pipeline.errors import SEED_MAX, InputError, check_at_most, check_in
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import STDERR, map_ordered
+from xtrack.pipeline.split_groups import assign_groups, bin_sizes, fold_problem
 
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
 #: the longest duration option, s (11.6 days: frame counts at any rate xtrack reads stay far inside int64)
 MAX_DURATION_S = 1e6
-#: the most cross-validation folds (each needs a split group of its own; see :func:`fold_problem`)
+#: the most cross-validation folds (each needs a split group of its own; see :func:`.split_groups.fold_problem`)
 MAX_FOLDS = 1000
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
@@ -210,39 +211,8 @@ def _empty() -> pl.DataFrame:
                                 schema.SPLIT_GROUP: pl.String, _X0: pl.Float64, _Y0: pl.Float64})
 
 
-def assign_groups(cand: pl.DataFrame, shares: np.ndarray, seed: int) -> dict[str, int]:
-    """Assign whole groups to bins of target ``shares`` so that every bin gets its share of *every* class.
-
-    The balanced set of a split is limited by its rarest class, so assigning groups by total candidate count
-    (mostly keep-lane) can leave a split without lane changes. Instead, with ``n[g, c]`` the candidates of
-    group g and class c and ``T[c]`` the class totals, groups are taken in order of decreasing rare-class
-    weight ``w[g] = sum_c n[g, c] / T[c]`` (ties broken by a ``seed`` shuffle) and each goes to the bin with
-    the largest weighted deficit ``sum_c n[g, c] / T[c] * (share[b] * T[c] - got[b, c]) / T[c]``.
-    Returns {group: bin index}.
-    """
-    counts = (cand.group_by(schema.SPLIT_GROUP, schema.MANEUVER).len()
-              .pivot(on=schema.MANEUVER, index=schema.SPLIT_GROUP, values="len").fill_null(0)
-              .sort(schema.SPLIT_GROUP))
-    keys = counts[schema.SPLIT_GROUP].to_list()
-    n = np.stack([counts[m].to_numpy().astype(float) if m in counts.columns else np.zeros(len(keys))
-                  for m in schema.MANEUVERS], 1)  # (G, C)
-    total = np.maximum(n.sum(0), 1.0)  # (C,)
-    share = np.asarray(shares, float) / np.sum(shares)  # (S,)
-    w = n / total  # (G, C) share of each class a group holds
-    shuffle = np.random.default_rng(seed).permutation(len(keys))
-    order = shuffle[np.argsort(-w.sum(1)[shuffle], kind="stable")]
-    got = np.zeros((share.size, n.shape[1]))
-    assign = {}
-    for g in order:
-        deficit = (share[:, None] * total[None, :] - got) / total[None, :]  # (S, C)
-        b = int(np.argmax(deficit @ w[g]))
-        assign[keys[g]] = b
-        got[b] += n[g]
-    return assign
-
-
 def assign_splits(cand: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
-    """Add ``split``: whole groups, stratified by class (:func:`assign_groups`).
+    """Add ``split``: whole groups, stratified by class (:func:`.split_groups.assign_groups`).
 
     With ``cfg.folds = N`` (grouped N-fold cross-validation) groups go to N equal folds instead; fold
     ``cfg.fold`` is test, fold ``(fold + 1) % N`` is val and the rest is train, so running folds 0..N-1
@@ -333,31 +303,11 @@ def _candidates(derived: Path, recs: dict, rec_ids: list[str], cfg: BalanceConfi
     return drop_duplicate_scenes(cand).drop(_X0, _Y0)
 
 
-def _bin_sizes(cand: pl.DataFrame, kept: pl.DataFrame, cfg: BalanceConfig) -> list[int]:
-    """Kept windows of each of the ``cfg.folds`` folds (the assignment :func:`assign_splits` makes)."""
-    bins = assign_groups(cand, np.ones(cfg.folds), cfg.seed)
-    per_bin = dict(kept.select(pl.col(schema.SPLIT_GROUP).replace_strict(bins, return_dtype=pl.Int64))
-                   .to_series().value_counts().iter_rows())
-    return [int(per_bin.get(b, 0)) for b in range(cfg.folds)]
-
-
 def fold_sizes(derived: str | Path, cfg: BalanceConfig, workers: int = 1) -> list[int]:
     """Windows of each of the ``cfg.folds`` folds after balancing (the same for every ``cfg.fold``): what
     `crossval` checks before its first fold runs."""
     cand, _ = split_candidates(Path(derived), cfg, workers)
-    return _bin_sizes(cand, balance_classes(cand, cfg) if cfg.balance else cand, cfg)
-
-
-def fold_problem(sizes: list[int]) -> str | None:
-    """Why cross-validation folds of these sizes cannot run (a fold without a window leaves a test, val or
-    train split empty), or None."""
-    empty = [k for k, n in enumerate(sizes) if n == 0]
-    if not empty:
-        return None
-    have = len(sizes) - len(empty)
-    fix = f"use --folds {have} or fewer" if have >= 3 else "cross-validation needs at least 3 split groups"
-    return (f"{len(sizes)} folds, but {len(empty)} of them (fold {empty[0]}{', ...' if len(empty) > 1 else ''}) "
-            f"get no window: there are too few split groups; {fix}")
+    return bin_sizes(cand, balance_classes(cand, cfg) if cfg.balance else cand, cfg.folds, cfg.seed)
 
 
 def split_candidates(derived: Path, cfg: BalanceConfig, workers: int = 1, owner: Path | None = None
@@ -403,7 +353,7 @@ def balance(derived: str | Path, out: str | Path, cfg: BalanceConfig = BalanceCo
     kept = balance_classes(cand, cfg) if cfg.balance else cand
     after = class_counts(kept)
     if cfg.folds:
-        why = fold_problem(_bin_sizes(cand, kept, cfg))
+        why = fold_problem(bin_sizes(cand, kept, cfg.folds, cfg.seed))
         if why is not None:
             raise InputError("--folds", why)
     elif not sum(after["train"].values()):

@@ -50,8 +50,9 @@ from xtrack.orchestrate.run import (
     predict_stages,
 )
 from xtrack.pipeline import io, schema
-from xtrack.pipeline.balance import BalanceConfig, fold_problem, fold_sizes
+from xtrack.pipeline.balance import BalanceConfig, fold_sizes
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.split_groups import fold_problem
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
 
