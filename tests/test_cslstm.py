@@ -398,7 +398,7 @@ def test_viz_draws_a_short_future_up_to_its_last_existing_step(tmp_path):
     """The missing steps of a short future (zeros in the windows) are neither drawn nor scored: the truth
     ends at the track's last frame and the errors average over the existing steps only."""
     from xtrack.pipeline.predict import PredictConfig, predict
-    from xtrack.viz.log import errors_m
+    from xtrack.viz.notes import errors_m
     from xtrack.viz.scene import VizConfig, load_scene
 
     tracks = write_scene(tmp_path)

@@ -11,7 +11,7 @@ import rerun as rr
 from xtrack.pipeline import io
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.palette import FIXED
-from xtrack.viz import log
+from xtrack.viz import log, notes
 from xtrack.viz.blueprint import build_blueprint
 from xtrack.viz.geometry import fit_box
 from xtrack.viz.kinematics import plot_ranges
@@ -92,7 +92,7 @@ def write_recording(scene: Scene, out: Path, recording_id: str | None = None) ->
                 "prediction_entities": log.log_predictions(rec, scene),
                 "attention_targets": log.log_attention(rec, scene),
                 "series": log.log_rollouts(rec, scene),
-                "notes": log.log_notes(rec, scene),
+                "notes": notes.log_notes(rec, scene),
                 "windows": scene.index.height,
                 "models": list(scene.models),
                 "attention_models": sorted(scene.attention),
