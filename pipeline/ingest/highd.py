@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest.validate import (
     check_columns,
@@ -39,28 +40,6 @@ from xtrack.pipeline.ingest.validate import (
     check_text_complete,
     check_values,
     read_header,
-)
-from xtrack.pipeline.schema import (
-    AX_MPS2,
-    AY_MPS2,
-    DRIVING_DIR_RAD,
-    FRAME,
-    LANE_ID,
-    LANE_OFFSET_M,
-    LENGTH_M,
-    NEIGHBOUR_COLUMNS,
-    RECORDING_ID,
-    T_S,
-    TRACK_ID,
-    TRACKS,
-    VEHICLE_CLASS,
-    VX_MPS,
-    VY_MPS,
-    WIDTH_M,
-    X_M,
-    Y_M,
-    RecordingMeta,
-    conform,
 )
 
 FORMAT = "highd"
@@ -82,7 +61,7 @@ NEIGHBOUR_SOURCE: dict[str, str] = dict(
             "rightAlongsideId",
             "rightFollowingId",
         ),
-        NEIGHBOUR_COLUMNS,
+        S.NEIGHBOUR_COLUMNS,
     )
 )
 #: the tracks.csv columns the adapter reads, with their dtypes
@@ -237,7 +216,7 @@ def lane_offsets(y_m: np.ndarray, upper_dir: np.ndarray, upper: list[float], low
 def _meta(unit: Path, rec_id: str, rate: float, upper: list[float], lower: list[float], x0: float, x1: float):
     lines = [[[x0, y], [x1, y]] for y in (*upper, *lower)]
     geometry = {"polylines": lines, "upper_markings": upper, "lower_markings": lower}
-    return RecordingMeta(
+    return S.RecordingMeta(
         recording_id=rec_id,
         frame_rate_hz=rate,
         y_axis_up=False,
@@ -261,7 +240,7 @@ def _collect(lf: pl.LazyFrame, unit: Path) -> pl.DataFrame:
         raise InputError(unit, f"cannot parse highD tracks file: {_first_line(e)}") from None
 
 
-def scan_meta(unit: Path, **opts) -> list[RecordingMeta]:
+def scan_meta(unit: Path, **opts) -> list[S.RecordingMeta]:
     """The RecordingMeta ``read`` will yield, from the meta file and a two-column pass over tracks.csv."""
     unit = Path(unit)
     rec_id, rate, upper, lower = _recording(_siblings(unit)[1], _id_digits(unit))
@@ -297,7 +276,7 @@ def _check_frame_counts(raw: pl.DataFrame, tm: pl.DataFrame, unit: Path, tm_path
                                "not belong to this tracksMeta")
 
 
-def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
+def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, S.RecordingMeta]]:
     """One (TRACKS frame, RecordingMeta) for the recording of ``unit`` (an ``NN_tracks.csv``)."""
     unit = Path(unit)
     tm_path, rm_path = _siblings(unit)
@@ -313,8 +292,8 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
         raise InputError(tm_path, f"track id {tm.filter(pl.col('id').is_duplicated())['id'][0]} listed twice")
     per_track = tm.select(
         pl.col("id"),
-        pl.col("class").replace_strict(CLASS_MAP, default="other").alias(VEHICLE_CLASS),
-        pl.when(pl.col("drivingDirection") == 1).then(math.pi).otherwise(0.0).alias(DRIVING_DIR_RAD),
+        pl.col("class").replace_strict(CLASS_MAP, default="other").alias(S.VEHICLE_CLASS),
+        pl.when(pl.col("drivingDirection") == 1).then(math.pi).otherwise(0.0).alias(S.DRIVING_DIR_RAD),
     )
 
     raw = _collect(_scan(unit), unit)
@@ -327,31 +306,31 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
         raw = raw.sort("id", maintain_order=True)
     _check_frame_counts(raw, tm, unit, tm_path)
     df = raw.join(per_track, on="id", how="left", maintain_order="left")
-    if df[VEHICLE_CLASS].null_count():  # (a null count is free; the filter only runs on bad input)
-        unknown = df.filter(pl.col(VEHICLE_CLASS).is_null())
+    if df[S.VEHICLE_CLASS].null_count():  # (a null count is free; the filter only runs on bad input)
+        unknown = df.filter(pl.col(S.VEHICLE_CLASS).is_null())
         raise InputError(tm_path, f"track {unknown['id'][0]} of {unit.name} is missing from tracksMeta")
 
     df = df.select(
-        pl.lit(rec_id).alias(RECORDING_ID),
-        pl.col("id").alias(TRACK_ID),
-        pl.col("frame").alias(FRAME),
-        (pl.col("frame") / rate).alias(T_S),
-        (pl.col("x") + pl.col("width") / 2).alias(X_M),
-        (pl.col("y") + pl.col("height") / 2).alias(Y_M),
-        pl.col("xVelocity").alias(VX_MPS),
-        pl.col("yVelocity").alias(VY_MPS),
-        pl.col("xAcceleration").alias(AX_MPS2),
-        pl.col("yAcceleration").alias(AY_MPS2),
-        pl.col("width").alias(LENGTH_M),
-        pl.col("height").alias(WIDTH_M),
-        pl.col(VEHICLE_CLASS),
-        pl.col("laneId").alias(LANE_ID),
-        pl.col(DRIVING_DIR_RAD),
+        pl.lit(rec_id).alias(S.RECORDING_ID),
+        pl.col("id").alias(S.TRACK_ID),
+        pl.col("frame").alias(S.FRAME),
+        (pl.col("frame") / rate).alias(S.T_S),
+        (pl.col("x") + pl.col("width") / 2).alias(S.X_M),
+        (pl.col("y") + pl.col("height") / 2).alias(S.Y_M),
+        pl.col("xVelocity").alias(S.VX_MPS),
+        pl.col("yVelocity").alias(S.VY_MPS),
+        pl.col("xAcceleration").alias(S.AX_MPS2),
+        pl.col("yAcceleration").alias(S.AY_MPS2),
+        pl.col("width").alias(S.LENGTH_M),
+        pl.col("height").alias(S.WIDTH_M),
+        pl.col(S.VEHICLE_CLASS),
+        pl.col("laneId").alias(S.LANE_ID),
+        pl.col(S.DRIVING_DIR_RAD),
         *[pl.when(pl.col(src) != 0).then(pl.col(src)).alias(dst) for src, dst in NEIGHBOUR_SOURCE.items()],
     )
-    upper_dir = (df[DRIVING_DIR_RAD].to_numpy() != 0.0)  # drivingDirection 1 <-> pi (set above)
-    off = lane_offsets(df[Y_M].to_numpy(), upper_dir, upper, lower)
-    df = df.with_columns(pl.Series(LANE_OFFSET_M, off).fill_nan(None))
+    upper_dir = (df[S.DRIVING_DIR_RAD].to_numpy() != 0.0)  # drivingDirection 1 <-> pi (set above)
+    off = lane_offsets(df[S.Y_M].to_numpy(), upper_dir, upper, lower)
+    df = df.with_columns(pl.Series(S.LANE_OFFSET_M, off).fill_nan(None))
     x0 = float(raw["x"].min())
     x1 = float((raw["x"] + raw["width"]).max())
-    yield conform(df, TRACKS), _meta(unit, rec_id, rate, upper, lower, x0, x1)
+    yield S.conform(df, S.TRACKS), _meta(unit, rec_id, rate, upper, lower, x0, x1)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import polars as pl
 
+from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest.validate import (
     check_columns,
@@ -44,26 +45,6 @@ from xtrack.pipeline.ingest.validate import (
     read_lines,
 )
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
-from xtrack.pipeline.schema import (
-    AX_MPS2,
-    AY_MPS2,
-    DRIVING_DIR_RAD,
-    FRAME,
-    LANE_ID,
-    LENGTH_M,
-    RECORDING_ID,
-    T_S,
-    TRACK_ID,
-    TRACKS,
-    VEHICLE_CLASS,
-    VX_MPS,
-    VY_MPS,
-    WIDTH_M,
-    X_M,
-    Y_M,
-    RecordingMeta,
-    conform,
-)
 
 FORMAT = "ngsim"
 FT_M = 0.3048
@@ -213,7 +194,7 @@ def _check_ids(df: pl.DataFrame, path: Path) -> None:
         )
 
 
-def read(unit: Path, location: str | None = None, **opts) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
+def read(unit: Path, location: str | None = None, **opts) -> Iterator[tuple[pl.DataFrame, S.RecordingMeta]]:
     """One (TRACKS frame, RecordingMeta) for an NGSIM file (one location of a combined CSV)."""
     unit = check_file(unit)
     headered = _is_headered(unit)
@@ -228,30 +209,30 @@ def read(unit: Path, location: str | None = None, **opts) -> Iterator[tuple[pl.D
     _check_ids(raw, unit)
 
     df = raw.select(
-        pl.lit(rec_id).alias(RECORDING_ID),
-        pl.col("Vehicle_ID").alias(TRACK_ID),
-        pl.col("Frame_ID").alias(FRAME),
-        (pl.col("Frame_ID") / FRAME_RATE_HZ).alias(T_S),
-        (pl.col("Local_X") * FT_M).alias(X_M),
-        ((pl.col("Local_Y") - pl.col("v_Length") / 2) * FT_M).alias(Y_M),
-        pl.lit(0.0).alias(VX_MPS),
-        (pl.col("v_Vel") * FT_M).alias(VY_MPS),
-        pl.lit(0.0).alias(AX_MPS2),
-        (pl.col("v_Acc") * FT_M).alias(AY_MPS2),
-        (pl.col("v_Length") * FT_M).alias(LENGTH_M),
-        (pl.col("v_Width") * FT_M).alias(WIDTH_M),
+        pl.lit(rec_id).alias(S.RECORDING_ID),
+        pl.col("Vehicle_ID").alias(S.TRACK_ID),
+        pl.col("Frame_ID").alias(S.FRAME),
+        (pl.col("Frame_ID") / FRAME_RATE_HZ).alias(S.T_S),
+        (pl.col("Local_X") * FT_M).alias(S.X_M),
+        ((pl.col("Local_Y") - pl.col("v_Length") / 2) * FT_M).alias(S.Y_M),
+        pl.lit(0.0).alias(S.VX_MPS),
+        (pl.col("v_Vel") * FT_M).alias(S.VY_MPS),
+        pl.lit(0.0).alias(S.AX_MPS2),
+        (pl.col("v_Acc") * FT_M).alias(S.AY_MPS2),
+        (pl.col("v_Length") * FT_M).alias(S.LENGTH_M),
+        (pl.col("v_Width") * FT_M).alias(S.WIDTH_M),
         pl.col("v_Class")
         .replace_strict(CLASS_MAP, default="other", return_dtype=pl.String)
-        .alias(VEHICLE_CLASS),
-        pl.col("Lane_ID").alias(LANE_ID),
-        pl.lit(math.pi / 2).alias(DRIVING_DIR_RAD),
+        .alias(S.VEHICLE_CLASS),
+        pl.col("Lane_ID").alias(S.LANE_ID),
+        pl.lit(math.pi / 2).alias(S.DRIVING_DIR_RAD),
     )  # in file order: the dispatcher checks the frame order, then sorts
     df = find_neighbours(
         df.with_columns(
-            pl.col(Y_M).alias(LON_M), pl.col(LANE_ID).alias(LANE_RANK), pl.lit(0).alias(CARRIAGEWAY)
+            pl.col(S.Y_M).alias(LON_M), pl.col(S.LANE_ID).alias(LANE_RANK), pl.lit(0).alias(CARRIAGEWAY)
         )
     )
-    meta = RecordingMeta(
+    meta = S.RecordingMeta(
         recording_id=rec_id,
         frame_rate_hz=FRAME_RATE_HZ,
         y_axis_up=True,
@@ -259,4 +240,4 @@ def read(unit: Path, location: str | None = None, **opts) -> Iterator[tuple[pl.D
         lane_geometry={"polylines": []},
         source_path=str(unit),
     )
-    yield conform(df, TRACKS), meta
+    yield S.conform(df, S.TRACKS), meta

@@ -46,6 +46,7 @@ from pathlib import Path
 import polars as pl
 import pyarrow.parquet as pq
 
+from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest.sumo_aux import load_net, load_vtypes, type_defaults
 from xtrack.pipeline.ingest.validate import (
@@ -56,26 +57,6 @@ from xtrack.pipeline.ingest.validate import (
     xml_parser,
 )
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
-from xtrack.pipeline.schema import (
-    AX_MPS2,
-    AY_MPS2,
-    DRIVING_DIR_RAD,
-    FRAME,
-    LANE_ID,
-    LENGTH_M,
-    RECORDING_ID,
-    T_S,
-    TRACK_ID,
-    TRACKS,
-    VEHICLE_CLASS,
-    VX_MPS,
-    VY_MPS,
-    WIDTH_M,
-    X_M,
-    Y_M,
-    RecordingMeta,
-    conform,
-)
 
 FORMAT = "sumo"
 
@@ -218,7 +199,7 @@ def _track_ids(ids: pl.Series) -> dict[str, int]:
 # ----------------------------------------------------------------------------------------------------
 def read(
     unit: Path, vtypes: Path | None = None, net: Path | None = None, **opts
-) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
+) -> Iterator[tuple[pl.DataFrame, S.RecordingMeta]]:
     """One (TRACKS frame, RecordingMeta) for a SUMO FCD file."""
     unit = check_file(unit)
     raw = read_fcd(unit)
@@ -254,7 +235,8 @@ def read(
     type_ids = raw[FCD_TYPE].fill_null("").unique().sort().to_list()
     vt = pl.DataFrame(
         [(t, *(types.get(t) or type_defaults(t))) for t in type_ids],
-        schema={FCD_TYPE: pl.String, VEHICLE_CLASS: pl.String, LENGTH_M: pl.Float64, WIDTH_M: pl.Float64},
+        schema={FCD_TYPE: pl.String, S.VEHICLE_CLASS: pl.String, S.LENGTH_M: pl.Float64,
+                S.WIDTH_M: pl.Float64},
         orient="row",
     )
 
@@ -265,14 +247,14 @@ def read(
         .join(vt, on=FCD_TYPE, how="left", maintain_order="left")
         .with_columns(
             # lane ids are "<edge>_<index>"; internal junction lanes (":J0_0_0") follow the same rule
-            pl.col(FCD_LANE).str.extract(r"_(\d+)$", 1).cast(pl.Int32).alias(LANE_ID),
+            pl.col(FCD_LANE).str.extract(r"_(\d+)$", 1).cast(pl.Int32).alias(S.LANE_ID),
             pl.coalesce(pl.col(FCD_EDGE), pl.col(FCD_LANE).str.replace(r"_\d+$", "")).alias(CARRIAGEWAY),
-            (pl.col(FCD_T) / dt).round().cast(pl.Int64).alias(FRAME),
+            (pl.col(FCD_T) / dt).round().cast(pl.Int64).alias(S.FRAME),
             heading.alias("_heading"),
         )
     )
-    if df[LANE_ID].null_count():
-        r = df.filter(pl.col(LANE_ID).is_null()).row(0, named=True)
+    if df[S.LANE_ID].null_count():
+        r = df.filter(pl.col(S.LANE_ID).is_null()).row(0, named=True)
         raise InputError(unit, f"lane id '{r[FCD_LANE]}' of vehicle '{r[FCD_ID]}' has no '_<index>' suffix")
     edge_dir = df.group_by(CARRIAGEWAY).agg(
         pl.arctan2(pl.col("_heading").sin().median(), pl.col("_heading").cos().median()).alias("_edge_dir")
@@ -284,42 +266,41 @@ def read(
     df = (
         df.join(edge_dir, on=CARRIAGEWAY, how="left", maintain_order="left")
         .join(lane_dir, on=FCD_LANE, how="left", maintain_order="left")
-        .with_columns(pl.coalesce("_lane_dir", "_edge_dir").alias(DRIVING_DIR_RAD))
+        .with_columns(pl.coalesce("_lane_dir", "_edge_dir").alias(S.DRIVING_DIR_RAD))
     )
-    half = pl.col(LENGTH_M) / 2
+    half = pl.col(S.LENGTH_M) / 2
     df = df.select(
-        pl.lit(unit.stem).alias(RECORDING_ID),
-        pl.col(FCD_ID).replace_strict(id_map, return_dtype=pl.Int64).alias(TRACK_ID),
-        pl.col(FRAME),
-        (pl.col(FRAME) / rate).alias(T_S),
-        (pl.col(FCD_X) - half * a.sin()).alias(X_M),
-        (pl.col(FCD_Y) - half * a.cos()).alias(Y_M),
-        (pl.col(FCD_SPEED) * pl.col("_heading").cos()).alias(VX_MPS),
-        (pl.col(FCD_SPEED) * pl.col("_heading").sin()).alias(VY_MPS),
-        (pl.col(FCD_ACC) * pl.col("_heading").cos()).alias(AX_MPS2),
-        (pl.col(FCD_ACC) * pl.col("_heading").sin()).alias(AY_MPS2),
-        pl.col(LENGTH_M),
-        pl.col(WIDTH_M),
-        pl.col(VEHICLE_CLASS),
-        pl.col(LANE_ID),
-        pl.col(DRIVING_DIR_RAD),
+        pl.lit(unit.stem).alias(S.RECORDING_ID),
+        pl.col(FCD_ID).replace_strict(id_map, return_dtype=pl.Int64).alias(S.TRACK_ID),
+        pl.col(S.FRAME),
+        (pl.col(S.FRAME) / rate).alias(S.T_S),
+        (pl.col(FCD_X) - half * a.sin()).alias(S.X_M),
+        (pl.col(FCD_Y) - half * a.cos()).alias(S.Y_M),
+        (pl.col(FCD_SPEED) * pl.col("_heading").cos()).alias(S.VX_MPS),
+        (pl.col(FCD_SPEED) * pl.col("_heading").sin()).alias(S.VY_MPS),
+        (pl.col(FCD_ACC) * pl.col("_heading").cos()).alias(S.AX_MPS2),
+        (pl.col(FCD_ACC) * pl.col("_heading").sin()).alias(S.AY_MPS2),
+        pl.col(S.LENGTH_M),
+        pl.col(S.WIDTH_M),
+        pl.col(S.VEHICLE_CLASS),
+        pl.col(S.LANE_ID),
+        pl.col(S.DRIVING_DIR_RAD),
         pl.col(CARRIAGEWAY),
     )  # in file order (time-major): the dispatcher checks the frame order, then sorts
-    dup = df.filter(pl.struct(TRACK_ID, FRAME).is_duplicated())
+    dup = df.filter(pl.struct(S.TRACK_ID, S.FRAME).is_duplicated())
     if dup.height:
         r = dup.row(0, named=True)
         raise InputError(
-            unit, f"two timesteps of track {r[TRACK_ID]} fall on frame {r[FRAME]} (uneven time steps?)"
+            unit, f"two timesteps of track {r[S.TRACK_ID]} fall on frame {r[S.FRAME]} (uneven time steps?)"
         )
     df = find_neighbours(
         df.with_columns(
-            (pl.col(X_M) * pl.col(DRIVING_DIR_RAD).cos() + pl.col(Y_M) * pl.col(DRIVING_DIR_RAD).sin()).alias(
-                LON_M
-            ),
-            (-pl.col(LANE_ID).cast(pl.Int64)).alias(LANE_RANK),
+            (pl.col(S.X_M) * pl.col(S.DRIVING_DIR_RAD).cos()
+             + pl.col(S.Y_M) * pl.col(S.DRIVING_DIR_RAD).sin()).alias(LON_M),
+            (-pl.col(S.LANE_ID).cast(pl.Int64)).alias(LANE_RANK),
         )
     )
-    meta = RecordingMeta(
+    meta = S.RecordingMeta(
         recording_id=unit.stem,
         frame_rate_hz=rate,
         y_axis_up=True,
@@ -327,4 +308,4 @@ def read(
         lane_geometry={"polylines": polylines, "sumo_vehicle_ids": dict(sorted(id_map.items()))},
         source_path=str(unit),
     )
-    yield conform(df, TRACKS), meta
+    yield S.conform(df, S.TRACKS), meta
