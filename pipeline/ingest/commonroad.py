@@ -44,7 +44,7 @@ import polars as pl
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest.lanelets import assign_lanelets, centreline, lane_indices, road_direction
-from xtrack.pipeline.ingest.validate import parse_xml
+from xtrack.pipeline.ingest.validate import first_duplicate, parse_xml
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
 from xtrack.pipeline.schema import RecordingMeta
 
@@ -237,12 +237,11 @@ def _parse_obstacles(root: ET.Element, path: Path) -> pl.DataFrame:
         raise InputError(path, f"obstacle {first['tid']}: negative time step {first['step']:g} (steps count "
                                "from 0 at the scenario start)")
     obs = pl.DataFrame(meta, schema={"tid": pl.Int64, "len": pl.Float64, "wid": pl.Float64, "cls": pl.String})
-    if obs["tid"].is_duplicated().any():
+    if first_duplicate(obs, ("tid",)) is not None:
         raise InputError(path, "duplicate obstacle id")
     states = states.with_columns(pl.col("step").cast(pl.Int64)).join(obs, on="tid", how="left",
                                                                      maintain_order="left")
-    dup = states.select(pl.struct("tid", "step").is_duplicated().any()).item()
-    if dup:
+    if first_duplicate(states, ("tid", "step")) is not None:
         raise InputError(path, "an obstacle has two states at the same time step")
     return states  # in file order: the dispatcher checks the frame order, then sorts
 

@@ -41,6 +41,7 @@ from xtrack.pipeline.ingest.validate import (
     check_file,
     check_text_complete,
     check_values,
+    first_duplicate,
     read_header,
     read_lines,
 )
@@ -173,9 +174,7 @@ def _read_csv(path: Path, location: str | None) -> tuple[pl.DataFrame, str]:
 
 
 def _check_ids(df: pl.DataFrame, path: Path) -> None:
-    dup = df.filter(pl.struct("Vehicle_ID", "Frame_ID").is_duplicated())
-    if dup.height:
-        r = dup.row(0, named=True)
+    if (r := first_duplicate(df, ("Vehicle_ID", "Frame_ID"))) is not None:
         raise InputError(
             path,
             f"duplicate (Vehicle_ID, Frame_ID) rows: vehicle {r['Vehicle_ID']} frame {r['Frame_ID']} appears twice "

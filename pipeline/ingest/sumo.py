@@ -53,6 +53,7 @@ from xtrack.pipeline.ingest.validate import (
     check_columns,
     check_file,
     check_values,
+    first_duplicate,
     parse_xml_stream,
     xml_parser,
 )
@@ -217,9 +218,7 @@ def read(
         )
     check_values(raw, unit, REQUIRED, [c for c, t in RAW_DTYPES.items() if t == pl.Float64],
                  ident=(FCD_ID, FCD_T))
-    dup = raw.filter(pl.struct(FCD_ID, FCD_T).is_duplicated())
-    if dup.height:
-        r = dup.row(0, named=True)
+    if (r := first_duplicate(raw, (FCD_ID, FCD_T))) is not None:
         raise InputError(
             unit, f"duplicate (vehicle, time) rows: vehicle '{r[FCD_ID]}' at time {r[FCD_T]} appears twice"
         )
@@ -287,9 +286,7 @@ def read(
         pl.col(S.DRIVING_DIR_RAD),
         pl.col(CARRIAGEWAY),
     )  # in file order (time-major): the dispatcher checks the frame order, then sorts
-    dup = df.filter(pl.struct(S.TRACK_ID, S.FRAME).is_duplicated())
-    if dup.height:
-        r = dup.row(0, named=True)
+    if (r := first_duplicate(df, (S.TRACK_ID, S.FRAME))) is not None:
         raise InputError(
             unit, f"two timesteps of track {r[S.TRACK_ID]} fall on frame {r[S.FRAME]} (uneven time steps?)"
         )

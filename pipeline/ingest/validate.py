@@ -6,7 +6,8 @@ Two kinds of check:
   (missing or misspelt column names, with the closest name found), :func:`check_field_count`
   (wrong layout of a header-less text file);
 * on the *source* rows an adapter parsed: :func:`check_text_complete` (a text file cut inside its last
-  line), :func:`check_values` (missing values, NaN / inf under any spelling, named by source column);
+  line), :func:`check_values` (missing values, NaN / inf under any spelling, named by source column),
+  :func:`first_duplicate` (a key, e.g. vehicle and time, that two rows share);
 * on the *canonical* frame an adapter produced: :func:`validate_tracks` (schema, NaN positions, missing
   values in non-nullable columns, non-finite floats, duplicate (track, frame) rows, frames that go
   backwards within a track). The dispatcher runs it on every frame of every adapter.
@@ -205,6 +206,14 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
             bad = rows.filter(bad_expr)
             raise InputError(path, f"{bad.height} row(s) where {c} is {bad[c][0]} (NaN or infinite: positions, "
                                    f"speeds and sizes must be finite numbers), {where(bad)}")
+
+
+def first_duplicate(df: pl.DataFrame, keys: Sequence[str]) -> dict | None:
+    """The first row (source order) whose ``keys`` columns another row repeats, by column name; None when
+    every key is unique. (Each adapter words the error for its own key: a vehicle at a time, a track at a
+    frame.)"""
+    dup = df.filter(pl.struct(*keys).is_duplicated())
+    return dup.row(0, named=True) if dup.height else None
 
 
 def values_in_range(path: str | Path, frames: Iterable):
