@@ -1,5 +1,5 @@
-"""Rows that share a key are refused by every adapter through ``ingest.validate.first_duplicate``: the first
-row (source order) whose key another repeats, named in the adapter's own words."""
+"""Rows that share a key are refused by every adapter (``ingest.validate.first_duplicate``: the first row, in
+source order, whose key another repeats), named in the adapter's own words."""
 
 from __future__ import annotations
 

@@ -39,7 +39,6 @@ from xtrack.pipeline.ingest.validate import (
     check_file,
     check_text_complete,
     check_values,
-    first_duplicate,
     read_header,
 )
 
@@ -289,8 +288,8 @@ def read(unit: Path, **opts) -> Iterator[tuple[pl.DataFrame, S.RecordingMeta]]:
             tm_path,
             f"drivingDirection must be 1 or 2, track {bad_dir['id'][0]} has {bad_dir['drivingDirection'][0]}",
         )
-    if (r := first_duplicate(tm, ("id",))) is not None:
-        raise InputError(tm_path, f"track id {r['id']} listed twice")
+    if tm["id"].is_duplicated().any():
+        raise InputError(tm_path, f"track id {tm.filter(pl.col('id').is_duplicated())['id'][0]} listed twice")
     per_track = tm.select(
         pl.col("id"),
         pl.col("class").replace_strict(CLASS_MAP, default="other").alias(S.VEHICLE_CLASS),
