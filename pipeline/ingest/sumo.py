@@ -39,7 +39,6 @@ Conversions:
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -47,37 +46,18 @@ from pathlib import Path
 import polars as pl
 import pyarrow.parquet as pq
 
+from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
+from xtrack.pipeline.ingest.sumo_aux import load_net, load_vtypes, type_defaults
 from xtrack.pipeline.ingest.validate import (
     check_columns,
     check_file,
     check_values,
-    parse_xml,
+    first_duplicate,
     parse_xml_stream,
     xml_parser,
 )
 from xtrack.pipeline.neighbours import CARRIAGEWAY, LANE_RANK, LON_M, find_neighbours
-from xtrack.pipeline.schema import (
-    AX_MPS2,
-    AY_MPS2,
-    DRIVING_DIR_RAD,
-    FRAME,
-    LANE_ID,
-    LENGTH_M,
-    RECORDING_ID,
-    T_S,
-    TRACK_ID,
-    TRACKS,
-    VEHICLE_CLASS,
-    VEHICLE_CLASSES,
-    VX_MPS,
-    VY_MPS,
-    WIDTH_M,
-    X_M,
-    Y_M,
-    RecordingMeta,
-    conform,
-)
 
 FORMAT = "sumo"
 
@@ -104,19 +84,6 @@ PARQUET_NAMES: dict[str, str] = {
     "timestep_time": FCD_T,
     **{f"vehicle_{c}": c for c in RAW_DTYPES if c != FCD_T},
 }
-
-#: (class, length m, width m) by vType id prefix, first match wins; the last entry is the default
-PREFIX_DEFAULTS: tuple[tuple[tuple[str, ...], str, float, float], ...] = (
-    (("truck", "trailer"), "truck", 12.0, 2.5),
-    (("bus", "coach"), "other", 12.0, 2.5),
-    (("moto",), "motorcycle", 2.2, 0.9),
-    ((), "car", 5.0, 1.8),
-)
-#: SUMO vClass -> schema vehicle class
-VCLASS_MAP = {
-    "passenger": "car", "private": "car", "taxi": "car", "evehicle": "car", "delivery": "car",
-    "truck": "truck", "trailer": "truck", "motorcycle": "motorcycle", "moped": "motorcycle",
-}  # fmt: skip
 
 
 def discover(source: Path) -> list[Path]:
@@ -221,87 +188,6 @@ def _cast(df: pl.DataFrame, path: Path) -> pl.DataFrame:
         raise InputError(path, f"cannot parse SUMO FCD values: {str(e).splitlines()[0]}") from None
 
 
-# ----------------------------------------------------------------------------------------------------
-# vehicle types and net
-def load_vtypes(path: Path | None) -> dict[str, tuple[str, float, float]]:
-    """``{type id: (class, length m, width m)}`` from a JSON map or a SUMO XML with ``<vType>``."""
-    if path is None:
-        return {}
-    path = check_file(path)
-    if path.suffix.lower() == ".json":
-        try:
-            raw = json.loads(path.read_text())
-            out = {}
-            for k, v in raw.items():
-                cls = str(v.get("class", _prefix_default(k)[0])).lower()
-                out[str(k)] = (
-                    cls if cls in VEHICLE_CLASSES else "other",
-                    float(v["length"]),
-                    float(v["width"]),
-                )
-            return _finite_sizes(out, path)
-        except (ValueError, KeyError, TypeError, AttributeError) as e:
-            raise InputError(
-                path, f"not a vtypes JSON {{type: {{length, width, class}}}}: {type(e).__name__} {e}"
-            ) from None
-    root = parse_xml(path, "SUMO vType file")
-    out = {}
-    for vt in root.iter("vType"):
-        tid = vt.get("id")
-        if tid is None:
-            continue
-        d_cls, d_len, d_wid = _prefix_default(tid)
-        vclass = vt.get("vClass")
-        cls = VCLASS_MAP.get(vclass, "other") if vclass else d_cls
-        try:
-            out[tid] = (cls, float(vt.get("length", d_len)), float(vt.get("width", d_wid)))
-        except ValueError:
-            raise InputError(path, f"vType '{tid}' has a non-numeric length or width") from None
-    if not out:
-        raise InputError(path, "no <vType> elements found")
-    return _finite_sizes(out, path)
-
-
-def _finite_sizes(types: dict[str, tuple[str, float, float]], path: Path) -> dict[str, tuple[str, float, float]]:
-    bad = next((t for t, (_, n, w) in types.items() if not (0 < n < math.inf and 0 < w < math.inf)), None)
-    if bad is not None:
-        raise InputError(path, f"vType '{bad}': length and width must be finite and > 0, got "
-                               f"{types[bad][1]} x {types[bad][2]}")
-    return types
-
-
-def _prefix_default(type_id: str) -> tuple[str, float, float]:
-    low = type_id.lower()
-    for prefixes, cls, length, width in PREFIX_DEFAULTS:
-        if not prefixes or low.startswith(prefixes):
-            return cls, length, width
-    raise AssertionError("unreachable: the last default has no prefix")
-
-
-def load_net(path: Path | None) -> tuple[dict[str, float], list[list[list[float]]]]:
-    """``({lane id: direction rad}, polylines of the non-internal lanes)`` from a ``.net.xml``."""
-    if path is None:
-        return {}, []
-    root = parse_xml(path, "SUMO net file")
-    dirs: dict[str, float] = {}
-    lines: list[list[list[float]]] = []
-    for edge in root.iter("edge"):
-        internal = edge.get("function") == "internal"
-        for lane in edge.iter("lane"):
-            try:
-                pts = [[float(v) for v in p.split(",")[:2]] for p in lane.get("shape", "").split()]
-            except ValueError:
-                raise InputError(path, f"lane '{lane.get('id')}' has an unreadable shape") from None
-            if len(pts) < 2:
-                continue
-            dirs[lane.get("id")] = math.atan2(pts[-1][1] - pts[0][1], pts[-1][0] - pts[0][0])
-            if not internal:
-                lines.append(pts)
-    if not dirs:
-        raise InputError(path, "not a SUMO net: no lanes with a shape")
-    return dirs, lines
-
-
 def _track_ids(ids: pl.Series) -> dict[str, int]:
     """SUMO id -> int64 track id (numeric suffix when unique, else sorted-order index)."""
     uniq = ids.unique().sort()
@@ -314,7 +200,7 @@ def _track_ids(ids: pl.Series) -> dict[str, int]:
 # ----------------------------------------------------------------------------------------------------
 def read(
     unit: Path, vtypes: Path | None = None, net: Path | None = None, **opts
-) -> Iterator[tuple[pl.DataFrame, RecordingMeta]]:
+) -> Iterator[tuple[pl.DataFrame, S.RecordingMeta]]:
     """One (TRACKS frame, RecordingMeta) for a SUMO FCD file."""
     unit = check_file(unit)
     raw = read_fcd(unit)
@@ -332,9 +218,7 @@ def read(
         )
     check_values(raw, unit, REQUIRED, [c for c, t in RAW_DTYPES.items() if t == pl.Float64],
                  ident=(FCD_ID, FCD_T))
-    dup = raw.filter(pl.struct(FCD_ID, FCD_T).is_duplicated())
-    if dup.height:
-        r = dup.row(0, named=True)
+    if (r := first_duplicate(raw, (FCD_ID, FCD_T))) is not None:
         raise InputError(
             unit, f"duplicate (vehicle, time) rows: vehicle '{r[FCD_ID]}' at time {r[FCD_T]} appears twice"
         )
@@ -349,8 +233,9 @@ def read(
     id_map = _track_ids(raw[FCD_ID])
     type_ids = raw[FCD_TYPE].fill_null("").unique().sort().to_list()
     vt = pl.DataFrame(
-        [(t, *(types.get(t) or _prefix_default(t))) for t in type_ids],
-        schema={FCD_TYPE: pl.String, VEHICLE_CLASS: pl.String, LENGTH_M: pl.Float64, WIDTH_M: pl.Float64},
+        [(t, *(types.get(t) or type_defaults(t))) for t in type_ids],
+        schema={FCD_TYPE: pl.String, S.VEHICLE_CLASS: pl.String, S.LENGTH_M: pl.Float64,
+                S.WIDTH_M: pl.Float64},
         orient="row",
     )
 
@@ -361,14 +246,14 @@ def read(
         .join(vt, on=FCD_TYPE, how="left", maintain_order="left")
         .with_columns(
             # lane ids are "<edge>_<index>"; internal junction lanes (":J0_0_0") follow the same rule
-            pl.col(FCD_LANE).str.extract(r"_(\d+)$", 1).cast(pl.Int32).alias(LANE_ID),
+            pl.col(FCD_LANE).str.extract(r"_(\d+)$", 1).cast(pl.Int32).alias(S.LANE_ID),
             pl.coalesce(pl.col(FCD_EDGE), pl.col(FCD_LANE).str.replace(r"_\d+$", "")).alias(CARRIAGEWAY),
-            (pl.col(FCD_T) / dt).round().cast(pl.Int64).alias(FRAME),
+            (pl.col(FCD_T) / dt).round().cast(pl.Int64).alias(S.FRAME),
             heading.alias("_heading"),
         )
     )
-    if df[LANE_ID].null_count():
-        r = df.filter(pl.col(LANE_ID).is_null()).row(0, named=True)
+    if df[S.LANE_ID].null_count():
+        r = df.filter(pl.col(S.LANE_ID).is_null()).row(0, named=True)
         raise InputError(unit, f"lane id '{r[FCD_LANE]}' of vehicle '{r[FCD_ID]}' has no '_<index>' suffix")
     edge_dir = df.group_by(CARRIAGEWAY).agg(
         pl.arctan2(pl.col("_heading").sin().median(), pl.col("_heading").cos().median()).alias("_edge_dir")
@@ -380,42 +265,39 @@ def read(
     df = (
         df.join(edge_dir, on=CARRIAGEWAY, how="left", maintain_order="left")
         .join(lane_dir, on=FCD_LANE, how="left", maintain_order="left")
-        .with_columns(pl.coalesce("_lane_dir", "_edge_dir").alias(DRIVING_DIR_RAD))
+        .with_columns(pl.coalesce("_lane_dir", "_edge_dir").alias(S.DRIVING_DIR_RAD))
     )
-    half = pl.col(LENGTH_M) / 2
+    half = pl.col(S.LENGTH_M) / 2
     df = df.select(
-        pl.lit(unit.stem).alias(RECORDING_ID),
-        pl.col(FCD_ID).replace_strict(id_map, return_dtype=pl.Int64).alias(TRACK_ID),
-        pl.col(FRAME),
-        (pl.col(FRAME) / rate).alias(T_S),
-        (pl.col(FCD_X) - half * a.sin()).alias(X_M),
-        (pl.col(FCD_Y) - half * a.cos()).alias(Y_M),
-        (pl.col(FCD_SPEED) * pl.col("_heading").cos()).alias(VX_MPS),
-        (pl.col(FCD_SPEED) * pl.col("_heading").sin()).alias(VY_MPS),
-        (pl.col(FCD_ACC) * pl.col("_heading").cos()).alias(AX_MPS2),
-        (pl.col(FCD_ACC) * pl.col("_heading").sin()).alias(AY_MPS2),
-        pl.col(LENGTH_M),
-        pl.col(WIDTH_M),
-        pl.col(VEHICLE_CLASS),
-        pl.col(LANE_ID),
-        pl.col(DRIVING_DIR_RAD),
+        pl.lit(unit.stem).alias(S.RECORDING_ID),
+        pl.col(FCD_ID).replace_strict(id_map, return_dtype=pl.Int64).alias(S.TRACK_ID),
+        pl.col(S.FRAME),
+        (pl.col(S.FRAME) / rate).alias(S.T_S),
+        (pl.col(FCD_X) - half * a.sin()).alias(S.X_M),
+        (pl.col(FCD_Y) - half * a.cos()).alias(S.Y_M),
+        (pl.col(FCD_SPEED) * pl.col("_heading").cos()).alias(S.VX_MPS),
+        (pl.col(FCD_SPEED) * pl.col("_heading").sin()).alias(S.VY_MPS),
+        (pl.col(FCD_ACC) * pl.col("_heading").cos()).alias(S.AX_MPS2),
+        (pl.col(FCD_ACC) * pl.col("_heading").sin()).alias(S.AY_MPS2),
+        pl.col(S.LENGTH_M),
+        pl.col(S.WIDTH_M),
+        pl.col(S.VEHICLE_CLASS),
+        pl.col(S.LANE_ID),
+        pl.col(S.DRIVING_DIR_RAD),
         pl.col(CARRIAGEWAY),
     )  # in file order (time-major): the dispatcher checks the frame order, then sorts
-    dup = df.filter(pl.struct(TRACK_ID, FRAME).is_duplicated())
-    if dup.height:
-        r = dup.row(0, named=True)
+    if (r := first_duplicate(df, (S.TRACK_ID, S.FRAME))) is not None:
         raise InputError(
-            unit, f"two timesteps of track {r[TRACK_ID]} fall on frame {r[FRAME]} (uneven time steps?)"
+            unit, f"two timesteps of track {r[S.TRACK_ID]} fall on frame {r[S.FRAME]} (uneven time steps?)"
         )
     df = find_neighbours(
         df.with_columns(
-            (pl.col(X_M) * pl.col(DRIVING_DIR_RAD).cos() + pl.col(Y_M) * pl.col(DRIVING_DIR_RAD).sin()).alias(
-                LON_M
-            ),
-            (-pl.col(LANE_ID).cast(pl.Int64)).alias(LANE_RANK),
+            (pl.col(S.X_M) * pl.col(S.DRIVING_DIR_RAD).cos()
+             + pl.col(S.Y_M) * pl.col(S.DRIVING_DIR_RAD).sin()).alias(LON_M),
+            (-pl.col(S.LANE_ID).cast(pl.Int64)).alias(LANE_RANK),
         )
     )
-    meta = RecordingMeta(
+    meta = S.RecordingMeta(
         recording_id=unit.stem,
         frame_rate_hz=rate,
         y_axis_up=True,
@@ -423,4 +305,4 @@ def read(
         lane_geometry={"polylines": polylines, "sumo_vehicle_ids": dict(sorted(id_map.items()))},
         source_path=str(unit),
     )
-    yield conform(df, TRACKS), meta
+    yield S.conform(df, S.TRACKS), meta
