@@ -38,9 +38,12 @@ from xtrack.model.training import make_optimizer, seed_everything, train_epoch
 
 N_WINDOWS = 16
 LR = 3e-3
-#: optimiser steps per preset: the baselines that start from the mean motion (not from CV) need more
-STEPS = {"cs-lstm": 150, "two-channel": 250, "mha-lstm": 150, "cs-lstm-cv": 100, "two-channel-cv": 100,
-         "mha-lstm-cv": 100, "wsip": 150, "wsip-cv": 100}
+#: optimiser steps per preset: the baselines that start from the mean motion (not from CV) need more.
+#: Two-Channel-CV and MHA-LSTM-CV get 200: at 100 their best second-half ADE was 4.61 and 4.24 m against CV's
+#: 4.79 on the AVX2 / AVX-512 kernels (a margin float rounding could close); at 200 it is 2.82-2.84 and
+#: 0.35-0.59 m under every kernel (docs/benchmarks.md "Test verdicts across CPU kernels")
+STEPS = {"cs-lstm": 150, "two-channel": 250, "mha-lstm": 150, "cs-lstm-cv": 100, "two-channel-cv": 200,
+         "mha-lstm-cv": 200, "wsip": 150, "wsip-cv": 100}
 DEFAULT_STEPS = 50
 #: steps between two evaluations; the statistic is the best evaluation of the second half of the steps
 EVAL_EVERY = 10
