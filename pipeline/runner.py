@@ -127,7 +127,7 @@ def map_ordered(fn: Callable, jobs: list[tuple], workers: int, label: str, bar: 
 
     ``owner``: the output path the results go to; it tags the spool folder, so a later run for the same
     output removes the spool a killed run left (``io.remove_stale_temps``). Workers exit within
-    ``_WATCH_S`` of their parent's death.
+    ``_WATCH_S`` of their parent's death (a worker still starting up, within ``_WATCH_S`` of its initializer).
     """
     with progress(enabled=bar and len(jobs) > 1) as prog:
         task = prog.add_task(label, total=len(jobs))

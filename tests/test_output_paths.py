@@ -327,7 +327,10 @@ def test_kill_9_of_a_parallel_ingest_leaves_no_worker_and_the_next_run_cleans_up
     proc.wait()
     assert spools and temps, "the killed run had not created its spool and temporary file yet"
     t0 = time.monotonic()
-    while any(io.pid_alive(w) for w in workers) and time.monotonic() - t0 < 5:
+    # a worker seen while still importing (spawn) arms its parent watch only when its initializer runs: on a
+    # loaded machine that is seconds away (5 s was too short at a load of 8 on 2 cores), so the deadline is
+    # generous; the property is that no worker outlives the kill, not how fast it goes
+    while any(io.pid_alive(w) for w in workers) and time.monotonic() - t0 < 120:
         time.sleep(0.05)
     assert not any(io.pid_alive(w) for w in workers), f"workers alive {time.monotonic() - t0:.1f} s after the kill"
     assert all(p.exists() for p in spools + temps)  # what a kill leaves, until the next run for this output
