@@ -49,7 +49,7 @@ from torch import nn
 
 from xtrack.model.base import ModelOutput, TrajectoryModel, lstm_repeated, run_rnn
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import N_SLOTS
+from xtrack.model.constants import DT_S, GRID_CELLS, N_SLOTS, T_FUT, T_HIST
 from xtrack.model.interaction import StarGAT
 from xtrack.model.kinematic import KinematicLayer, rollout
 from xtrack.model.masking import masked_mean
@@ -243,7 +243,7 @@ def build(cfg: XNetConfig) -> XNet:
     return XNet(cfg)
 
 
-def synthetic_batch(batch_size: int, t_hist: int = 16, t_fut: int = 25, dt: float = 0.2, seed: int = 0,
+def synthetic_batch(batch_size: int, t_hist: int = T_HIST, t_fut: int = T_FUT, dt: float = DT_S, seed: int = 0,
                     p_valid: float = 0.7) -> WindowBatch:
     """Physically plausible synthetic windows (for tests and benchmarks; no files involved).
 
@@ -284,7 +284,7 @@ def synthetic_batch(batch_size: int, t_hist: int = 16, t_fut: int = 25, dt: floa
     f = slice(t_hist, T)
     hist_traj = torch.cat((xy[:, :, h], st[:, :, h, :1], kin[:, :, h, :1]), -1) * valid[:, :, None, None]
     hist_kin = kin[:, :, h] * valid[:, :, None, None]
-    grid = torch.randint(0, 39, (B, S), generator=g).masked_fill(~valid, -1)
+    grid = torch.randint(0, GRID_CELLS, (B, S), generator=g).masked_fill(~valid, -1)
     return WindowBatch(
         hist_traj=hist_traj.contiguous(),
         hist_kin=hist_kin.contiguous(),
