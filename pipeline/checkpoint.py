@@ -22,7 +22,7 @@ import torch
 
 from xtrack.model.base import TrajectoryModel
 from xtrack.model.registry import PRETRAINED
-from xtrack.pipeline import io
+from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 
 BEST = "best.pt"
@@ -217,7 +217,7 @@ def windows_geometry(meta: dict, path: str | Path | None = None) -> dict:
     """{"rate_hz", "t_hist", "t_fut", "slots"} of a windows artifact's metadata (InputError without them)."""
     try:
         return {"rate_hz": float(meta["rate_hz"]), "t_hist": int(meta["t_hist"]), "t_fut": int(meta["t_fut"]),
-                "slots": int(meta["array_shapes"]["hist_traj"][0])}
+                "slots": int(meta["array_shapes"][schema.HIST_TRAJ][0])}
     except (KeyError, TypeError, ValueError, IndexError):
         raise InputError(path, "not a windows artifact (no rate_hz / t_hist / t_fut / array_shapes metadata)") from None
 
