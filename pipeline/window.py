@@ -18,19 +18,15 @@ with ``neighbours="mask"`` it is zeros with ``slot_valid`` and ``hist_mask`` Fal
 
 Local frame (``pipeline.frames``): origin = target centre at the first history step, rotation =
 ``driving_dir_rad`` of that row, ``y_sign`` = +1 for y-down sources (highD) and -1 for y-up ones.
-Arrays (``schema.WINDOW_ARRAYS``, stored flat as ``pl.Array(dtype, prod(shape))``):
+Arrays: each one's dtype, shape, unit and meaning is the window contract's (``model.contract.WINDOW``, the
+table in docs/CONTRACTS.md's Windows section); stored flat as ``pl.Array(dtype, prod(shape))``. How the
+stage fills them, where the contract does not say:
 
-* hist_traj (S, T_h, 4) = local x, local y (m), speed (m/s), a_lon (m/s^2)
-* hist_kin  (S, T_h, 2) = a_lon (m/s^2), local yaw rate = y_sign * yaw_rate (rad/s, + = turning right)
-* hist_heading (S, T_h) = local heading (rad); hist_lane_offset (S, T_h) = ``lane_offset_m`` (+ right of
-  travel, m; 0 where unknown) and hist_lane_known (S, T_h) where it is known; slot_size (S, 2) = length,
-  width (m) of the slot's vehicle (0 for absent slots)
-* init_state (4,) = local x, y, speed, local heading of the target at t0
-* fut_xy (T_f, 2) local raw centre; fut_kin (T_f, 2) = a_lon, local yaw rate; fut_state (T_f, 2) = speed,
-  local heading; fut_mask (T_f,) = the step's row exists. Scenarios of the paper's protocol always have their
-  whole future (a missing row is an error); those of the literature's (``balance --protocol cslstm``) keep
-  tracks that end before the horizon, as the reference loader does: missing steps are zeros and False
-  (the first step always exists)
+* the local yaw rate is ``y_sign * yaw_rate`` (+ = turning right); hist_lane_offset is ``lane_offset_m``
+  (0, and hist_lane_known False, where unknown); absent slots hold zeros
+* fut_mask: scenarios of the paper's protocol always have their whole future (a missing row is an error);
+  those of the literature's (``balance --protocol cslstm``) keep tracks that end before the horizon, as the
+  reference loader does: missing steps are zeros and False (the first step always exists)
 * the CS-LSTM social grid at t0 (``model.constants``: 13 rows of 15 ft x 3 lanes), filled, as in the
   reference code's ``preprocess_data.m``, from **every** vehicle at frame t0 of the target's recording
   (not only the 8 slots) that drives in the target's direction (driving directions less than 90 deg apart)
@@ -41,10 +37,8 @@ Arrays (``schema.WINDOW_ARRAYS``, stored flat as ``pl.Array(dtype, prod(shape))`
   behind (-90 ft), row 6 alongside, row 12 the furthest ahead (+90 ft)**; ``cell = row*3 + col``. A cell
   holds one vehicle (the reference keeps whichever it met last): the one nearest the cell's centre, ties
   to the smaller track id. A vehicle whose kinematics at t0 are null is left out.
-  grid_track_id (G,) = each cell's track id (-1 empty); grid_hist (G, T_h, 4) / grid_mask (G, T_h) = that
-  vehicle's history, exactly like hist_traj / hist_mask of a slot (partial histories stay partial; the
-  reference drops a neighbour without a full history). grid_cell (S,) = the cell holding slot s's vehicle
-  (-1: slot 0, ghosts, absent slots and vehicles outside the grid).
+  A cell's grid_hist / grid_mask are gathered exactly like a slot's hist_traj / hist_mask (partial
+  histories stay partial; the reference drops a neighbour without a full history).
 
 Metadata: {"stage": "window", "config", "recordings", "inputs", "t_hist", "t_fut", "dt_s", "rate_hz",
 "ghost_mode", "history_s", "future_s", "protocol" (the scenarios' sample-set protocol),
