@@ -26,6 +26,11 @@ DT_S: float = 1.0 / RATE_HZ  # 0.2 s (1 / 5 rounds to the same double as the lit
 T_HIST: int = round(HISTORY_S * RATE_HZ) + 1  # 16
 T_FUT: int = round(FUTURE_S * RATE_HZ)  # 25
 
+#: CS-LSTM's longitudinal "braking" label (Deo & Trivedi 2018, ``preprocess_data.m``): the target brakes when its
+#: future speed is below this share of its past / current speed (``pipeline.cslstm``'s windows' label and the
+#: models' ``ManeuverConfig.brake_ratio`` default).
+BRAKE_RATIO: float = 0.8
+
 #: Lateral maneuver classes, in the index order of ``WindowBatch.maneuver``.
 MANEUVERS: tuple[str, ...] = ("keep_lane", "lane_change_left", "lane_change_right")
 

@@ -20,7 +20,7 @@ What the reference code does, and this module follows:
   * decoder LSTM (hidden 128) fed, at every future step, the context concatenated with the one-hot lateral
     and longitudinal maneuver; a linear layer gives (mu_x, mu_y, sigma_x, sigma_y, rho) per step with
     exp() on the sigmas and tanh() on rho (``outputActivation``);
-  * longitudinal label "braking" when the mean future speed < 0.8 x the speed at t0 (the reference compares
+  * longitudinal label "braking" when the mean future speed < ``constants.BRAKE_RATIO`` x the speed at t0 (the reference compares
     the mean speed over the next 5 s with that over the last 3 s; the ratio is the same);
   * training (``train.py``): Adam lr 1e-3, batch 128, gradient norm clipped at 10, 5 epochs of MSE on the
     means decoded with the true maneuver (``maskedMSE``), then 3 epochs of bivariate-Gaussian NLL + lateral
@@ -91,7 +91,7 @@ class CSLSTMConfig(ManeuverConfig):
     """Layer sizes follow the reference code's defaults.
 
     inputs / output / input_embedding / encoder_hidden / position_scale_m, pretrain_epochs / pretrain_steps /
-    brake_ratio (the reference's 5 epochs, 0.8): see ``model.maneuver_parts.ManeuverConfig``.
+    brake_ratio (the reference's 5 epochs and braking ratio): see ``model.maneuver_parts.ManeuverConfig``.
     """
 
     arch: str = ARCH

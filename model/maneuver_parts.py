@@ -27,6 +27,7 @@ from torch import nn
 from xtrack.model.base import ModelOutput, Modes
 from xtrack.model.baseline_parts import BaselineConfig, BaselineModel, repeat_decode
 from xtrack.model.batch import WindowBatch
+from xtrack.model.constants import BRAKE_RATIO
 from xtrack.model.masking import masked_mean
 
 N_LAT = 3  # index order = model.constants.MANEUVERS: keep, left, right
@@ -43,12 +44,12 @@ class ManeuverConfig(BaselineConfig):
     pretrain_epochs: epochs trained with MSE before switching to NLL + maneuver CE (CS-LSTM's reference: 5).
     pretrain_steps: fallback switch, in training ``loss`` calls, used only if ``set_epoch`` is never called
     (2000 ~ a few epochs of highD at batch 128; 0 = NLL from the start). brake_ratio: braking when the mean
-    future speed < brake_ratio x the speed at t0 (:func:`lon_maneuver`; CS-LSTM's reference: 0.8).
+    future speed < brake_ratio x the speed at t0 (:func:`lon_maneuver`; CS-LSTM's reference: ``constants.BRAKE_RATIO``).
     """
 
     pretrain_epochs: int = 5
     pretrain_steps: int = 2000
-    brake_ratio: float = 0.8
+    brake_ratio: float = BRAKE_RATIO
 
 
 def lon_maneuver(batch: WindowBatch, brake_ratio: float = ManeuverConfig.brake_ratio) -> torch.Tensor:

@@ -75,7 +75,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from xtrack.model.constants import FT_M, GRID_CELL_FT, GRID_HALF_EXTENT_FT, GRID_ROWS
+from xtrack.model.constants import BRAKE_RATIO, FT_M, GRID_CELL_FT, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
 from xtrack.pipeline.errors import InputError
@@ -87,11 +87,10 @@ NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema
           schema.LENGTH_M, schema.LANE_ID, schema.DRIVING_DIR_RAD]
 #: the loaders' model rate: 3 s of history and 5 s of future down-sampled to 5 Hz (16 + 25 steps)
 MODEL_RATE_HZ = 5.0
-#: preprocess_data.m's label windows (40, 50 and 30 frames at 10 Hz) and braking ratio
+#: preprocess_data.m's label windows (40, 50 and 30 frames at 10 Hz; its braking ratio: constants.BRAKE_RATIO)
 LAT_WINDOW_S = 4.0
 LON_FUTURE_S = 5.0
 LON_PAST_S = 3.0
-BRAKE_RATIO = 0.8
 #: the largest track id kept as the file's vehicle id (larger ids, or ids < 1, are renumbered)
 VEH_ID_MAX = 100_000
 #: a dataset direction this close to a multiple of 90 deg (rad) is taken exactly

@@ -36,6 +36,7 @@ from xtrack.model import contract
 # models (which must not import polars) and shared from there.
 from xtrack.model.constants import (  # noqa: F401
     A_LON_MAX_MPS2,
+    BRAKE_RATIO,
     DT_S,
     FUTURE_S,
     GRID_CELLS,
@@ -192,7 +193,7 @@ CSLSTM_SCENARIOS: tuple[Column, ...] = (
     Column(DS_ID, pl.Int64, "", "the .mat's dataset id (1-based): one per recording and carriageway"),
     Column(VEH_ID, pl.Int64, "", "the .mat's vehicle id (the track id, or a 1-based renumbering of it)"),
     Column(LAT_MANEUVER, pl.Int64, "", "1 keep lane, 2 left, 3 right: the lane 4 s before / after t0"),
-    Column(LON_MANEUVER, pl.Int64, "", "1 normal, 2 braking: mean speed over the next 5 s < 0.8 x the past 3 s"),
+    Column(LON_MANEUVER, pl.Int64, "", f"1 normal, 2 braking: mean speed over the next 5 s < {BRAKE_RATIO} x the past 3 s"),
 )
 
 # ----------------------------------------------------------------------------------------------------
@@ -274,7 +275,7 @@ PREDICTIONS_OPTIONAL: tuple[Column, ...] = (
            "truth is exp(-|x - x_local_m| / b) / 2b per axis)", True),
     Column(SCALE_Y_LOCAL_M, pl.Float64, "m", "Laplace scale of the predicted local y", True),
     Column(MODE_MANEUVER, pl.String, "", "lateral maneuver the mode is conditioned on (one of MANEUVERS)", True),
-    Column(MODE_BRAKING, pl.Boolean, "", "the mode is conditioned on braking (mean future speed < 0.8 x "
+    Column(MODE_BRAKING, pl.Boolean, "", f"the mode is conditioned on braking (mean future speed < {BRAKE_RATIO} x "
            "speed at t0)", True),
 )
 

@@ -10,9 +10,8 @@ Inputs:
   vehicle_acceleration``), or the same with plain names (``time, id, x, y, angle, type, speed, lane, ...``).
 * ``vtypes=``: vehicle sizes per vType id, either JSON ``{type: {"length": m, "width": m, "class": c}}``
   (what ``xtrack simulate --format sumo`` writes) or a SUMO XML (``.rou.xml`` / additional file) with
-  ``<vType id length width vClass>``. Types not listed fall back to defaults by id prefix:
-  ``truck*`` / ``trailer*`` -> truck 12.0 x 2.5 m, ``bus*`` / ``coach*`` -> other 12.0 x 2.5 m,
-  ``moto*`` -> motorcycle 2.2 x 0.9 m, anything else -> car 5.0 x 1.8 m (SUMO's passenger default).
+  ``<vType id length width vClass>``. Types not listed fall back to a class and size by id prefix
+  (``sumo_aux.PREFIX_DEFAULTS``: trucks, buses, motorcycles, anything else a car of SUMO's passenger size).
 * ``net=``: a ``.net.xml``; its lane shapes become ``lane_geometry.polylines`` and give each lane's
   direction of travel.
 
