@@ -117,7 +117,7 @@ def braking_label(batch: WindowBatch, ratio: float = ModeConfig.brake_ratio) -> 
 
 class ModeHead(nn.Module):
     """The multi-modal parts a kinematic model adds for K > 1 modes (module docstring); the model's own
-    control head is K times wider (``control_outputs``).
+    control head is K times wider (``nn.Linear(decoder_size, 2 * modes)``: (a_lon, yaw rate) per mode).
 
     forward(ctx (B, C), batch, decode, kinematic, attention) -> ModelOutput with ``modes``: decode(ctx) ->
     (decoder states (B, T_f, D), raw controls (B, T_f, 2K)) is the model's own decoder and control head,

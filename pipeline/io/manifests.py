@@ -85,7 +85,7 @@ _PNG = b"\x89PNG\r\n\x1a\n"
 _NN = r"\d{2,3}_"  # simulate's recording prefix (highD's two digits, three beyond 99 recordings)
 #: what each directory-writing stage may list in its manifest: (file-name pattern, check that the file's
 #: content is what that stage writes). ``tests/test_manifests.py`` checks that every name the stages write
-#: (train's RUN_FILES, evaluate's REPORT_FILES, simulate's output_paths) matches its stage's rules.
+#: (train's RUN_FILES, pipeline.report's REPORT_FILES, simulate's output_paths) matches its stage's rules.
 MANIFEST_RULES: dict[str, tuple[tuple[str, object], ...]] = {
     "train": ((r"(best|last)\.pt", _torch_zip), (r"metrics\.parquet", _parquet_of("train")),
               (r"train_config\.json", _json_with("train"))),
