@@ -49,10 +49,3 @@ def last_step(x: torch.Tensor, mask: torch.Tensor | None, step_dim: int = 1) -> 
     shape[0] = mask.shape[0]
     idx = last.reshape(shape).expand(*[s if d != step_dim else 1 for d, s in enumerate(x.shape)])
     return x.gather(step_dim, idx).squeeze(step_dim)
-
-
-def valid_steps(mask: torch.Tensor | None, n: int, t: int, device=None) -> torch.Tensor:
-    """(n, t) bool: the mask, or all True when it is None."""
-    if mask is None:
-        return torch.ones((n, t), dtype=torch.bool, device=device)
-    return mask

@@ -102,14 +102,6 @@ class EvalInputs:
             return self.err[:, k]
         return torch.where(self.fut_mask[:, k], self.err[:, k], torch.nan)
 
-    def subset(self, rows: torch.Tensor) -> EvalInputs:
-        def sel(t):
-            return None if t is None else t[rows]
-
-        return EvalInputs(self.pred_xy[rows], self.true_xy[rows], self.init_state[rows], self.maneuver[rows],
-                          self.dt_s, sel(self.attention), sel(self.modes_xy), sel(self.mode_prob),
-                          sel(self.modes_scale), sel(self.maneuver_prob), sel(self.fut_mask))
-
     @property
     def n_modes(self) -> int:
         return 1 if self.modes_xy is None else self.modes_xy.shape[1]

@@ -114,7 +114,3 @@ class PhysicsBaseline(TrajectoryModel):
     def loss(self, out: ModelOutput, batch: WindowBatch) -> tuple[torch.Tensor, dict[str, float]]:
         mse = masked_mean((out.xy - batch.fut_xy) ** 2, batch.fut_mask)
         return mse, {"mse_xy": float(mse)}
-
-
-def baseline(kind: str) -> PhysicsBaseline:
-    return PhysicsBaseline(kind)

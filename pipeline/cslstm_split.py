@@ -23,12 +23,6 @@ def split_ids(ids: np.ndarray, shares: tuple[float, float, float]) -> tuple[int,
     return lo - 1 + int(round_half_up(np.float64(a1 * n))), lo - 1 + int(round_half_up(np.float64(a2 * n)))
 
 
-def assign_split(ids: np.ndarray, thresholds: tuple[int, int]) -> np.ndarray:
-    """(N,) split names of vehicle ids under ``split_ids`` thresholds."""
-    ul1, ul2 = thresholds
-    return np.where(ids <= ul1, schema.SPLITS[0], np.where(ids <= ul2, schema.SPLITS[1], schema.SPLITS[2]))
-
-
 def split_group(rec: dict) -> str:
     """The group a recording's vehicles are split in (``pipeline.cslstm``)."""
     attrs = rec.get("attributes") or {}

@@ -51,7 +51,6 @@ from xtrack.pipeline.schema import (
 LON_M = "lon_m"
 LANE_RANK = "lane_rank"
 CARRIAGEWAY = "carriageway"
-HELPER_COLUMNS: tuple[str, ...] = (LON_M, LANE_RANK, CARRIAGEWAY)
 
 
 def find_neighbours(df: pl.DataFrame) -> pl.DataFrame:

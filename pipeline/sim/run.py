@@ -150,13 +150,6 @@ def check_out_dir(out_dir: Path) -> Path:
     return io.check_output(Path(out_dir), MANIFEST_STAGE, "simulation folder", kind="dir")
 
 
-def record_outputs(out_dir: Path, paths: list[Path]) -> None:
-    """List ``paths`` in the folder's manifest (before they are written, so a kill midway leaves files a
-    later simulate may replace)."""
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    io.write_manifest(out_dir, MANIFEST_STAGE, [p.name for p in paths])
-
-
 def simulate(cfg: SimConfig, out_dir: str | Path, fmt: str = "highd", digits: int = 2,
              manifest: bool = True) -> list[Path]:
     """Run the whole simulation and write ``fmt`` to ``out_dir``; returns the written paths.
