@@ -19,9 +19,11 @@
 Every write goes to a temporary file in the destination folder and is renamed into place only when it is
 complete, so a failed stage never leaves a half-written artifact at ``--out``.
 
-This package re-exports the public names of its submodules (:data:`__all__`), so every module keeps
-writing ``from xtrack.pipeline import io`` and ``io.<name>``; importers may move to the submodules later.
-Private helpers (``_rule``, ``_target_tag``, ...) live only in their submodule.
+This package re-exports the public names of its submodules that the rest of xtrack uses (:data:`__all__`),
+so every module keeps writing ``from xtrack.pipeline import io`` and ``io.<name>``; importers may move to the
+submodules later. Names only the submodules share (``node_kind``, ``NAME_MAX``, ``read_head``,
+``refusal_line``, ``remove_path``) are imported from their submodule; private helpers (``_rule``,
+``_target_tag``, ...) live only in theirs.
 """
 
 from xtrack.pipeline.errors import InputError  # (what every function here raises; tests catch io.InputError)

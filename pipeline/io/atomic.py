@@ -13,8 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.io.nodes import _node_kind, check_name_length
-from xtrack.pipeline.io.temps import _remove_path, remove_stale_temps, temp_stem
+from xtrack.pipeline.io.nodes import check_name_length, node_kind
+from xtrack.pipeline.io.temps import remove_path, remove_stale_temps, temp_stem
 
 
 @contextlib.contextmanager
@@ -50,7 +50,7 @@ def atomic_path(out: str | Path, is_dir: bool = False) -> Iterator[Path]:
         os.replace(tmp, out)  # onto an empty directory too; never onto one with content (ENOTEMPTY)
     except BaseException as e:
         why = _space_problem(e, tmp)
-        _remove_path(tmp)
+        remove_path(tmp)
         if why is not None:
             raise InputError(out, f"cannot be written: {why}; nothing was written") from None
         raise
@@ -144,4 +144,4 @@ def _check_replaceable_node(out: Path, is_dir: bool) -> None:
         if not stat.S_ISDIR(st.st_mode) or any(out.iterdir()):
             raise InputError(out, "exists and is not an empty directory; refusing to replace it")
     elif not stat.S_ISREG(st.st_mode):
-        raise InputError(out, f"is {_node_kind(st.st_mode)}, not a regular file; refusing to replace it")
+        raise InputError(out, f"is {node_kind(st.st_mode)}, not a regular file; refusing to replace it")

@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from xtrack.pipeline.io.atomic import atomic_path
-from xtrack.pipeline.io.nodes import _node_kind
+from xtrack.pipeline.io.nodes import node_kind
 from xtrack.pipeline.io.readers import parquet_stage
 
 MANIFEST = ".xtrack-manifest.json"  # in a directory output: which stage wrote it and which files are its own
@@ -41,14 +41,15 @@ _MANIFEST_MAX_BYTES = 1 << 20  # a manifest lists a few file names; anything lar
 _HEAD_BYTES = 4096  # bytes of a file read to recognise it
 
 
-def _head(path: Path) -> bytes:
+def read_head(path: Path) -> bytes:
+    """The file's first bytes, enough to tell what wrote it (the manifest rules' content checks)."""
     with open(path, "rb") as f:
         return f.read(_HEAD_BYTES)
 
 
 def _starts(*prefixes: bytes, contains: bytes = b""):
     def check(path: Path) -> bool:
-        head = _head(path)
+        head = read_head(path)
         return head.startswith(prefixes) and contains in head
     return check
 
@@ -144,7 +145,7 @@ def own_file_problem(folder: str | Path, stage: str, name) -> str | None:
     except OSError as e:
         return f"cannot be inspected ({e.strerror})"
     if not stat.S_ISREG(st.st_mode):
-        return f"is {_node_kind(st.st_mode)}, which xtrack never writes"
+        return f"is {node_kind(st.st_mode)}, which xtrack never writes"
     try:
         ok = bool(check(p))
     except OSError:
@@ -176,7 +177,8 @@ def manifest_entries(folder: str | Path) -> tuple[str | None, list[str], list[st
     return stage, own, refused
 
 
-def _refusal_line(where: Path, refused: list[str], action: str) -> str:
+def refusal_line(where: Path, refused: list[str], action: str) -> str:
+    """One warning line: ``where``, ``action`` and the first three ``refused`` names (and how many more)."""
     more = f" and {len(refused) - 3} more" if len(refused) > 3 else ""
     return f"{where}: {action} {', '.join(refused[:3])}{more}"
 
@@ -192,7 +194,7 @@ def write_manifest(folder: str | Path, stage: str, files) -> None:
         raise ValueError(f"xtrack {stage} may not list {bad[0]!r} in a manifest (io.MANIFEST_RULES)")
     old_stage, old, refused = manifest_entries(folder)
     if refused and old_stage == stage:
-        print("warning: " + _refusal_line(folder / MANIFEST, refused, "dropped entries"), file=sys.stderr)
+        print("warning: " + refusal_line(folder / MANIFEST, refused, "dropped entries"), file=sys.stderr)
     names = set(files) | (set(old) if old_stage == stage else set())
     with atomic_path(folder / MANIFEST) as tmp:
         tmp.write_text(json.dumps({"stage": stage, "files": sorted(names)}, indent=1) + "\n")

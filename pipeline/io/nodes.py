@@ -9,14 +9,14 @@ from pathlib import Path
 
 from xtrack.pipeline.errors import InputError
 
-_NAME_MAX = 255  # bytes of a file name (every Linux file system xtrack writes to)
+NAME_MAX = 255  # bytes of a file name (every Linux file system xtrack writes to)
 
 
 def check_name_length(path: str | Path) -> Path:
     """``path``; InputError when its file name is longer than a file name may be (255 bytes)."""
     path = Path(path)
-    if len(path.name.encode("utf-8", "surrogateescape")) > _NAME_MAX:
-        raise InputError(path, f"file name is longer than {_NAME_MAX} bytes, the limit of a file name")
+    if len(path.name.encode("utf-8", "surrogateescape")) > NAME_MAX:
+        raise InputError(path, f"file name is longer than {NAME_MAX} bytes, the limit of a file name")
     return path
 
 
@@ -33,13 +33,14 @@ def check_file(path: str | Path) -> Path:
     if stat.S_ISDIR(st.st_mode):
         raise InputError(path, "is a directory, expected a file")
     if not stat.S_ISREG(st.st_mode):
-        raise InputError(path, f"is {_node_kind(st.st_mode)}, expected a regular file")
+        raise InputError(path, f"is {node_kind(st.st_mode)}, expected a regular file")
     if st.st_size == 0:
         raise InputError(path, "file is empty")
     return path
 
 
-def _node_kind(mode: int) -> str:
+def node_kind(mode: int) -> str:
+    """What a path of ``st_mode`` ``mode`` that is no regular file is, in words ("a directory", ...)."""
     for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISLNK, "a symbolic link"),
                        (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
                        (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io.atomic import watch_inputs
-from xtrack.pipeline.io.manifests import MANIFEST, _head, _refusal_line, manifest_entries
-from xtrack.pipeline.io.nodes import _NAME_MAX, _node_kind
+from xtrack.pipeline.io.manifests import MANIFEST, manifest_entries, read_head, refusal_line
+from xtrack.pipeline.io.nodes import NAME_MAX, node_kind
 from xtrack.pipeline.io.readers import parquet_stage
 from xtrack.pipeline.io.temps import remove_stale_temps
 
@@ -52,13 +52,13 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
     except FileNotFoundError:
         st = None
     except OSError as e:  # e.g. a name longer than the file system allows: nothing can be there
-        if kind != "file" or len(path.name.encode("utf-8", "surrogateescape")) <= _NAME_MAX:
+        if kind != "file" or len(path.name.encode("utf-8", "surrogateescape")) <= NAME_MAX:
             raise InputError(path, f"cannot be inspected ({e.strerror})") from None
         st = None
     if st is not None:
         if kind == "file":
             if not stat.S_ISREG(st.st_mode):
-                raise InputError(path, f"is {_node_kind(st.st_mode)}, expected the {what} to write (a file "
+                raise InputError(path, f"is {node_kind(st.st_mode)}, expected the {what} to write (a file "
                                        "path); refusing to replace it")
             owned = written_by(path) if written_by is not None else parquet_stage(path) == stage
             if not owned:
@@ -70,7 +70,7 @@ def check_output(path: str | Path, stage: str, what: str, *, kind: str = "file",
             if kind == "workdir" and stat.S_ISLNK(st.st_mode) and path.is_dir():
                 st = os.stat(path)  # a work directory may be a link to one: its artifacts are checked one by one
             if not stat.S_ISDIR(st.st_mode):
-                found = "a file" if stat.S_ISREG(st.st_mode) else _node_kind(st.st_mode)
+                found = "a file" if stat.S_ISREG(st.st_mode) else node_kind(st.st_mode)
                 raise InputError(path, f"is {found}, expected the {what} (a directory)")
             if kind == "dir" and any(path.iterdir()):
                 man_stage, own_names, refused = manifest_entries(path)
@@ -127,9 +127,9 @@ def written_file_problem(path: str | Path) -> str | None:
     except OSError as e:
         return f"cannot be inspected ({e.strerror})"
     if not stat.S_ISREG(st.st_mode):
-        return f"is {_node_kind(st.st_mode)}, which xtrack never writes"
+        return f"is {node_kind(st.st_mode)}, which xtrack never writes"
     try:
-        head = _head(path)
+        head = read_head(path)
     except OSError as e:
         return f"cannot be read ({e.strerror})"
     if head.startswith(b"PAR1"):
@@ -167,7 +167,7 @@ def remove_written(path: str | Path) -> None:
         return
     stage, own, refused = manifest_entries(path)
     if refused:
-        print("warning: " + _refusal_line(path / MANIFEST, refused, "not removed: the manifest lists"),
+        print("warning: " + refusal_line(path / MANIFEST, refused, "not removed: the manifest lists"),
               file=sys.stderr)
     for f in own:
         (path / f).unlink(missing_ok=True)

@@ -18,7 +18,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from xtrack.pipeline.io.nodes import _NAME_MAX
+from xtrack.pipeline.io.nodes import NAME_MAX
 
 _RAND = r"[a-z0-9_]{8}"  # tempfile's random part: 8 of "abcdefghijklmnopqrstuvwxyz0123456789_"
 
@@ -42,7 +42,8 @@ def pid_alive(pid: int, since: float | None = None) -> bool:
         return True
 
 
-def _remove_path(p: Path) -> None:
+def remove_path(p: Path) -> None:
+    """Remove ``p``, a file or a folder with its contents (gone already: nothing to do)."""
     if p.is_dir() and not p.is_symlink():
         shutil.rmtree(p, ignore_errors=True)
     else:
@@ -56,9 +57,9 @@ def temp_stem(name: str) -> str:
     ``.<name>.<pid>.<random>.tmp`` would pass the 255-byte limit of a file name, a prefix of the name
     and 8 hex digits of its hash (still one stem per target, so stale temporaries are still found)."""
     b = name.encode("utf-8", "surrogateescape")
-    if len(b) + _TEMP_EXTRA <= _NAME_MAX:
+    if len(b) + _TEMP_EXTRA <= NAME_MAX:
         return name
-    head = b[: _NAME_MAX - _TEMP_EXTRA - 9].decode("utf-8", "ignore")
+    head = b[: NAME_MAX - _TEMP_EXTRA - 9].decode("utf-8", "ignore")
     return f"{head}~{hashlib.blake2b(b, digest_size=4).hexdigest()}"
 
 
@@ -73,14 +74,14 @@ def remove_stale_temps(out: str | Path) -> list[Path]:
         for p in out.parent.glob(f".{glob.escape(stem)}.*.tmp"):
             m = pat.match(p.name)
             if m and not pid_alive(int(m.group(1)), _mtime(p)):
-                _remove_path(p)
+                remove_path(p)
                 removed.append(p)
     for kind, base in SCRATCH_KINDS.items():
         spat = re.compile(rf"^xtrack-{kind}-{_target_tag(out)}-(\d+)-{_RAND}$")
         for p in Path(base()).glob(f"xtrack-{kind}-{_target_tag(out)}-*"):
             m = spat.match(p.name)
             if m and not pid_alive(int(m.group(1)), _mtime(p)):
-                _remove_path(p)
+                remove_path(p)
                 removed.append(p)
     return removed
 
