@@ -2,7 +2,7 @@
 use) and the messages of the ``/scene/<recording>`` channels (vehicles as cubes coloured by class, lanes as
 line strips); ``export.mcap`` writes them beside the exact data channels (layout: ``pipeline.mcap_layout``).
 
-Message frames here and in ``export.mcap`` carry the log time in ns (``_LOG_NS``) and the JSON (``_MSG``).
+Message frames here and in ``export.mcap`` carry the log time in ns (``LOG_NS``) and the JSON (``MSG``).
 """
 
 from __future__ import annotations
@@ -23,8 +23,9 @@ _CLASS_RGB: dict[str, tuple[float, float, float]] = {
     "motorcycle": (0.30, 0.90, 0.30),
     "other": (0.70, 0.70, 0.70),
 }
-_MSG = "_data"
-_LOG_NS = "_log_time"
+#: the message frames' columns: the JSON message, and its log time in ns
+MSG = "_data"
+LOG_NS = "_log_time"
 
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
@@ -98,7 +99,8 @@ LINE_STRIP = 0
 _EMPTY_PRIMITIVES = ("arrows", "spheres", "cylinders", "triangles", "texts", "models")
 
 
-def _ns(expr: pl.Expr) -> pl.Expr:
+def seconds_to_ns(expr: pl.Expr) -> pl.Expr:
+    """Int64 ns of a time in s (rounded to the nearest ns)."""
     return (expr * 1e9).round().cast(pl.Int64)
 
 
@@ -106,7 +108,8 @@ def _time_struct(ns: pl.Expr) -> pl.Expr:
     return pl.struct((ns // 1_000_000_000).alias("sec"), (ns % 1_000_000_000).alias("nsec"))
 
 
-def _identity_pose(x: pl.Expr, y: pl.Expr, z: float, qz: pl.Expr, qw: pl.Expr) -> pl.Expr:
+def identity_pose(x: pl.Expr, y: pl.Expr, z: float, qz: pl.Expr, qw: pl.Expr) -> pl.Expr:
+    """A foxglove.Pose struct: position (x, y, z) m, a rotation about z only (quaternion z, w)."""
     return pl.struct(
         pl.struct(x.alias("x"), y.alias("y"), pl.lit(z).alias("z")).alias("position"),
         pl.struct(pl.lit(0.0).alias("x"), pl.lit(0.0).alias("y"), qz.alias("z"), qw.alias("w")).alias(
@@ -115,7 +118,7 @@ def _identity_pose(x: pl.Expr, y: pl.Expr, z: float, qz: pl.Expr, qw: pl.Expr) -
     )
 
 
-def _entity(
+def scene_entity(
     ns: pl.Expr, ident: pl.Expr, lifetime_ns: pl.Expr, cubes: pl.Expr | None, lines: pl.Expr | None
 ) -> pl.Expr:
     """A foxglove.SceneEntity struct (empty lists for the primitive kinds not used)."""
@@ -133,12 +136,13 @@ def _entity(
     )
 
 
-def _scene_update(entities: pl.Expr) -> pl.Expr:
+def scene_update(entities: pl.Expr) -> pl.Expr:
+    """A foxglove.SceneUpdate's JSON of a list of :func:`scene_entity` structs (no deletions)."""
     empty = pl.lit([], dtype=pl.List(pl.Struct({"_": pl.Int8})))
     return pl.struct(empty.alias("deletions"), entities.alias("entities")).struct.json_encode()
 
 
-def _scene_messages(df: pl.DataFrame) -> pl.DataFrame:
+def scene_messages(df: pl.DataFrame) -> pl.DataFrame:
     """(recording_id, log_time ns, data): one foxglove.SceneUpdate per (recording, frame)."""
     vx, vy = pl.col(S.VX_MPS), pl.col(S.VY_MPS)
     moving = (vx.pow(2) + vy.pow(2)).sqrt().fill_null(0.0) > _MIN_SPEED_FOR_HEADING_MPS
@@ -151,7 +155,7 @@ def _scene_messages(df: pl.DataFrame) -> pl.DataFrame:
         for i in range(3)
     ]
     cube = pl.struct(
-        _identity_pose(
+        identity_pose(
             pl.col(S.X_M), pl.col(S.Y_M), VEHICLE_HEIGHT_M / 2, (yaw / 2).sin(), (yaw / 2).cos()
         ).alias("pose"),
         pl.struct(
@@ -167,12 +171,12 @@ def _scene_messages(df: pl.DataFrame) -> pl.DataFrame:
         .group_by(S.RECORDING_ID, S.FRAME, maintain_order=True)
         .agg(pl.col(S.T_S).first(), pl.col("_cube").alias("_cubes"))
     )
-    ns = _ns(pl.col(S.T_S))
-    ent = _entity(ns, pl.lit("vehicles"), pl.lit(0), pl.col("_cubes"), None)
-    return g.select(S.RECORDING_ID, ns.alias(_LOG_NS), _scene_update(pl.concat_list(ent)).alias(_MSG))
+    ns = seconds_to_ns(pl.col(S.T_S))
+    ent = scene_entity(ns, pl.lit("vehicles"), pl.lit(0), pl.col("_cubes"), None)
+    return g.select(S.RECORDING_ID, ns.alias(LOG_NS), scene_update(pl.concat_list(ent)).alias(MSG))
 
 
-def _lanes_message(meta: RecordingMeta, log_ns: int) -> str:
+def lanes_message(meta: RecordingMeta, log_ns: int) -> str:
     """A foxglove.SceneUpdate with entity ``lanes``: every lane polyline of the recording, shown forever."""
     white = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 0.8}
     pose = {

@@ -15,16 +15,16 @@ import polars as pl
 from xtrack.pipeline import schema as S
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.export.foxglove import (
-    _LOG_NS,
-    _MSG,
     LINE_STRIP,
+    LOG_NS,
+    MSG,
     SCENE_UPDATE_SCHEMA,
-    _entity,
-    _identity_pose,
-    _lanes_message,
-    _ns,
-    _scene_messages,
-    _scene_update,
+    identity_pose,
+    lanes_message,
+    scene_entity,
+    scene_messages,
+    scene_update,
+    seconds_to_ns,
 )
 from xtrack.pipeline.io import atomic_path, check_output
 from xtrack.pipeline.mcap_layout import (
@@ -60,8 +60,8 @@ def _track_messages(df: pl.DataFrame) -> pl.DataFrame:
     return g.select(
         S.RECORDING_ID,
         S.FRAME,
-        _ns(pl.col(S.T_S)).alias(_LOG_NS),
-        pl.struct(*TRACK_KEYS, "objects").struct.json_encode().alias(_MSG),
+        seconds_to_ns(pl.col(S.T_S)).alias(LOG_NS),
+        pl.struct(*TRACK_KEYS, "objects").struct.json_encode().alias(MSG),
         "_n_t",
     )
 
@@ -97,9 +97,9 @@ def _prediction_messages(pred: pl.DataFrame, tracks: pl.DataFrame, recordings: d
         pl.col(S.T_S).max().alias("_horizon_s"),
         pl.struct(row_cols).alias("rows"),
     )
-    ns = _ns(pl.col("_t0_s"))
+    ns = seconds_to_ns(pl.col("_t0_s"))
     raw = g.select(
-        S.MODEL, ns.alias(_LOG_NS), pl.struct(*PRED_KEYS, "rows").struct.json_encode().alias(_MSG)
+        S.MODEL, ns.alias(LOG_NS), pl.struct(*PRED_KEYS, "rows").struct.json_encode().alias(MSG)
     )
 
     # one LINE_STRIP per mode; its opacity and thickness follow the mode's probability (a single-mode
@@ -112,7 +112,7 @@ def _prediction_messages(pred: pl.DataFrame, tracks: pl.DataFrame, recordings: d
     )
     line = pl.struct(
         pl.lit(LINE_STRIP).alias("type"),
-        _identity_pose(pl.lit(0.0), pl.lit(0.0), 0.0, pl.lit(0.0), one).alias("pose"),
+        identity_pose(pl.lit(0.0), pl.lit(0.0), 0.0, pl.lit(0.0), one).alias("pose"),
         (0.1 + 0.2 * prob).alias("thickness"),
         pl.lit(False).alias("scale_invariant"),
         pl.col("_points").alias("points"),
@@ -125,12 +125,12 @@ def _prediction_messages(pred: pl.DataFrame, tracks: pl.DataFrame, recordings: d
     lines = per_mode.group_by(*PRED_KEYS, maintain_order=True).agg(line.alias("_lines"))
     g = g.join(lines, on=list(PRED_KEYS), how="left", maintain_order="left")
     ident = pl.format("{}/{}", pl.col(S.RECORDING_ID), pl.col(S.TRACK_ID))
-    ent = _entity(ns, ident, _ns(pl.col("_horizon_s")), None, pl.col("_lines"))
+    ent = scene_entity(ns, ident, seconds_to_ns(pl.col("_horizon_s")), None, pl.col("_lines"))
     scene = (
-        g.select(S.MODEL, S.RECORDING_ID, S.T0_FRAME, ns.alias(_LOG_NS), ent.alias("_ent"))
+        g.select(S.MODEL, S.RECORDING_ID, S.T0_FRAME, ns.alias(LOG_NS), ent.alias("_ent"))
         .group_by(S.MODEL, S.RECORDING_ID, S.T0_FRAME, maintain_order=True)
-        .agg(pl.col(_LOG_NS).first(), pl.col("_ent"))
-        .select(S.MODEL, _LOG_NS, _scene_update(pl.col("_ent")).alias(_MSG))
+        .agg(pl.col(LOG_NS).first(), pl.col("_ent"))
+        .select(S.MODEL, LOG_NS, scene_update(pl.col("_ent")).alias(MSG))
     )
     return raw, scene
 
@@ -192,7 +192,7 @@ def write_mcap(
         raise InputError(
             source, f"t_s differs between vehicles at recording {r[S.RECORDING_ID]!r} frame {r[S.FRAME]}"
         )
-    scene = _scene_messages(tracks)
+    scene = scene_messages(tracks)
     raw = pred_scene = None
     if predictions is not None and predictions.height:
         miss = [c for c in S.names(S.PREDICTIONS) if c not in predictions.columns]
@@ -219,27 +219,27 @@ def write_mcap(
         }
 
         # the lanes entity goes first on each recording's scene channel (order key 0 < vehicles' 1)
-        first = msgs.group_by(S.RECORDING_ID).agg(pl.col(_LOG_NS).min())
+        first = msgs.group_by(S.RECORDING_ID).agg(pl.col(LOG_NS).min())
         lanes = pl.DataFrame(
             {
                 _CHANNEL: [ch_scene[r] for r in first[S.RECORDING_ID]],
-                _LOG_NS: first[_LOG_NS],
-                _MSG: [_lanes_message(recordings[r], t) for r, t in first.iter_rows()],
+                LOG_NS: first[LOG_NS],
+                MSG: [lanes_message(recordings[r], t) for r, t in first.iter_rows()],
             },
-            schema={_CHANNEL: pl.Int64, _LOG_NS: pl.Int64, _MSG: pl.String},
+            schema={_CHANNEL: pl.Int64, LOG_NS: pl.Int64, MSG: pl.String},
         ).with_columns(pl.lit(0).alias("_order"))
         parts = [
             lanes,
             msgs.select(
                 pl.col(S.RECORDING_ID).replace_strict(ch_track, return_dtype=pl.Int64).alias(_CHANNEL),
-                _LOG_NS,
-                _MSG,
+                LOG_NS,
+                MSG,
                 pl.lit(1).alias("_order"),
             ),
             scene.select(
                 pl.col(S.RECORDING_ID).replace_strict(ch_scene, return_dtype=pl.Int64).alias(_CHANNEL),
-                _LOG_NS,
-                _MSG,
+                LOG_NS,
+                MSG,
                 pl.lit(1).alias("_order"),
             ),
         ]
@@ -266,13 +266,13 @@ def write_mcap(
                 parts.append(
                     frame.select(
                         pl.col(S.MODEL).replace_strict(chans, return_dtype=pl.Int64).alias(_CHANNEL),
-                        _LOG_NS,
-                        _MSG,
+                        LOG_NS,
+                        MSG,
                         pl.lit(2).alias("_order"),
                     )
                 )
         allmsg = pl.concat([p.cast({"_order": pl.Int32}) for p in parts]).sort(
-            _LOG_NS, "_order", _CHANNEL, maintain_order=True
+            LOG_NS, "_order", _CHANNEL, maintain_order=True
         )
         seq: dict[int, int] = {}
         for cid, t, data, _o in allmsg.iter_rows():  # one call per message: the mcap writer has no bulk API
