@@ -46,7 +46,7 @@ from rich.table import Table
 
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
-from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
+from xtrack.pipeline.duplicates import X0_M, Y0_M, drop_duplicate_scenes
 from xtrack.pipeline.errors import SEED_MAX, InputError, check_at_most, check_int
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
@@ -198,17 +198,17 @@ def candidates_frame(df: pl.DataFrame, rec: dict, cfg: BalanceConfig) -> pl.Data
         schema.T0_S: df[schema.T_S].to_numpy()[idx],
         schema.MANEUVER: man.astype(str),
         schema.SPLIT_GROUP: groups,
-        _X0: x[idx],
-        _Y0: y[idx],
+        X0_M: x[idx],
+        Y0_M: y[idx],
     }, schema={schema.RECORDING_ID: pl.String, schema.TRACK_ID: pl.Int64, schema.T0_FRAME: pl.Int64,
                schema.T0_S: pl.Float64, schema.MANEUVER: pl.String, schema.SPLIT_GROUP: pl.String,
-               _X0: pl.Float64, _Y0: pl.Float64})
+               X0_M: pl.Float64, Y0_M: pl.Float64})
 
 
 def _empty() -> pl.DataFrame:
     return pl.DataFrame(schema={schema.RECORDING_ID: pl.String, schema.TRACK_ID: pl.Int64,
                                 schema.T0_FRAME: pl.Int64, schema.T0_S: pl.Float64, schema.MANEUVER: pl.String,
-                                schema.SPLIT_GROUP: pl.String, _X0: pl.Float64, _Y0: pl.Float64})
+                                schema.SPLIT_GROUP: pl.String, X0_M: pl.Float64, Y0_M: pl.Float64})
 
 
 def assign_splits(cand: pl.DataFrame, cfg: BalanceConfig) -> pl.DataFrame:
@@ -300,7 +300,7 @@ def _candidates(derived: Path, recs: dict, rec_ids: list[str], cfg: BalanceConfi
         raise InputError(derived, f"no track holds a full {cfg.history_s:g} s + {cfg.future_s:g} s window "
                                   "without gaps: no scenarios")
     cand = cand.sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME)
-    return drop_duplicate_scenes(cand).drop(_X0, _Y0)
+    return drop_duplicate_scenes(cand).drop(X0_M, Y0_M)
 
 
 def fold_sizes(derived: str | Path, cfg: BalanceConfig, workers: int = 1) -> list[int]:

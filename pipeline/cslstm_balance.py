@@ -12,7 +12,7 @@ import polars as pl
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.cslstm import CARRIAGEWAY, NEEDED, SAMPLE, Job, Steps, dataset_table, jobs_of, read_job
 from xtrack.pipeline.cslstm_split import row_splits, split_group, split_rules
-from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
+from xtrack.pipeline.duplicates import X0_M, Y0_M, drop_duplicate_scenes
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.io import check_columns, recording_ids
 from xtrack.pipeline.runner import map_ordered
@@ -42,8 +42,8 @@ def _scenario_rows(df: pl.DataFrame, ds_map: dict[int, int], keep_position: bool
     out = df.with_columns(
         pl.col(CARRIAGEWAY).replace_strict(ds_map, return_dtype=pl.Int64).alias(schema.DS_ID),
         pl.col(schema.LAT_MANEUVER).replace_strict(_LAT_NAMES, return_dtype=pl.String).alias(schema.MANEUVER),
-    ).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: _X0, schema.Y_M: _Y0})
-    return out if keep_position else out.drop(_X0, _Y0)
+    ).rename({schema.FRAME: schema.T0_FRAME, schema.T_S: schema.T0_S, schema.X_M: X0_M, schema.Y_M: Y0_M})
+    return out if keep_position else out.drop(X0_M, Y0_M)
 
 
 def _count(counts: dict, groups: dict, part: pl.DataFrame) -> None:
@@ -124,7 +124,7 @@ def balance_cslstm(derived: Path, out: Path, cfg, workers: int = 1, group_split:
                 many = pl.col(schema.SPLIT_GROUP).is_in(list(shared))
                 # the earlier dataset keeps a repeated sample
                 dedup = drop_duplicate_scenes(cand.filter(many).sort(schema.DS_ID, schema.TRACK_ID, schema.T0_FRAME))
-                cand = (pl.concat([cand.filter(~many), dedup]).drop(_X0, _Y0)
+                cand = (pl.concat([cand.filter(~many), dedup]).drop(X0_M, Y0_M)
                         .sort(schema.RECORDING_ID, schema.TRACK_ID, schema.T0_FRAME))
                 w.write(numbered(cand, 0))
                 _count(counts, groups, cand)

@@ -7,7 +7,7 @@ import polars as pl
 
 from xtrack.pipeline import schema
 
-_X0, _Y0 = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
+X0_M, Y0_M = "_x0_m", "_y0_m"  # target position at t0, only for duplicate-scene detection
 
 
 def drop_duplicate_scenes(cand: pl.DataFrame) -> pl.DataFrame:
@@ -18,6 +18,6 @@ def drop_duplicate_scenes(cand: pl.DataFrame) -> pl.DataFrame:
     twice and, in test, count the same prediction twice. Two anchors are the same when group, track id,
     t0 frame and the target's position at t0 (to 1 cm) agree; the first recording in sorted order is kept.
     """
-    key = [schema.SPLIT_GROUP, schema.TRACK_ID, schema.T0_FRAME, _X0, _Y0]
-    return (cand.with_columns(pl.col(_X0).round(2), pl.col(_Y0).round(2))
+    key = [schema.SPLIT_GROUP, schema.TRACK_ID, schema.T0_FRAME, X0_M, Y0_M]
+    return (cand.with_columns(pl.col(X0_M).round(2), pl.col(Y0_M).round(2))
             .unique(subset=key, keep="first", maintain_order=True))

@@ -172,10 +172,10 @@ def test_stratified_assignment_gives_every_split_its_share_of_the_rare_classes()
 
 
 def test_duplicate_scenes_of_one_map_are_counted_once():
-    from xtrack.pipeline.balance import _X0, _Y0, drop_duplicate_scenes
+    from xtrack.pipeline.duplicates import X0_M, Y0_M, drop_duplicate_scenes
 
     base = {schema.SPLIT_GROUP: ["m22"] * 3, schema.TRACK_ID: [605, 605, 605], schema.T0_FRAME: [40, 40, 40],
-            _X0: [1.0, 1.001, 7.0], _Y0: [2.0, 2.0, 2.0], schema.RECORDING_ID: ["m22_1", "m22_3", "m22_2"]}
+            X0_M: [1.0, 1.001, 7.0], Y0_M: [2.0, 2.0, 2.0], schema.RECORDING_ID: ["m22_1", "m22_3", "m22_2"]}
     out = drop_duplicate_scenes(pl.DataFrame(base))
     # m22_3 repeats m22_1 (same vehicle, frame, position to 1 cm); m22_2 is another vehicle with that id
     assert out[schema.RECORDING_ID].to_list() == ["m22_1", "m22_2"]
