@@ -35,8 +35,13 @@ from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_devi
 from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.frames import local_to_source
-from xtrack.pipeline.predictions import STAGE, check_predictions_output, write_predictions
+from xtrack.pipeline.predictions import (
+    STAGE,
+    ModeColumns,
+    check_predictions_output,
+    predictions_frame,
+    write_predictions,
+)
 
 PRED_SPLITS: tuple[str, ...] = (*schema.SPLITS, "all")
 
@@ -86,86 +91,6 @@ def _time_cap(run_dir: Path) -> dict | None:
         return json.loads((run_dir / CONFIG_FILE).read_text()).get("time_cap")
     except (OSError, ValueError, AttributeError):
         return None
-
-
-def fut_frames_matrix(index: pl.DataFrame, t_fut: int) -> np.ndarray:
-    """(N, T_f) int64 future source frames from the index's fut_frames (list or array column)."""
-    s = index[schema.FUT_FRAMES]
-    flat = s.explode() if s.dtype == pl.List else s.arr.explode()
-    return flat.to_numpy().astype(np.int64).reshape(index.height, t_fut)
-
-
-def origins(index: pl.DataFrame) -> np.ndarray:
-    """(N, 2) float64 source coordinates of each window's local origin."""
-    return np.stack([index[schema.ORIGIN_X_M].to_numpy(), index[schema.ORIGIN_Y_M].to_numpy()], axis=-1).astype(np.float64)
-
-
-@dataclass
-class ModeColumns:
-    """What a multi-modal model adds to the predictions of N windows with K modes: prob (N, K) (most likely
-    first), scale (N, K, T_f, 2) Laplace scale of local x / y in m or None, lateral (N, K) int64 index into
-    MANEUVERS and braking (N, K) bool of maneuver-conditioned modes, or None."""
-
-    prob: np.ndarray
-    scale: np.ndarray | None = None
-    lateral: np.ndarray | None = None
-    braking: np.ndarray | None = None
-
-
-def predictions_frame(
-    index: pl.DataFrame, xy_local: np.ndarray, controls: np.ndarray | None, dt_s: float, name: str,
-    states: np.ndarray | None = None, modes: ModeColumns | None = None,
-) -> pl.DataFrame:
-    """Long predictions table, one row per (window, mode, step), from local predictions xy_local (N, T_f, 2)
-    or (N, K, T_f, 2) m, controls (a_lon m/s^2, yaw rate rad/s) and rollout states (speed m/s, local heading
-    rad) of the same shape or None, and, for K > 1 modes, their ``modes`` columns (modes sorted most likely
-    first). Without ``modes`` every window has one mode, 0, of probability 1."""
-    if xy_local.ndim == 3:  # single-mode: K = 1
-        xy_local, controls, states = (None if a is None else a[:, None] for a in (xy_local, controls, states))
-    n, k, t_fut = xy_local.shape[:3]
-    prob = np.ones((n, 1)) if modes is None else modes.prob
-    if prob.shape != (n, k):
-        raise ValueError(f"mode probabilities {prob.shape}, expected {(n, k)}")
-    per = k * t_fut  # rows per window
-    src = local_to_source(
-        xy_local.astype(np.float64),
-        origins(index)[:, None, None, :],
-        index[schema.ROT_RAD].to_numpy()[:, None, None],
-        index[schema.Y_SIGN].to_numpy()[:, None, None],
-    )  # (N, K, T_f, 2)
-    steps = np.arange(1, t_fut + 1, dtype=np.int64)
-    cols = {
-        schema.RECORDING_ID: np.repeat(index[schema.RECORDING_ID].to_numpy(), per),
-        schema.TRACK_ID: np.repeat(index[schema.TRACK_ID].to_numpy(), per),
-        schema.T0_FRAME: np.repeat(index[schema.T0_FRAME].to_numpy(), per),
-        schema.MODE: np.tile(np.repeat(np.arange(k, dtype=np.int64), t_fut), n),
-        schema.MODE_PROB: np.repeat(prob.astype(np.float64).reshape(-1), t_fut),
-        schema.STEP: np.tile(steps, n * k),
-        schema.FRAME: np.repeat(fut_frames_matrix(index, t_fut)[:, None], k, 1).reshape(-1),
-        schema.T_S: np.tile(steps * dt_s, n * k),
-        schema.X_M: src[..., 0].reshape(-1),
-        schema.Y_M: src[..., 1].reshape(-1),
-        schema.X_LOCAL_M: xy_local[..., 0].reshape(-1).astype(np.float64),
-        schema.Y_LOCAL_M: xy_local[..., 1].reshape(-1).astype(np.float64),
-        schema.MODEL: np.full(n * per, name, dtype=object),
-    }
-    df = schema.conform(pl.DataFrame(cols), schema.PREDICTIONS)
-    extra = {}
-    scale = None if modes is None else modes.scale
-    for arr, names in ((controls, (schema.A_LON_MPS2, schema.YAW_RATE_RPS)),
-                       (states, (schema.SPEED_MPS, schema.HEADING_LOCAL_RAD)),
-                       (scale, (schema.SCALE_X_LOCAL_M, schema.SCALE_Y_LOCAL_M))):
-        if arr is not None:
-            extra |= {c: arr[..., i].reshape(-1).astype(np.float64) for i, c in enumerate(names)}
-    if modes is not None and modes.lateral is not None:
-        extra[schema.MODE_MANEUVER] = np.repeat(np.asarray(schema.MANEUVERS, dtype=object)[modes.lateral].reshape(-1),
-                                                t_fut)
-    if modes is not None and modes.braking is not None:
-        extra[schema.MODE_BRAKING] = np.repeat(modes.braking.astype(bool).reshape(-1), t_fut)
-    if extra:
-        opt = tuple(c for c in schema.PREDICTIONS_OPTIONAL if c.name in extra)
-        df = pl.concat([df, schema.conform(pl.DataFrame(extra), opt)], how="horizontal")
-    return df
 
 
 def _arrays(out: ModelOutput) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, ModeColumns | None]:
