@@ -10,6 +10,7 @@ from pathlib import Path
 
 import matplotlib.image
 import numpy as np
+import polars as pl
 import pytest
 
 from xtrack.pipeline.evaluate import evaluate, fitted_top, plot_rmse
@@ -107,3 +108,43 @@ def test_render_screenshot_of_a_small_recording(stage_artifacts, tmp_path):
     assert img.shape[:2] == (400, 640) and img.std() > 0.02
     assert shot.main([str(rrd), "--out", str(tmp_path / "x.png"), "--track", "999999", "--port", "9893"]) == 1
     assert shot.main([str(tmp_path / "missing.rrd"), "--out", str(png)]) == 2
+
+
+def test_relabel_predictions_rewrites_the_attention_sidecar_for_the_relabelled_file(tmp_path):
+    # docs/relabel_predictions.py on a predictions file and its sidecar, both from the artifacts' writers:
+    # the copy's sidecar must name the copy (its content hash), or evaluate / viz would take it as stale
+    from xtrack.pipeline import attention as attn
+    from xtrack.pipeline import io, schema
+    from xtrack.pipeline.predictions import predictions_frame, read_predictions_meta, write_predictions
+    from xtrack.viz.scene import VizConfig, attention_inputs
+
+    S, n = schema.N_SLOTS, 2
+    index = pl.DataFrame({
+        schema.RECORDING_ID: ["r"] * n, schema.TRACK_ID: [1, 2], schema.T0_FRAME: [100, 101],
+        schema.ORIGIN_X_M: [0.0, 5.0], schema.ORIGIN_Y_M: [0.0, 0.0], schema.ROT_RAD: [0.0, 0.0],
+        schema.Y_SIGN: [1.0, 1.0], schema.FUT_FRAMES: [[101, 102], [102, 103]],
+        schema.SLOT_TRACK_ID: [[1, 2] + [-1] * (S - 2), [2] + [-1] * (S - 1)]})
+    pred, out = tmp_path / "xt.parquet", tmp_path / "sim2real.parquet"
+    write_predictions(predictions_frame(index, np.ones((n, 2, 2)), None, 0.2, "xt"), pred,
+                      {"stage": "predict", "model": "xt", "windows": "w", "split": "test"})
+    valid = np.zeros((n, S), bool)
+    valid[:, 0] = valid[0, 1] = True
+    weights = np.zeros((n, S, 2))
+    weights[0, :2] = [[0.75, 0.5], [0.25, 0.5]]
+    weights[1, 0] = 1.0
+    attn.write_attention(attn.attention_frame(index, [weights], valid, "xt"), attn.sidecar_path(pred), "xt", "w",
+                         io.hash_file(pred), layers=1, heads=2)
+
+    _script("relabel_predictions").relabel(pred, "sim2real-", out)
+    df, src = pl.read_parquet(out), pl.read_parquet(pred)
+    assert df[schema.MODEL].unique().to_list() == ["sim2real-xt"]
+    assert df.drop(schema.MODEL).equals(src.drop(schema.MODEL))
+    assert read_predictions_meta(out) == read_predictions_meta(pred)
+    side, meta = attn.read_attention(attn.sidecar_path(out))
+    before, _ = attn.read_attention(attn.sidecar_path(pred))
+    assert meta["predictions"] == io.hash_file(out) != io.hash_file(pred)
+    assert meta["model"] == "sim2real-xt" and side[schema.MODEL].unique().to_list() == ["sim2real-xt"]
+    assert side.drop(schema.MODEL).equals(before.drop(schema.MODEL))
+    # viz takes the sidecar as the copy's own (it refuses a stale one)
+    [(path, _, _)] = attention_inputs([out], [], tmp_path / "unused.parquet", VizConfig())
+    assert path == attn.sidecar_path(out)
