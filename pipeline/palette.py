@@ -39,7 +39,10 @@ PALETTE: tuple[RGB, ...] = (
     (180, 105, 0),    # ochre
     (15, 150, 45),    # forest
 )
-#: the models of the README's results table, each with its own colour (``PALETTE[i]``)
+#: the models of the README's results table, each with its own colour (``PALETTE[i]``). Listed here, not taken
+#: from ``model.registry``: the order is the README table's (the figures' order and each model's colour, so
+#: the published images keep theirs), the catalogue has no such order, and a row name may be no catalogue
+#: entry (``scratch-x-track-ctx``); ``tests/test_palette.py`` checks the names against the catalogue
 FIXED: tuple[str, ...] = (
     "x-track-ctx", "pretrained", "x-track", "x-traj", "cv", "ca", "ctra", "cs-lstm", "two-channel", "mha-lstm",
     "cs-lstm-cv", "two-channel-cv", "mha-lstm-cv", "x-track-ctx-mm", "scratch-x-track-ctx",

@@ -114,3 +114,12 @@ def test_a_model_keeps_its_colour_whatever_is_shown_beside_it():
 
 def test_hex_color():
     assert hex_color((255, 180, 0)) == "#ffb400"
+
+
+def test_the_fixed_models_are_catalogue_names():
+    # a renamed or retired model would otherwise silently lose its colour; the one row name is documented
+    from xtrack.model import registry
+
+    row_names = {"scratch-x-track-ctx"}  # docs/results.md: x-track-ctx from a random start, not a preset
+    assert [m for m in FIXED if m not in row_names and m not in registry.names()] == []
+    assert len(set(FIXED)) == len(FIXED) <= len(PALETTE)
