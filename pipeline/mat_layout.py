@@ -34,12 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
+from xtrack.model.constants import GRID_CELLS
 from xtrack.pipeline.errors import InputError
 
 #: traj columns (0-based) and width
 DS, VEH, FRAME, X, Y, LANE, LAT, LON = range(8)
 GRID0 = 8
-N_GRID = 39
+N_GRID = GRID_CELLS  # the social grid's 13 x 3 cells, one column each
 N_COLS = GRID0 + N_GRID
 #: the files, in split order
 FILES: dict[str, str] = {"train": "TrainSet.mat", "val": "ValSet.mat", "test": "TestSet.mat"}
