@@ -1,7 +1,7 @@
 """The ``predict`` stage: a trained run (its best.pt) or a physics baseline over windows.parquet.
 
-Output ``schema.PREDICTIONS``, one row per (window, mode, future step), sorted like the windows, then by
-mode (most likely first), then by step. Single-mode models write mode 0 with probability 1; a multi-modal
+Output: the predictions artifact (``pipeline.predictions``: its columns, row order and metadata), modes
+most likely first. Single-mode models write mode 0 with probability 1; a multi-modal
 model (``ModelOutput.modes``) writes its K modes with their probabilities, each mode's controls, rollout
 states and Laplace scales, and the maneuver of maneuver-conditioned modes.
 ``x_m, y_m`` are in the recording's source frame (``pipeline.frames.local_to_source`` with the window's
