@@ -44,6 +44,7 @@ import numpy as np
 import polars as pl
 from rich.table import Table
 
+from xtrack.model.config_fields import setting
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.derive import segments
 from xtrack.pipeline.duplicates import _X0, _Y0, drop_duplicate_scenes
@@ -51,7 +52,7 @@ from xtrack.pipeline.errors import SEED_MAX, InputError, check_at_most, check_in
 from xtrack.pipeline.frames import source_to_local, y_sign_for
 from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import STDERR, map_ordered
-from xtrack.pipeline.split_groups import assign_groups, bin_sizes, fold_problem
+from xtrack.pipeline.split_groups import MIN_FOLDS, assign_groups, bin_sizes, fold_problem
 
 NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema.X_M, schema.Y_M,
           schema.LANE_ID, schema.DRIVING_DIR_RAD]
@@ -59,6 +60,8 @@ NEEDED = [schema.RECORDING_ID, schema.TRACK_ID, schema.FRAME, schema.T_S, schema
 MAX_DURATION_S = 1e6
 #: the most cross-validation folds (each needs a split group of its own; see :func:`.split_groups.fold_problem`)
 MAX_FOLDS = 1000
+# the bounds of every duration setting (validate's "finite > 0" and ``check_at_most``)
+_DURATION = {"lo": 0.0, "lo_open": True, "hi": MAX_DURATION_S}
 LATERAL_SPAN_S = 0.5  # half-span around the lane-change frame used to measure the lateral displacement
 
 
@@ -75,20 +78,31 @@ class BalanceConfig:
     the literature's samples can train models scored on the paper's windows of the same config without a
     leak; needs split groups from the source (CommonRoad map index, .mat files)."""
 
-    seed: int = 0
-    stride_s: float = 0.2
-    history_s: float = schema.HISTORY_S
-    future_s: float = schema.FUTURE_S
-    segment_s: float = 60.0
-    ratio: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    balance: bool = True
-    split: tuple[float, float, float] = (70.0, 10.0, 20.0)
-    folds: int = 0
-    fold: int = 0
-    balance_train: bool = True
-    protocol: str = schema.PROTOCOL_PAPER
-    max_lane: int = 0
-    cslstm_split: str = schema.CSLSTM_SPLIT_VEHICLE
+    # help, choices and bounds are the command line's too (``cli.options``); validate checks them
+    seed: int = setting(0, "seed for the group shuffle and down-sampling", lo=0)
+    stride_s: float = setting(0.2, "anchor spacing, seconds", **_DURATION)
+    history_s: float = setting(schema.HISTORY_S, "observed history, seconds", **_DURATION)
+    future_s: float = setting(schema.FUTURE_S, "prediction horizon, seconds", **_DURATION)
+    segment_s: float = setting(60.0, "time-segment length for split groups (sources without split_group), "
+                               "seconds", **_DURATION)
+    ratio: tuple[float, float, float] = setting((1.0, 1.0, 1.0), f"class ratio {':'.join(schema.MANEUVERS)}")
+    balance: bool = setting(True, "down-sample the classes to the ratio")
+    split: tuple[float, float, float] = setting((70.0, 10.0, 20.0), "train:val:test shares")
+    folds: int = setting(0, f"grouped N-fold cross-validation instead of --split (0: off; else at least "
+                         f"{MIN_FOLDS})", lo=0, hi=MAX_FOLDS)
+    fold: int = setting(0, "with --folds N: this fold (0..N-1) is test, the next one val")
+    balance_train: bool = setting(True, "balance the train split too (paper) or keep every train candidate")
+    protocol: str = setting(
+        schema.PROTOCOL_PAPER, "sample set: paper (balanced anchors, the options above) or cslstm (the "
+        "literature's: every frame with 3 s of history of every vehicle, split 70:10:20 by vehicle id (--split), "
+        "CS-LSTM's maneuver labels; for export-mat and evaluate --protocol cslstm)", choices=schema.PROTOCOLS)
+    max_lane: int = setting(0, "cslstm: count lanes beyond this one as it (6 for NGSIM US-101, as "
+                            "preprocess_data.m; 0: off)", lo=0)
+    cslstm_split: str = setting(
+        schema.CSLSTM_SPLIT_VEHICLE, "cslstm: split by vehicle id (vehicle, the literature's) or by whole split "
+        "groups (groups: each sample where the paper protocol of the same --seed / --split / --folds / --fold "
+        "puts its map segment, so models trained on these samples can be scored on the paper's windows)",
+        choices=schema.CSLSTM_SPLITS)
 
     def validate(self) -> BalanceConfig:
         if self.protocol not in schema.PROTOCOLS:
@@ -101,8 +115,8 @@ class BalanceConfig:
                                    "(--cslstm-split groups takes the folds' split groups)")
         if not (isinstance(self.max_lane, int) and self.max_lane >= 0):
             raise InputError(None, f"--max-lane must be an integer >= 0, got {self.max_lane}")
-        if self.folds < 0 or self.folds == 1 or self.folds == 2:
-            raise InputError(None, f"--folds must be 0 (no cross-validation) or >= 3, got {self.folds}")
+        if self.folds < 0 or 0 < self.folds < MIN_FOLDS:
+            raise InputError(None, f"--folds must be 0 (no cross-validation) or >= {MIN_FOLDS}, got {self.folds}")
         if self.folds and not 0 <= self.fold < self.folds:
             raise InputError(None, f"--fold must be in 0..{self.folds - 1}, got {self.fold}")
         check_int(self.seed, "--seed", 0, SEED_MAX)

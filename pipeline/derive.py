@@ -46,12 +46,21 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
+from xtrack.model.config_fields import setting
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError, check_at_most
 from xtrack.pipeline.frames import wrap_angle
 from xtrack.pipeline.io import check_columns, num_rows, read_recording, recording_ids, sort_tracks
 from xtrack.pipeline.runner import map_ordered
 from xtrack.pipeline.schema import RecordingMeta
+
+#: the Savitzky-Golay polynomial orders derive takes
+POLYORDERS = (2, 3)
+#: the largest --standstill-mps (far above any standstill; keeps the option's values finite and sane)
+MAX_STANDSTILL_MPS = 100.0
+# the noise bound the automatic window is chosen from (the help's "default" says it)
+_NOISE_REF_M = 0.05
+_MAX_ACCEL_NOISE_MPS2 = 0.3
 
 
 @dataclass(frozen=True)
@@ -61,15 +70,20 @@ class DeriveConfig:
     noise_ref_m / max_accel_noise_mps2: with ``window_s`` None, the window is the shortest whose
     acceleration noise for white position noise of ``noise_ref_m`` stays <= ``max_accel_noise_mps2``."""
 
-    window_s: float | None = None
-    polyorder: int = 2
-    standstill_mps: float = 0.5
-    noise_ref_m: float = 0.05
-    max_accel_noise_mps2: float = 0.3
+    # help, choices and bounds are the command line's too (``cli.options``); validate checks them
+    window_s: float | None = setting(
+        None, "Savitzky-Golay window, seconds", lo=0.0, lo_open=True, hi=math.inf, hi_open=True,
+        unset=f"chosen per source rate so that {_NOISE_REF_M * 100:g} cm of position noise gives at most "
+        f"{_MAX_ACCEL_NOISE_MPS2:g} m/s^2 of acceleration noise")
+    polyorder: int = setting(2, "Savitzky-Golay polynomial order", choices=POLYORDERS)
+    standstill_mps: float = setting(0.5, "below this speed the heading is held and yaw rate is 0, m/s",
+                                    lo=0.0, hi=MAX_STANDSTILL_MPS)
+    noise_ref_m: float = _NOISE_REF_M
+    max_accel_noise_mps2: float = _MAX_ACCEL_NOISE_MPS2
 
     def validate(self) -> DeriveConfig:
-        if self.polyorder not in (2, 3):
-            raise InputError(None, f"--polyorder must be 2 or 3, got {self.polyorder}")
+        if self.polyorder not in POLYORDERS:
+            raise InputError(None, f"--polyorder must be {' or '.join(map(str, POLYORDERS))}, got {self.polyorder}")
         if self.window_s is not None and not 0 < self.window_s < math.inf:
             raise InputError(None, f"--window-s must be a finite number > 0, got {self.window_s}")
         if not (self.noise_ref_m > 0 and self.max_accel_noise_mps2 > 0):
@@ -78,7 +92,7 @@ class DeriveConfig:
             raise InputError(None, f"--standstill-mps must be a finite number >= 0, got {self.standstill_mps}")
         if self.window_s is not None:
             check_at_most(self.window_s, "--window-s", MAX_AUTO_WINDOW_S * 15, " s")
-        check_at_most(self.standstill_mps, "--standstill-mps", 100.0, " m/s")
+        check_at_most(self.standstill_mps, "--standstill-mps", MAX_STANDSTILL_MPS, " m/s")
         check_at_most(self.noise_ref_m, "noise_ref_m", 10.0, " m")
         return self
 

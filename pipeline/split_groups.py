@@ -49,6 +49,10 @@ def bin_sizes(cand: pl.DataFrame, kept: pl.DataFrame, folds: int, seed: int) -> 
     return [int(per_bin.get(b, 0)) for b in range(folds)]
 
 
+#: the fewest cross-validation folds: test, val and train each need a fold of their own
+MIN_FOLDS = 3
+
+
 def fold_problem(sizes: list[int]) -> str | None:
     """Why cross-validation folds of these sizes cannot run (a fold without a window leaves a test, val or
     train split empty), or None."""
@@ -56,6 +60,6 @@ def fold_problem(sizes: list[int]) -> str | None:
     if not empty:
         return None
     have = len(sizes) - len(empty)
-    fix = f"use --folds {have} or fewer" if have >= 3 else "cross-validation needs at least 3 split groups"
+    fix = f"use --folds {have} or fewer" if have >= MIN_FOLDS else f"cross-validation needs at least {MIN_FOLDS} split groups"
     return (f"{len(sizes)} folds, but {len(empty)} of them (fold {empty[0]}{', ...' if len(empty) > 1 else ''}) "
             f"get no window: there are too few split groups; {fix}")

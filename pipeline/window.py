@@ -63,6 +63,7 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from xtrack.model import contract
+from xtrack.model.config_fields import setting
 from xtrack.model.constants import GRID_CELL_FT, GRID_COLS, GRID_HALF_EXTENT_FT, GRID_ROWS
 from xtrack.pipeline import io, schema
 from xtrack.pipeline import window_gather as wg
@@ -72,6 +73,7 @@ from xtrack.pipeline.io import check_columns, read_recording, recording_ids
 from xtrack.pipeline.runner import map_ordered
 
 GHOST, MASK = "ghost", "mask"
+NEIGHBOURS = (GHOST, MASK)  # how missing neighbour slots are filled (``--neighbours``)
 #: the stage whose files these are (``io.check_output``: a windows path may only hold one of them)
 STAGE = "window"
 #: what a windows file is called in messages
@@ -97,12 +99,15 @@ _BLOCK_BYTES_PER_VALUE = 8
 class WindowConfig:
     """rate_hz: model sample rate (Hz); neighbours: 'ghost' or 'mask' for missing neighbour slots."""
 
-    rate_hz: float = schema.RATE_HZ
-    neighbours: str = GHOST
+    # help, choices and bounds are the command line's too (``cli.options``); validate checks them
+    rate_hz: float = setting(schema.RATE_HZ, "model sample rate, Hz (divides the source rate)",
+                             lo=schema.FRAME_RATE_RANGE_HZ[0], hi=schema.FRAME_RATE_RANGE_HZ[1])
+    neighbours: str = setting(GHOST, "missing neighbour slots: ghost (copy the target) or mask",
+                              choices=NEIGHBOURS)
 
     def validate(self) -> WindowConfig:
-        if self.neighbours not in (GHOST, MASK):
-            raise InputError(None, f"--neighbours must be ghost or mask, got {self.neighbours!r}")
+        if self.neighbours not in NEIGHBOURS:
+            raise InputError(None, f"--neighbours must be {' or '.join(NEIGHBOURS)}, got {self.neighbours!r}")
         if not 0 < self.rate_hz < math.inf:
             raise InputError(None, f"--rate-hz must be a finite number > 0, got {self.rate_hz}")
         lo, hi = schema.FRAME_RATE_RANGE_HZ

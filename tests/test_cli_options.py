@@ -92,3 +92,72 @@ def test_simulate_bounds_and_help_come_from_the_sim_config_fields():
     h = _help("simulate")
     assert "lanes per carriageway (one recording) (1..6; default: 3)" in h
     assert "recorded minutes per recording after the warm-up (0.001..180; default: 2; 15 with --hours)" in h
+
+
+# Every command's options against the configs they fill: an option named like a config field that declares
+# itself with ``setting`` shows that field's help, choices and bounds and has the field's default (or None:
+# the config's own default then applies). Each command lists the configs its options fill.
+def _configs() -> dict[str, tuple]:
+    from xtrack.pipeline.balance import BalanceConfig
+    from xtrack.pipeline.derive import DeriveConfig
+    from xtrack.pipeline.window import WindowConfig
+
+    return {"derive": (DeriveConfig,), "balance": (BalanceConfig,), "window": (WindowConfig,),
+            "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,)}
+
+
+def _shown(value):
+    """A config default as the command line spells it (a ratio tuple as ``a:b:c``)."""
+    return ":".join(f"{v:g}" for v in value) if isinstance(value, tuple) else value
+
+
+@pytest.mark.parametrize("cmd", sorted(_configs()))
+def test_no_option_restates_its_config_fields_help_default_choices_or_bounds(cmd):
+    import typer.main
+
+    params = {p.name: p for p in typer.main.get_command(app).commands[cmd].params}
+    checked = 0
+    for cls in _configs()[cmd]:
+        for f in fields(cls):
+            p = params.get(f.name)
+            if p is None or "help" not in f.metadata:
+                continue
+            checked += 1
+            assert p.help.startswith(f.metadata["help"]), (cmd, f.name, p.help)
+            assert p.default is None or p.default == _shown(f.default), (cmd, f.name, p.default, f.default)
+            if f.metadata.get("choices"):
+                assert f"({' | '.join(map(str, f.metadata['choices']))}" in p.help, (cmd, f.name)
+            elif bounds(f) is not None and bounds(f).text():
+                assert f"({bounds(f).text()}" in p.help, (cmd, f.name)
+    assert checked, cmd
+
+
+def _stage_configs():
+    from xtrack.pipeline.balance import BalanceConfig
+    from xtrack.pipeline.derive import DeriveConfig
+    from xtrack.pipeline.window import WindowConfig
+
+    return [DeriveConfig, BalanceConfig, WindowConfig]
+
+
+@pytest.mark.parametrize("cls", _stage_configs(), ids=lambda c: c.__name__)
+def test_each_stage_configs_bounds_and_choices_are_what_its_validate_refuses(cls):
+    """derive / balance / window: just outside each declared bound, or a value not among the choices, is one
+    error naming the option; each end that is allowed passes."""
+    for f in fields(cls):
+        opt = f"--{f.name.replace('_', '-')}"
+        b = bounds(f)
+        bad = [_outside(b)] if b is not None and b.lo is not None else []
+        bad += [b.hi + 1] if b is not None and b.hi not in (None, math.inf) and not b.hi_open else []
+        bad += ["bogus" if isinstance(f.default, str) else 99] if f.metadata.get("choices") else []
+        for v in bad:
+            with pytest.raises(InputError, match=f"^{opt}[ :]"):
+                replace(cls(), **{f.name: v}).validate()
+        ok = [e for e in (b.lo, b.hi) if e is not None and math.isfinite(e)] if b is not None else []
+        for v in [*ok, *f.metadata.get("choices", ())]:
+            if b is not None and (v == b.lo and b.lo_open or v == b.hi and b.hi_open):
+                continue
+            try:  # an allowed value may still break a rule between settings (a window longer than a segment)
+                replace(cls(), **{f.name: v}).validate()
+            except InputError as e:
+                assert not str(e).startswith(opt), e

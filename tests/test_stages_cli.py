@@ -94,6 +94,23 @@ def test_bad_input_one_line_exit_2_nothing_written(tmp_path):
     assert np.isfinite(pl.read_parquet(d)[schema.SPEED_MPS].to_numpy()).all()
 
 
+def test_a_bad_choice_is_the_configs_one_error_line_not_the_frameworks(tmp_path):
+    """window --neighbours, balance --protocol, derive --polyorder: a value outside the config field's
+    choices is one ``error:`` line naming the option, exit 2, nothing written (no usage box)."""
+    t = tracks(tmp_path)
+    d, s, out = tmp_path / "d.parquet", tmp_path / "s.parquet", tmp_path / "out.parquet"
+    assert invoke("derive", t, "--out", d).exit_code == 0
+    assert invoke("balance", d, "--out", s, "--no-balance").exit_code == 0
+    for args, line in [
+        (("window", d, s, "--out", out, "--neighbours", "copy"), "error: --neighbours must be ghost or mask, got 'copy'"),
+        (("balance", d, "--out", out, "--protocol", "x"), "error: --protocol must be one of paper, cslstm, got 'x'"),
+        (("derive", t, "--out", out, "--polyorder", "4"), "error: --polyorder must be 2 or 3, got 4"),
+    ]:
+        r = invoke(*args)
+        assert (r.exit_code, r.stderr) == (2, line + "\n"), (args, r.output)
+        assert not out.exists()
+
+
 # ----------------------------------------------------------------------------------------------------
 # Real US-101 (CommonRoad, 53 scenes of ~8 s at 10 Hz); skipped when the data is absent.
 import pytest  # noqa: E402
