@@ -10,10 +10,9 @@ import typer
 
 from xtrack.cli.app import app, guarded
 from xtrack.cli.options import option
-from xtrack.orchestrate.crossval import CrossvalConfig
+from xtrack.orchestrate.crossval import CrossvalConfig, parse_seeds
 from xtrack.orchestrate.run import DEFAULT_MODELS, DEMO_MODELS, DemoConfig
 from xtrack.pipeline.balance import BalanceConfig
-from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest import FORMATS
 from xtrack.pipeline.train_config import TrainConfig
 
@@ -31,16 +30,6 @@ _CAP_HELP = ("wall-clock safety net per learned model{}: a training it ends stop
 
 def _models(s: str) -> tuple[str, ...]:
     return tuple(m.strip() for m in s.split(",") if m.strip())
-
-
-def _seeds(text: str) -> tuple[int, ...]:
-    try:
-        out = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        out = ()
-    if not out or min(out) < 0 or len(set(out)) != len(out):
-        raise InputError("--seeds", f"expected distinct non-negative integers like 0,1,2, got {text!r}")
-    return out
 
 
 def _train_cfg(base: TrainConfig, **opts) -> TrainConfig:
@@ -62,7 +51,8 @@ def run_cmd(
     seed: Annotated[int, option(TrainConfig, "seed", help="seed of splits, balancing and training")] = _T.seed,
     workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="processes for per-recording stages")] = 1,
     device: Annotated[str, option(TrainConfig, "device")] = _T.device,
-    segment_s: Annotated[float, typer.Option(help="time-segment length of the leak-free split groups")] = _B.segment_s,
+    segment_s: Annotated[float, option(BalanceConfig, "segment_s",
+                                       help="time-segment length of the leak-free split groups, seconds")] = _B.segment_s,
     init: Annotated[str | None, option(TrainConfig, "init", help=_INIT_HELP, default=_EACH)] = None,
 ) -> None:
     """Run ingest -> derive -> balance -> window -> train -> predict -> evaluate -> viz into WORKDIR.
@@ -118,10 +108,9 @@ def _summary(workdir: Path) -> None:
 def crossval_cmd(
     derived: Annotated[Path, typer.Argument(help="derived.parquet from `xtrack derive`")],
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every fold's artifacts")],
-    folds: Annotated[int | None, typer.Option(help=f"number of group folds (>= 3; default {_CV.folds})")] = None,
+    folds: Annotated[int | None, option(CrossvalConfig, "folds", default=str(_CV.folds))] = None,
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEFAULT_MODELS),
-    stride_s: Annotated[float | None, typer.Option(
-        help=f"anchor spacing, seconds (default {_CV.balance.stride_s:g})")] = None,
+    stride_s: Annotated[float | None, option(BalanceConfig, "stride_s", default=f"{_CV.balance.stride_s:g}")] = None,
     balance_train: Annotated[bool, typer.Option("--balance-train/--all-train",
                                                 help="balance the train folds too, or keep every train candidate")] = _B.balance_train,
     epochs: Annotated[int | None, option(TrainConfig, "epochs", help="training epochs per model and fold",
@@ -129,23 +118,16 @@ def crossval_cmd(
     max_minutes: Annotated[float | None, option(TrainConfig, "max_minutes", help=_CAP_HELP.format(" and fold"),
                                                 default="none")] = None,
     seed: Annotated[int, option(TrainConfig, "seed", help="seed of fold assignment, balancing and training")] = _T.seed,
-    seeds: Annotated[str | None, typer.Option(
-        help="training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as "
-             "NAME@seedS) and the report adds the spread over seeds (default: --seed)")] = None,
+    seeds: Annotated[str | None, option(CrossvalConfig, "seeds")] = None,
     init: Annotated[str | None, option(TrainConfig, "init", help=_INIT_HELP, default=_EACH)] = None,
     device: Annotated[str, option(TrainConfig, "device")] = _T.device,
     min_val_windows: Annotated[int | None, option(
         TrainConfig, "min_val_windows", help="with fewer validation windows a run trains all epochs and keeps the "
         "last; above every fold's validation size, no run picks its epoch on them", default=_EACH)] = None,
     min_epoch_steps: Annotated[int | None, option(TrainConfig, "min_epoch_steps", default=_EACH)] = None,
-    val_report: Annotated[bool, typer.Option(
-        "--val-report", help="also predict every fold's validation split and score it in report_val/ (the "
-                             "report to choose settings on)")] = False,
-    protocol: Annotated[str | None, typer.Option(
-        "--protocol", help="samples the learned models train on: paper (the fold's balanced windows) or cslstm "
-                           "(the literature's every-frame set of the same folds, as the baselines' papers "
-                           "train; scored in report/ on the balanced windows and in report_cslstm/ as table "
-                           "L over every sample; default paper)")] = None,
+    val_report: Annotated[bool, option(CrossvalConfig, "val_report", "--val-report")] = _CV.val_report,
+    protocol: Annotated[str | None, option(CrossvalConfig, "protocol", "--protocol",
+                                           default=CrossvalConfig.protocol)] = None,
 ) -> None:
     """Grouped N-fold cross-validation: every split group (map index / time segment) is tested exactly once
     by models that never saw it; the test folds together are the balanced set, evaluated in one report."""
@@ -155,7 +137,7 @@ def crossval_cmd(
     b = replace(base.balance, seed=seed, balance_train=balance_train,
                 **({} if stride_s is None else {"stride_s": stride_s}))
     cfg = replace(base, models=_models(models), balance=b, **({} if folds is None else {"folds": folds}),
-                  seeds=None if seeds is None else _seeds(seeds), val_report=val_report,
+                  seeds=None if seeds is None else parse_seeds(seeds), val_report=val_report,
                   **({} if protocol is None else {"protocol": protocol.lower()}),
                   train=_train_cfg(base.train, seed=seed, device=device, epochs=epochs, max_minutes=max_minutes,
                                    init=init, min_val_windows=min_val_windows, min_epoch_steps=min_epoch_steps))

@@ -98,12 +98,19 @@ def test_simulate_bounds_and_help_come_from_the_sim_config_fields():
 # itself with ``setting`` shows that field's help, choices and bounds and has the field's default (or None:
 # the config's own default then applies). Each command lists the configs its options fill.
 def _configs() -> dict[str, tuple]:
+    from xtrack.orchestrate.crossval import CrossvalConfig
     from xtrack.pipeline.balance import BalanceConfig
     from xtrack.pipeline.derive import DeriveConfig
     from xtrack.pipeline.window import WindowConfig
 
     return {"derive": (DeriveConfig,), "balance": (BalanceConfig,), "window": (WindowConfig,),
-            "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,)}
+            "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,),
+            "run": (TrainConfig, BalanceConfig), "crossval": (CrossvalConfig, TrainConfig, BalanceConfig)}
+
+
+#: commands that word some options' help for their own use (run / crossval: "seed of splits, balancing and
+#: training"); their choices, bounds and defaults are still the fields'
+_OWN_WORDS = ("run", "crossval")
 
 
 def _shown(value):
@@ -119,11 +126,12 @@ def test_no_option_restates_its_config_fields_help_default_choices_or_bounds(cmd
     checked = 0
     for cls in _configs()[cmd]:
         for f in fields(cls):
-            p = params.get(f.name)
+            p = params.pop(f.name, None)  # a name in two configs (seed, folds): the first listed fills it
             if p is None or "help" not in f.metadata:
                 continue
             checked += 1
-            assert p.help.startswith(f.metadata["help"]), (cmd, f.name, p.help)
+            assert cmd in _OWN_WORDS or p.help.startswith(f.metadata["help"]), (cmd, f.name, p.help)
+            # crossval's anchors are its own config's (0.1 s): None there, and the help says so
             assert p.default is None or p.default == _shown(f.default), (cmd, f.name, p.default, f.default)
             if f.metadata.get("choices"):
                 assert f"({' | '.join(map(str, f.metadata['choices']))}" in p.help, (cmd, f.name)
@@ -161,3 +169,15 @@ def test_each_stage_configs_bounds_and_choices_are_what_its_validate_refuses(cls
                 replace(cls(), **{f.name: v}).validate()
             except InputError as e:
                 assert not str(e).startswith(opt), e
+
+
+def test_crossval_seeds_parse_below_the_cli_with_the_same_error():
+    from xtrack.orchestrate.crossval import CrossvalConfig, parse_seeds
+
+    assert parse_seeds("0,1, 2,") == (0, 1, 2)
+    for bad in ("0,0", "-1", "", "a,1", "1.5"):
+        with pytest.raises(InputError, match=r"^--seeds: expected distinct non-negative integers like 0,1,2, got "):
+            parse_seeds(bad)
+    h = _help("crossval")  # the fold rule's minimum and the default are the config's
+    assert f"number of group folds (3..1000; default: {CrossvalConfig.folds})" in h
+    assert "anchor spacing, seconds (in (0, 1e+06]; default: 0.1)" in h

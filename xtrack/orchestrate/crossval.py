@@ -38,6 +38,7 @@ from pathlib import Path
 
 import polars as pl
 
+from xtrack.model.config_fields import choice_problem, setting
 from xtrack.orchestrate.executor import Stage, execute
 from xtrack.orchestrate.run import (
     DEFAULT_MODELS,
@@ -50,9 +51,9 @@ from xtrack.orchestrate.run import (
 )
 from xtrack.pipeline import io, predictions, schema
 from xtrack.pipeline import window as window_stage
-from xtrack.pipeline.balance import BalanceConfig, fold_sizes
+from xtrack.pipeline.balance import MAX_FOLDS, BalanceConfig, fold_sizes
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.split_groups import fold_problem
+from xtrack.pipeline.split_groups import MIN_FOLDS, fold_problem
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
 from xtrack.pipeline.windows import read_windows_rows
@@ -65,20 +66,39 @@ class CrossvalConfig:
 
     derived: str
     workdir: str
-    folds: int = 5
+    # help and bounds are the command line's too (``cli.options``)
+    folds: int = setting(5, "number of group folds", lo=MIN_FOLDS, hi=MAX_FOLDS)
     models: tuple[str, ...] = DEFAULT_MODELS
     #: training seeds of every learned model (None: the train config's seed); with several, each seed is
     #: reported as NAME@seedS and the report adds the spread over seeds
-    seeds: tuple[int, ...] | None = None
+    seeds: tuple[int, ...] | None = setting(
+        None, "training seeds, e.g. 0,1,2: every learned model is trained once per seed (reported as NAME@seedS) "
+        "and the report adds the spread over seeds", unset="--seed")
     # anchors every 0.1 s: the data sets cross-validation is for are small
     balance: BalanceConfig = field(default_factory=lambda: BalanceConfig(stride_s=0.1))
     window: WindowConfig = field(default_factory=WindowConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     #: also predict and score every fold's validation split (``report_val/``, module docstring)
-    val_report: bool = False
+    val_report: bool = setting(False, "also predict every fold's validation split and score it in report_val/ "
+                               "(the report to choose settings on)")
     #: the samples the learned models train on: "paper" (the fold's windows) or "cslstm" (the literature's
     #: sample set of the same folds, scored in both protocols; module docstring)
-    protocol: str = schema.PROTOCOL_PAPER
+    protocol: str = setting(
+        schema.PROTOCOL_PAPER, "samples the learned models train on: paper (the fold's balanced windows) or cslstm "
+        "(the literature's every-frame set of the same folds, as the baselines' papers train; scored in report/ on "
+        "the balanced windows and in report_cslstm/ as table L over every sample)", choices=schema.PROTOCOLS)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``"0,1,2"`` -> (0, 1, 2), :attr:`CrossvalConfig.seeds` (``--seeds``); InputError unless they are
+    distinct non-negative integers."""
+    try:
+        out = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        out = ()
+    if not out or min(out) < 0 or len(set(out)) != len(out):
+        raise InputError("--seeds", f"expected distinct non-negative integers like 0,1,2, got {text!r}")
+    return out
 
 
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
@@ -100,8 +120,9 @@ def crossval(cfg: CrossvalConfig) -> dict[str, str]:
     from xtrack.pipeline.window import window
 
     check_models(cfg.models)
-    if cfg.protocol not in schema.PROTOCOLS:
-        raise InputError("--protocol", f"{cfg.protocol!r}: expected one of {', '.join(schema.PROTOCOLS)}")
+    bad = choice_problem(cfg)  # --protocol
+    if bad:
+        raise InputError(f"--{bad[0]}", bad[1])
     lit = cfg.protocol == schema.PROTOCOL_CSLSTM
     derived, wd = Path(cfg.derived), Path(cfg.workdir)
     io.read_meta(derived)  # clear error for a missing / non-Parquet input before anything is created
