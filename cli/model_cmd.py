@@ -11,6 +11,7 @@ from xtrack.cli.app import app, fail, guarded
 from xtrack.cli.options import deprecated, given, option
 from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.pipeline.errors import InputError, reports_errors
+from xtrack.pipeline.predict_config import PredictConfig
 from xtrack.pipeline.train_config import TrainConfig, TrainRuntime
 
 
@@ -105,12 +106,12 @@ def predict_cmd(
                                          f"model) or baseline {' | '.join(PHYSICS_BASELINES)}")],
     windows: Annotated[Path, typer.Argument(help="windows.parquet")],
     out: Annotated[Path, typer.Option("--out", "-o", help="predictions.parquet to write")],
-    split: Annotated[str, typer.Option(help="train | val | test | all")] = "test",
-    name: Annotated[str | None, typer.Option(help="model name in the output (default: run / baseline)")] = None,
-    device: Annotated[str, option(TrainConfig, "device")] = TrainConfig.device,
+    split: Annotated[str, option(PredictConfig, "split")] = PredictConfig.split,
+    name: Annotated[str | None, option(PredictConfig, "name")] = None,
+    device: Annotated[str, option(PredictConfig, "device")] = PredictConfig.device,
 ) -> None:
     """Predict the future of every window of a split with a trained run or a physics baseline."""
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
 
     df = predict(windows, out, PredictConfig(source=source, split=split, name=name, device=device))
     typer.echo(f"{out}: {df.height} rows")

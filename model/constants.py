@@ -47,3 +47,7 @@ GRID_COLS: int = 3
 GRID_CELLS: int = GRID_ROWS * GRID_COLS
 GRID_CELL_FT: float = 15.0
 GRID_HALF_EXTENT_FT: float = 90.0
+
+#: windows per forward pass at inference (``model.training.predict_batched``, ``PredictConfig.batch_size``):
+#: bounds memory, not results
+INFERENCE_BATCH: int = 1024

@@ -21,11 +21,9 @@ from xtrack.model import collective
 from xtrack.model.augment import mirror
 from xtrack.model.base import ModelOutput, Modes, TrajectoryModel
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import MANEUVERS
+from xtrack.model.constants import INFERENCE_BATCH, MANEUVERS
 from xtrack.model.metrics import ade, displacement_errors, fde
 from xtrack.model.recipe import PRECISIONS, SCHEDULES
-
-INFERENCE_BATCH = 1024
 
 
 def seed_everything(seed: int) -> None:

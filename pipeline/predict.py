@@ -31,26 +31,13 @@ import polars as pl
 
 from xtrack.model.base import ModelOutput, TrajectoryModel
 from xtrack.model.physics import PhysicsBaseline
-from xtrack.model.training import INFERENCE_BATCH, predict_batched, resolve_device, set_cuda_math
+from xtrack.model.training import predict_batched, resolve_device, set_cuda_math
 from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.frames import local_to_source
+from xtrack.pipeline.predict_config import PRED_SPLITS, PredictConfig
 from xtrack.pipeline.predictions import STAGE, check_predictions_output, write_predictions
-
-PRED_SPLITS: tuple[str, ...] = (*schema.SPLITS, "all")
-
-
-@dataclass(frozen=True)
-class PredictConfig:
-    """source: run directory or baseline name. split: train | val | test | all. name: value of the model
-    column (default: run directory name or baseline name). device: auto | cpu | cuda."""
-
-    source: str
-    split: str = "test"
-    name: str | None = None
-    device: str = "cpu"
-    batch_size: int = INFERENCE_BATCH
 
 
 def resolve_model(source: str) -> tuple[TrajectoryModel, str, dict, tuple[dict, Path] | None]:

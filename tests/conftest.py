@@ -49,7 +49,8 @@ def stage_artifacts(tmp_path_factory) -> dict[str, Path]:
     from xtrack.pipeline import io
     from xtrack.pipeline.balance import BalanceConfig, balance
     from xtrack.pipeline.derive import derive
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
+    from xtrack.pipeline.predict_config import PredictConfig
     from xtrack.pipeline.schema import RecordingMeta
     from xtrack.pipeline.train import train
     from xtrack.pipeline.train_config import TrainConfig

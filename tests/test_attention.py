@@ -20,7 +20,8 @@ from xtrack.model.kinematic import rollout
 from xtrack.pipeline import attention as attn
 from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
-from xtrack.pipeline.predict import PredictConfig, predict
+from xtrack.pipeline.predict import predict
+from xtrack.pipeline.predict_config import PredictConfig
 from xtrack.pipeline.window import WindowConfig, window
 from xtrack.pipeline.windows import load_windows
 

@@ -35,7 +35,8 @@ from xtrack.pipeline import io, schema
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.ingest import ingest, ngsim
 from xtrack.pipeline.ingest.validate import validate_tracks
-from xtrack.pipeline.predict import PredictConfig, predict
+from xtrack.pipeline.predict import predict
+from xtrack.pipeline.predict_config import PredictConfig
 from xtrack.pipeline.schema import RecordingMeta
 
 runner = CliRunner(env={"COLUMNS": "300"})

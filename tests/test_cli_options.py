@@ -101,10 +101,11 @@ def _configs() -> dict[str, tuple]:
     from xtrack.orchestrate.crossval import CrossvalConfig
     from xtrack.pipeline.balance import BalanceConfig
     from xtrack.pipeline.derive import DeriveConfig
+    from xtrack.pipeline.predict_config import PredictConfig
     from xtrack.pipeline.window import WindowConfig
 
     return {"derive": (DeriveConfig,), "balance": (BalanceConfig,), "window": (WindowConfig,),
-            "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,),
+            "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,), "predict": (PredictConfig,),
             "run": (TrainConfig, BalanceConfig), "crossval": (CrossvalConfig, TrainConfig, BalanceConfig)}
 
 
@@ -181,3 +182,19 @@ def test_crossval_seeds_parse_below_the_cli_with_the_same_error():
     h = _help("crossval")  # the fold rule's minimum and the default are the config's
     assert f"number of group folds (3..1000; default: {CrossvalConfig.folds})" in h
     assert "anchor spacing, seconds (in (0, 1e+06]; default: 0.1)" in h
+
+
+def test_predict_states_its_device_and_splits_once_and_the_cli_reads_them_without_torch():
+    import subprocess
+    import sys
+
+    from xtrack.model.config_fields import field_of
+    from xtrack.pipeline.predict_config import PRED_SPLITS, PredictConfig
+
+    dev, train_dev = field_of(PredictConfig, "device"), field_of(TrainConfig, "device")
+    assert (dev.default, dict(dev.metadata)) == (train_dev.default, dict(train_dev.metadata)) == (
+        "auto", dict(train_dev.metadata))
+    assert PRED_SPLITS == ("train", "val", "test", "all")
+    assert "split to predict (train | val | test | all) [default: test]" in _help("predict")
+    code = "import sys, xtrack.cli.main; print(any(m == 'torch' or m.startswith('torch.') for m in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"

@@ -370,7 +370,8 @@ def test_us101_export_reads_back_as_the_windows_of_the_same_samples(us101_export
 def test_train_predict_evaluate_on_the_literature_sample_set(tmp_path):
     """A learned model trains on masked windows and table L comes first in the report, CV's row first."""
     from xtrack.pipeline.evaluate import evaluate
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
+    from xtrack.pipeline.predict_config import PredictConfig
     from xtrack.pipeline.train import train
     from xtrack.pipeline.train_config import TrainConfig
 
@@ -397,7 +398,8 @@ def test_train_predict_evaluate_on_the_literature_sample_set(tmp_path):
 def test_viz_draws_a_short_future_up_to_its_last_existing_step(tmp_path):
     """The missing steps of a short future (zeros in the windows) are neither drawn nor scored: the truth
     ends at the track's last frame and the errors average over the existing steps only."""
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
+    from xtrack.pipeline.predict_config import PredictConfig
     from xtrack.viz.notes import errors_m
     from xtrack.viz.scene import VizConfig, load_scene
 

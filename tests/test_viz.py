@@ -26,7 +26,8 @@ from xtrack.pipeline import io, schema
 from xtrack.pipeline.attention import sidecar_path
 from xtrack.pipeline.balance import BalanceConfig, balance
 from xtrack.pipeline.derive import derive
-from xtrack.pipeline.predict import PredictConfig, predict
+from xtrack.pipeline.predict import predict
+from xtrack.pipeline.predict_config import PredictConfig
 from xtrack.pipeline.schema import RecordingMeta
 from xtrack.pipeline.train import TrainConfig, train
 from xtrack.pipeline.window import window

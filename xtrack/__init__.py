@@ -32,7 +32,7 @@ _API: dict[str, str] = {
     "balance": "xtrack.pipeline.balance", "BalanceConfig": "xtrack.pipeline.balance",
     "window": "xtrack.pipeline.window", "WindowConfig": "xtrack.pipeline.window",
     "train": "xtrack.pipeline.train", "TrainConfig": "xtrack.pipeline.train_config",
-    "predict": "xtrack.pipeline.predict", "PredictConfig": "xtrack.pipeline.predict",
+    "predict": "xtrack.pipeline.predict", "PredictConfig": "xtrack.pipeline.predict_config",
     "evaluate": "xtrack.pipeline.evaluate",
     "simulate": "xtrack.pipeline.sim", "SimConfig": "xtrack.pipeline.sim",
     "simulate_corpus": "xtrack.pipeline.sim.corpus", "CorpusConfig": "xtrack.pipeline.sim.corpus",

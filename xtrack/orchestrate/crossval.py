@@ -56,7 +56,6 @@ from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.split_groups import MIN_FOLDS, fold_problem
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
-from xtrack.pipeline.windows import read_windows_rows
 
 
 @dataclass(frozen=True)
@@ -104,6 +103,8 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
     """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
     validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
+    from xtrack.pipeline.windows import read_windows_rows  # torch (WindowBatch): not at `xtrack --help`
+
     val_counts = [read_windows_rows(p, [schema.SPLIT])[0].filter(pl.col(schema.SPLIT) == "val").height
                   for p in fold_windows]
     out = []

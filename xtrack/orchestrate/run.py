@@ -157,7 +157,8 @@ def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Pat
                    suffix: str) -> Stage:
     """Predict ``split`` of ``windows`` with run ``runs/name`` (learned) or ``m`` itself (baseline, shipped)."""
     from xtrack.pipeline.catalogue import resolve
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
+    from xtrack.pipeline.predict_config import PredictConfig
 
     tag = "" if split == "test" else f":{split}"  # (test keeps the stage names of earlier work dirs)
     if seed is None:  # physics baseline or the shipped model: predict only
