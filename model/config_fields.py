@@ -73,5 +73,16 @@ def choice_problem(obj) -> tuple[str, str] | None:
         allowed = f.metadata.get("choices")
         val = getattr(obj, f.name)
         if allowed and val is not None and val not in allowed:
-            return f.name, f"{val!r}: expected one of {', '.join(map(str, allowed))}"
+            return f.name, _not_among(val, allowed)
     return None
+
+
+def check_choice(name: str, value, allowed: tuple) -> None:
+    """ValueError ``"schedule 'step': expected one of constant, cosine, exponential"`` (the wording of
+    :func:`choice_problem`) unless ``value`` is in ``allowed``: for code that gets one setting, not its config."""
+    if value not in allowed:
+        raise ValueError(f"{name} {_not_among(value, allowed)}")
+
+
+def _not_among(value, allowed: tuple) -> str:
+    return f"{value!r}: expected one of {', '.join(map(str, allowed))}"

@@ -51,3 +51,8 @@ GRID_HALF_EXTENT_FT: float = 90.0
 #: windows per forward pass at inference (``model.training.predict_batched``, ``PredictConfig.batch_size``):
 #: bounds memory, not results
 INFERENCE_BATCH: int = 1024
+
+#: the kinds of modes of a multi-modal head (``model.modes``): "free" (learned, winner-takes-all) or
+#: "maneuver" (one per lateral maneuver x hold / brake); here, not in ``model.modes``, so that the command
+#: line lists them without importing torch
+MODE_KINDS: tuple[str, ...] = ("free", "maneuver")

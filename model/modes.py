@@ -52,11 +52,10 @@ from torch import nn
 
 from xtrack.model.base import ModelConfig, ModelOutput, Modes
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import MANEUVERS
+from xtrack.model.constants import MANEUVERS, MODE_KINDS
 from xtrack.model.maneuver_parts import ManeuverConfig, lon_maneuver
 from xtrack.model.masking import masked_mean
 
-MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 #: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
 MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
                                                      for brake in (False, True))

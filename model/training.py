@@ -21,6 +21,7 @@ from xtrack.model import collective
 from xtrack.model.augment import mirror
 from xtrack.model.base import ModelOutput, Modes, TrajectoryModel
 from xtrack.model.batch import WindowBatch
+from xtrack.model.config_fields import check_choice
 from xtrack.model.constants import INFERENCE_BATCH, MANEUVERS
 from xtrack.model.metrics import ade, displacement_errors, fde
 from xtrack.model.recipe import PRECISIONS, SCHEDULES
@@ -133,8 +134,7 @@ def lr_lambda(schedule: str, total_steps: int, warmup_frac: float, min_ratio: fl
         t = min(1.0, (k - warm) / max(1, total_steps - warm))
         return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
 
-    if schedule not in SCHEDULES:
-        raise ValueError(f"schedule {schedule!r}: expected one of {', '.join(SCHEDULES)}")
+    check_choice("schedule", schedule, SCHEDULES)
     return f
 
 
@@ -156,9 +156,8 @@ def autocast(precision: str, device: torch.device):
     """The context the forward pass runs in: nothing for "fp32", bfloat16 autocast for "bf16"."""
     if precision == "fp32":
         return contextlib.nullcontext()
-    if precision == "bf16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    check_choice("precision", precision, PRECISIONS)  # "bf16" from here on
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def set_cuda_math(precision: str) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 
 from xtrack.model.config_fields import bounds, choice_problem, field_of, setting
+from xtrack.model.constants import MODE_KINDS
 from xtrack.model.recipe import DEVICES, NO_INIT, PRECISIONS, TrainRecipe
 from xtrack.pipeline.errors import COUNT_MAX, SEED_MAX, InputError, check_at_most, check_int
 
@@ -67,8 +68,8 @@ class TrainConfig:
         None, "train a multi-modal variant with K modes, each through the kinematic layer, e.g. --modes 6 "
         "(kinematic presets)", lo=1, unset="the preset's, 1 for the paper's")
     mode_kind: str | None = setting(
-        None, "free (learned modes, winner-takes-all) | maneuver (keep/left/right x hold/brake, needs --modes 6)",
-        unset="free")
+        None, "kind of modes: free = learned, winner-takes-all; maneuver = keep/left/right x hold/brake, needs "
+        "--modes 6", choices=MODE_KINDS, unset="free")
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""

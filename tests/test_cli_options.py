@@ -198,3 +198,34 @@ def test_predict_states_its_device_and_splits_once_and_the_cli_reads_them_withou
     assert "split to predict (train | val | test | all) [default: test]" in _help("predict")
     code = "import sys, xtrack.cli.main; print(any(m == 'torch' or m.startswith('torch.') for m in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
+
+
+def test_one_choice_check_in_the_model_code_and_mode_kinds_without_torch():
+    """The learning-rate schedule and autocast refuse a value outside the recipe's choices with the configs'
+    wording; --mode-kind's choices are ``model.constants.MODE_KINDS`` (the multi-modal head's own)."""
+    import subprocess
+    import sys
+
+    import torch
+
+    from xtrack.model.config_fields import check_choice
+    from xtrack.model.constants import MODE_KINDS
+    from xtrack.model.modes import check_modes
+    from xtrack.model.training import autocast, lr_lambda
+
+    with pytest.raises(ValueError, match=r"^schedule 'step': expected one of constant, cosine, exponential$"):
+        lr_lambda("step", 10, 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"^sampling 'x': expected one of uniform, balanced$"):
+        check_choice("sampling", "x", SAMPLINGS)
+    with pytest.raises(ValueError, match=r"^precision 'fp16': expected one of fp32, bf16$"):
+        autocast("fp16", torch.device("cpu"))
+    assert autocast("fp32", torch.device("cpu")) is not None and autocast("bf16", torch.device("cpu")) is not None
+    for kind in MODE_KINDS:
+        check_modes(6, kind)
+    with pytest.raises(ValueError, match="mode_kind 'x'"):
+        check_modes(6, "x")
+    assert "(free | maneuver; default: free)" in _help("train")
+    code = ("import sys, dataclasses, xtrack.cli.main, xtrack.pipeline.train_config as t; "
+            "print(dict(t.TrainConfig.__dataclass_fields__['mode_kind'].metadata)['choices'], 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out == f"{MODE_KINDS} False\n"
