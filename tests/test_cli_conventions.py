@@ -94,3 +94,23 @@ def test_a_failing_old_spelling_keeps_stderr_to_its_one_error_line(tmp_path):
                  ["evaluate", tmp_path / "p.parquet", "--windows", tmp_path / "missing.parquet", "--out", tmp_path / "r"]):
         code, _, err = _run(args)
         assert code == 2 and len(err.splitlines()) == 1 and err.startswith("error: ") and "missing.parquet" in err, err
+
+
+def test_the_docs_spell_commands_in_the_convention():
+    """README and docs/*.md show `xtrack evaluate WINDOWS PREDICTIONS...` and `xtrack viz WINDOWS`: no command
+    they give uses the old `--windows` (the README's note on the old spelling names it in prose)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    bad = []
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        text = doc.read_text()
+        for m in re.finditer(r"--windows\b", text):
+            # the command this option belongs to: from the last `xtrack ` / `python ` before it, same paragraph
+            before = text[:m.start()]
+            cmd = before[max(before.rfind("xtrack "), before.rfind("python ")):]
+            if (re.match(r"xtrack (evaluate|viz)\b", cmd) and "\n\n" not in cmd and "`\n" not in cmd
+                    and "deprecated" not in text[m.start():m.start() + 120]):
+                bad.append(f"{doc.name}: {cmd.strip()}")
+    assert not bad, bad
