@@ -13,7 +13,8 @@ from typing import Annotated
 import typer
 
 from xtrack.cli.app import app, guarded
-from xtrack.cli.options import deprecated
+from xtrack.cli.options import deprecated, option
+from xtrack.viz.config import VizConfig
 
 
 def _has_display() -> bool:
@@ -39,14 +40,11 @@ def viz(
         list[Path] | None, typer.Option("--attention", help="attention artifact from `xtrack predict` (repeatable), "
                                         "besides the sidecars found next to --predictions")
     ] = None,
-    recording: Annotated[str | None, typer.Option("--recording", help="recording id to show")] = None,
-    scenarios: Annotated[
-        int | None, typer.Option("--scenarios", min=1, help="number of windows to show, spread over vehicles "
-                                 "and maneuver classes (default 12)")
-    ] = None,
-    per_vehicle: Annotated[
-        int | None, typer.Option("--per-vehicle", min=1, help="windows of one vehicle at most (default 1)")
-    ] = None,
+    recording: Annotated[str | None, option(VizConfig, "recording", "--recording")] = None,
+    scenarios: Annotated[int | None, option(VizConfig, "scenarios", "--scenarios", min=1,
+                                            default=str(VizConfig.scenarios))] = None,
+    per_vehicle: Annotated[int | None, option(VizConfig, "per_vehicle", "--per-vehicle", min=1,
+                                              default=str(VizConfig.per_vehicle))] = None,
     tracks: Annotated[
         Path | None, typer.Option("--tracks", help="tracks/derived.parquet: draw every vehicle of the time span")
     ] = None,
@@ -66,7 +64,7 @@ def viz(
 
     from xtrack.pipeline.errors import InputError
     from xtrack.viz.recording import check_out, write_recording
-    from xtrack.viz.scene import VizConfig, load_scene
+    from xtrack.viz.scene import load_scene
 
     # WINDOWS is optional to typer only so that the old `--windows WINDOWS` still parses
     if old_windows is not None:

@@ -103,10 +103,11 @@ def _configs() -> dict[str, tuple]:
     from xtrack.pipeline.derive import DeriveConfig
     from xtrack.pipeline.predict_config import PredictConfig
     from xtrack.pipeline.window import WindowConfig
+    from xtrack.viz.config import VizConfig
 
     return {"derive": (DeriveConfig,), "balance": (BalanceConfig,), "window": (WindowConfig,),
             "train": (TrainConfig, TrainRuntime), "simulate": (SimConfig,), "predict": (PredictConfig,),
-            "run": (TrainConfig, BalanceConfig), "crossval": (CrossvalConfig, TrainConfig, BalanceConfig)}
+            "viz": (VizConfig,), "run": (TrainConfig, BalanceConfig), "crossval": (CrossvalConfig, TrainConfig, BalanceConfig)}
 
 
 #: commands that word some options' help for their own use (run / crossval: "seed of splits, balancing and
@@ -134,6 +135,9 @@ def test_no_option_restates_its_config_fields_help_default_choices_or_bounds(cmd
             assert cmd in _OWN_WORDS or p.help.startswith(f.metadata["help"]), (cmd, f.name, p.help)
             # crossval's anchors are its own config's (0.1 s): None there, and the help says so
             assert p.default is None or p.default == _shown(f.default), (cmd, f.name, p.default, f.default)
+            if p.default is None and f.default is not None and "unset" not in f.metadata and cmd not in _OWN_WORDS:
+                shown = f"{f.default:g}" if isinstance(f.default, float) else _shown(f.default)
+                assert f"default: {shown}" in p.help, (cmd, f.name, p.help)  # typer cannot show it
             if f.metadata.get("choices"):
                 assert f"({' | '.join(map(str, f.metadata['choices']))}" in p.help, (cmd, f.name)
             elif bounds(f) is not None and bounds(f).text():

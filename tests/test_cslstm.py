@@ -400,8 +400,9 @@ def test_viz_draws_a_short_future_up_to_its_last_existing_step(tmp_path):
     ends at the track's last frame and the errors average over the existing steps only."""
     from xtrack.pipeline.predict import predict
     from xtrack.pipeline.predict_config import PredictConfig
+    from xtrack.viz.config import VizConfig
     from xtrack.viz.notes import errors_m
-    from xtrack.viz.scene import VizConfig, load_scene
+    from xtrack.viz.scene import load_scene
 
     tracks = write_scene(tmp_path)
     derive(tracks, tmp_path / "derived.parquet")

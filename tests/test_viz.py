@@ -32,9 +32,10 @@ from xtrack.pipeline.schema import RecordingMeta
 from xtrack.pipeline.train import TrainConfig, train
 from xtrack.pipeline.window import window
 from xtrack.viz.blueprint import build_blueprint
+from xtrack.viz.config import VizConfig
 from xtrack.viz.geometry import attention_colors, box_outlines, fit_box, show_schedule
 from xtrack.viz.kinematics import BOUNDS, implied_rollout, plot_range
-from xtrack.viz.scene import VizConfig, load_scene, spread_rows
+from xtrack.viz.scene import load_scene, spread_rows
 
 RATE = 10.0
 ROT = 0.3

@@ -13,9 +13,10 @@ from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.palette import FIXED
 from xtrack.viz import log, notes
 from xtrack.viz.blueprint import build_blueprint
+from xtrack.viz.config import VizConfig
 from xtrack.viz.geometry import fit_box
 from xtrack.viz.kinematics import plot_ranges
-from xtrack.viz.scene import Scene, VizConfig
+from xtrack.viz.scene import Scene
 
 
 def _follow_bounds(scene: Scene, tids: list[int]) -> dict:

@@ -24,27 +24,11 @@ from xtrack.pipeline.frames import local_to_source
 from xtrack.pipeline.predictions import read_predictions
 from xtrack.pipeline.windows import load_windows
 from xtrack.viz.align import check_known, scatter_attention, scatter_modes, scatter_predictions
+from xtrack.viz.config import VizConfig
 
 KEYS = list(schema.WINDOW_KEY)
 # Internal column of the vehicles table (not an artifact column).
 _IS_TARGET = "_is_target"
-
-
-@dataclass(frozen=True)
-class VizConfig:
-    """Options of ``xtrack viz``. Sizes in metres; ``trail_steps`` in samples of the windows' rate.
-    ``sidecars``: also read the attention artifact beside each predictions file when there is one.
-    ``scenarios`` windows are shown, at most ``per_vehicle`` of each vehicle, taken in turn from each
-    maneuver class (:func:`spread_rows`), so the first dozen span vehicles and maneuvers."""
-
-    scenarios: int = 12
-    per_vehicle: int = 1
-    recording: str | None = None
-    default_length_m: float = 4.5
-    default_width_m: float = 1.8
-    trail_steps: int = 16
-    application_id: str = "xtrack"
-    sidecars: bool = True
 
 
 @dataclass

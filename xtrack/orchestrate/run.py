@@ -233,8 +233,9 @@ def plan(cfg: RunConfig) -> list[Stage]:
 
 
 def _viz(windows: Path, preds: list[Path], attention: list[Path], tracks: Path, out: Path, n: int) -> None:
+    from xtrack.viz.config import VizConfig
     from xtrack.viz.recording import write_recording
-    from xtrack.viz.scene import VizConfig, load_scene
+    from xtrack.viz.scene import load_scene
 
     scene = load_scene(windows, preds, attention=[a for a in attention if a.is_file()], tracks=tracks,
                        cfg=VizConfig(scenarios=n))
