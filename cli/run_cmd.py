@@ -14,6 +14,7 @@ from xtrack.orchestrate.crossval import CrossvalConfig, parse_seeds
 from xtrack.orchestrate.run import DEFAULT_MODELS, DEMO_MODELS, DemoConfig
 from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.ingest import FORMATS
+from xtrack.pipeline.sim.config import SimConfig
 from xtrack.pipeline.train_config import TrainConfig
 
 _MODELS_HELP = ("comma-separated presets and baselines (`xtrack models` lists them); 'pretrained' = the shipped "
@@ -73,11 +74,13 @@ def run_cmd(
 @guarded
 def demo_cmd(
     workdir: Annotated[Path, typer.Option("--workdir", help="directory for every artifact")] = Path("xtrack-demo"),
-    minutes: Annotated[float, typer.Option(help="simulated recording length")] = _D.minutes,
-    epochs: Annotated[int, typer.Option(help="training epochs per learned model")] = _D.epochs,
-    max_minutes: Annotated[float, typer.Option(help=_CAP_HELP.format(""))] = _D.max_minutes,
+    minutes: Annotated[float, option(SimConfig, "minutes", help="simulated recording length, minutes")] = _D.minutes,
+    epochs: Annotated[int, option(TrainConfig, "epochs", help="training epochs per learned model",
+                                  default=str(_D.epochs), show_default=False)] = _D.epochs,
+    max_minutes: Annotated[float, option(TrainConfig, "max_minutes", help=_CAP_HELP.format(""),
+                                         default=f"{_D.max_minutes:g}", show_default=False)] = _D.max_minutes,
     models: Annotated[str, typer.Option("--models", help=_MODELS_HELP)] = ",".join(DEMO_MODELS),
-    seed: Annotated[int, typer.Option(help="seed of the simulation, splits and training")] = _T.seed,
+    seed: Annotated[int, option(TrainConfig, "seed", help="seed of the simulation, splits and training")] = _T.seed,
 ) -> None:
     """The built-in default: simulate a SUMO highway (highD format) and run every stage on it.
 
