@@ -54,5 +54,5 @@ INFERENCE_BATCH: int = 1024
 
 #: the kinds of modes of a multi-modal head (``model.modes``): "free" (learned, winner-takes-all) or
 #: "maneuver" (one per lateral maneuver x hold / brake); here, not in ``model.modes``, so that the command
-#: line lists them without importing torch
+#: line lists them without importing torch; the first is the default (``ModeConfig.mode_kind``)
 MODE_KINDS: tuple[str, ...] = ("free", "maneuver")

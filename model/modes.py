@@ -83,7 +83,7 @@ class ModeConfig(ModelConfig):
     """
 
     modes: int = 1
-    mode_kind: str = "free"
+    mode_kind: str = MODE_KINDS[0]  # "free"
     brake_ratio: float = ManeuverConfig.brake_ratio  # the maneuver baselines' label, one definition
     mode_wta_eps: float = 0.05
     mode_top_weight: float = 0.25

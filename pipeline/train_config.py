@@ -69,7 +69,7 @@ class TrainConfig:
         "(kinematic presets)", lo=1, unset="the preset's, 1 for the paper's")
     mode_kind: str | None = setting(
         None, "kind of modes: free = learned, winner-takes-all; maneuver = keep/left/right x hold/brake, needs "
-        "--modes 6", choices=MODE_KINDS, unset="free")
+        "--modes 6", choices=MODE_KINDS, unset=MODE_KINDS[0])
 
     def recipe(self) -> TrainRecipe:
         """The preset's recipe with this config's overrides (InputError for an unknown preset)."""

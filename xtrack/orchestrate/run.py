@@ -29,6 +29,7 @@ from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import DEFAULT_MODEL, TrainConfig
 from xtrack.pipeline.window import WindowConfig
+from xtrack.viz.config import VizConfig
 
 #: what `run`, `demo` and `crossval` train and score when no --models are given: the recommended model,
 #: the paper's two and the physics baselines
@@ -50,7 +51,7 @@ class RunConfig:
     balance: BalanceConfig = field(default_factory=BalanceConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    viz_scenarios: int = 12
+    viz_scenarios: int = VizConfig.scenarios
 
 
 def artifact_paths(workdir: Path) -> dict[str, Path]:
@@ -233,7 +234,6 @@ def plan(cfg: RunConfig) -> list[Stage]:
 
 
 def _viz(windows: Path, preds: list[Path], attention: list[Path], tracks: Path, out: Path, n: int) -> None:
-    from xtrack.viz.config import VizConfig
     from xtrack.viz.recording import write_recording
     from xtrack.viz.scene import load_scene
 
