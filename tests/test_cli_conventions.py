@@ -114,3 +114,17 @@ def test_the_docs_spell_commands_in_the_convention():
                     and "deprecated" not in text[m.start():m.start() + 120]):
                 bad.append(f"{doc.name}: {cmd.strip()}")
     assert not bad, bad
+
+
+def test_run_and_crossval_still_predict_on_the_cpu_with_the_same_stage_config(tmp_path):
+    """PredictConfig's device default is TrainConfig's (auto) since `predict --device` defaults to it; run and
+    crossval keep predicting on the CPU (README) and stamp the same predict config as before."""
+    from xtrack.orchestrate.run import predict_stages
+    from xtrack.pipeline.predict_config import PredictConfig
+
+    assert PredictConfig.device == TrainConfig.device == "auto"
+    stages, _ = predict_stages(("cv", "x-track"), tmp_path / "w.parquet", tmp_path / "runs", tmp_path / "p", (0,),
+                               "test", "")
+    assert [s.config for s in stages] == [
+        {"source": "cv", "split": "test", "name": "cv", "device": "cpu", "batch_size": 1024},
+        {"split": "test", "name": "x-track", "device": "cpu", "batch_size": 1024}]

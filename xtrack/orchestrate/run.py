@@ -154,6 +154,11 @@ def predict_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Pa
             for (name, m, seed), p in zip(named, paths)], paths
 
 
+#: where run / crossval predict, whatever their --device (the training's; README): predictions equal to the
+#: bit on every machine, and the predict stages' recorded config as before PredictConfig's default became auto
+PREDICT_DEVICE = "cpu"
+
+
 def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Path, pred: Path, split: str,
                    suffix: str) -> Stage:
     """Predict ``split`` of ``windows`` with run ``runs/name`` (learned) or ``m`` itself (baseline, shipped)."""
@@ -163,13 +168,13 @@ def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Pat
 
     tag = "" if split == "test" else f":{split}"  # (test keeps the stage names of earlier work dirs)
     if seed is None:  # physics baseline or the shipped model: predict only
-        pc = PredictConfig(source=m, split=split, name=m)
+        pc = PredictConfig(source=m, split=split, name=m, device=PREDICT_DEVICE)
         ck = resolve(m).checkpoint  # the shipped model's file (a baseline has none)
         inputs = {"windows": windows} | ({"run": ck} if ck is not None else {})
         return Stage(f"predict:{m}{suffix}{tag}", pred, inputs, asdict(pc),
                      lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
     run_dir = runs / name
-    pc = PredictConfig(source=str(run_dir), split=split, name=name)
+    pc = PredictConfig(source=str(run_dir), split=split, name=name, device=PREDICT_DEVICE)
     return Stage(f"predict:{name}{suffix}{tag}", pred, {"windows": windows, "run": run_dir / "best.pt"},
                  {k: v for k, v in asdict(pc).items() if k != "source"},
                  lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
