@@ -12,6 +12,7 @@ from xtrack.cli.options import deprecated, given, option
 from xtrack.model.constants import PHYSICS_BASELINES, PRETRAINED
 from xtrack.pipeline.errors import InputError, reports_errors
 from xtrack.pipeline.predict_config import PredictConfig
+from xtrack.pipeline.schema import PROTOCOLS
 from xtrack.pipeline.train_config import TrainConfig, TrainRuntime
 
 
@@ -126,7 +127,7 @@ def evaluate_cmd(
     protocol: Annotated[str | None, typer.Option(
         "--protocol", help="paper (the paper's tables) or cslstm (adds table L, the literature's: RMSE in m at "
         "1..5 s over every test sample, missing future steps masked, NLL per horizon; needs windows of `balance "
-        "--protocol cslstm`) (default: the windows' own protocol)")] = None,
+        f"--protocol cslstm`) ({' | '.join(PROTOCOLS)}; default: the windows' own protocol)")] = None,
     old_windows: Annotated[Path | None, typer.Option("--windows", hidden=True, help="deprecated: WINDOWS")] = None,
 ) -> None:
     """ADE, FDE and RMSE at 1..5 s (overall and per maneuver) and feasibility, one row per model."""
