@@ -94,8 +94,8 @@ class BalanceConfig:
     balance_train: bool = setting(True, "balance the train split too (paper) or keep every train candidate")
     protocol: str = setting(
         schema.PROTOCOL_PAPER, "sample set: paper (balanced anchors, the options above) or cslstm (the "
-        "literature's: every frame with 3 s of history of every vehicle, split 70:10:20 by vehicle id (--split), "
-        "CS-LSTM's maneuver labels; for export-mat and evaluate --protocol cslstm)", choices=schema.PROTOCOLS)
+        "literature's: every frame with --history-s of history of every vehicle, split by vehicle id in --split "
+        "shares, CS-LSTM's maneuver labels; for export-mat and evaluate --protocol cslstm)", choices=schema.PROTOCOLS)
     max_lane: int = setting(0, "cslstm: count lanes beyond this one as it (6 for NGSIM US-101, as "
                             "preprocess_data.m; 0: off)", lo=0)
     cslstm_split: str = setting(
