@@ -52,11 +52,10 @@ from torch import nn
 
 from xtrack.model.base import ModelConfig, ModelOutput, Modes
 from xtrack.model.batch import WindowBatch
-from xtrack.model.constants import MANEUVERS
+from xtrack.model.constants import MANEUVERS, MODE_KINDS
 from xtrack.model.maneuver_parts import ManeuverConfig, lon_maneuver
 from xtrack.model.masking import masked_mean
 
-MODE_KINDS: tuple[str, ...] = ("free", "maneuver")
 #: maneuver-conditioned modes in order: (lateral class index into MANEUVERS, braking)
 MANEUVER_MODES: tuple[tuple[int, bool], ...] = tuple((lat, brake) for lat in range(len(MANEUVERS))
                                                      for brake in (False, True))
@@ -84,7 +83,7 @@ class ModeConfig(ModelConfig):
     """
 
     modes: int = 1
-    mode_kind: str = "free"
+    mode_kind: str = MODE_KINDS[0]  # "free"
     brake_ratio: float = ManeuverConfig.brake_ratio  # the maneuver baselines' label, one definition
     mode_wta_eps: float = 0.05
     mode_top_weight: float = 0.25

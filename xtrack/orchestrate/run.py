@@ -29,6 +29,7 @@ from xtrack.pipeline.balance import BalanceConfig
 from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.train_config import DEFAULT_MODEL, TrainConfig
 from xtrack.pipeline.window import WindowConfig
+from xtrack.viz.config import VizConfig
 
 #: what `run`, `demo` and `crossval` train and score when no --models are given: the recommended model,
 #: the paper's two and the physics baselines
@@ -50,7 +51,7 @@ class RunConfig:
     balance: BalanceConfig = field(default_factory=BalanceConfig)
     window: WindowConfig = field(default_factory=WindowConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    viz_scenarios: int = 12
+    viz_scenarios: int = VizConfig.scenarios
 
 
 def artifact_paths(workdir: Path) -> dict[str, Path]:
@@ -153,21 +154,27 @@ def predict_stages(models: tuple[str, ...], windows: Path, runs: Path, preds: Pa
             for (name, m, seed), p in zip(named, paths)], paths
 
 
+#: where run / crossval predict, whatever their --device (the training's; README): predictions equal to the
+#: bit on every machine, and the predict stages' recorded config as before PredictConfig's default became auto
+PREDICT_DEVICE = "cpu"
+
+
 def _predict_stage(name: str, m: str, seed: int | None, windows: Path, runs: Path, pred: Path, split: str,
                    suffix: str) -> Stage:
     """Predict ``split`` of ``windows`` with run ``runs/name`` (learned) or ``m`` itself (baseline, shipped)."""
     from xtrack.pipeline.catalogue import resolve
-    from xtrack.pipeline.predict import PredictConfig, predict
+    from xtrack.pipeline.predict import predict
+    from xtrack.pipeline.predict_config import PredictConfig
 
     tag = "" if split == "test" else f":{split}"  # (test keeps the stage names of earlier work dirs)
     if seed is None:  # physics baseline or the shipped model: predict only
-        pc = PredictConfig(source=m, split=split, name=m)
+        pc = PredictConfig(source=m, split=split, name=m, device=PREDICT_DEVICE)
         ck = resolve(m).checkpoint  # the shipped model's file (a baseline has none)
         inputs = {"windows": windows} | ({"run": ck} if ck is not None else {})
         return Stage(f"predict:{m}{suffix}{tag}", pred, inputs, asdict(pc),
                      lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
     run_dir = runs / name
-    pc = PredictConfig(source=str(run_dir), split=split, name=name)
+    pc = PredictConfig(source=str(run_dir), split=split, name=name, device=PREDICT_DEVICE)
     return Stage(f"predict:{name}{suffix}{tag}", pred, {"windows": windows, "run": run_dir / "best.pt"},
                  {k: v for k, v in asdict(pc).items() if k != "source"},
                  lambda pc=pc, pred=pred: predict(windows, pred, pc), check=lambda pred=pred: _check_predict(pred))
@@ -233,7 +240,7 @@ def plan(cfg: RunConfig) -> list[Stage]:
 
 def _viz(windows: Path, preds: list[Path], attention: list[Path], tracks: Path, out: Path, n: int) -> None:
     from xtrack.viz.recording import write_recording
-    from xtrack.viz.scene import VizConfig, load_scene
+    from xtrack.viz.scene import load_scene
 
     scene = load_scene(windows, preds, attention=[a for a in attention if a.is_file()], tracks=tracks,
                        cfg=VizConfig(scenarios=n))
