@@ -164,11 +164,12 @@ _SG_BLOCK = 8192  # rows per cache block of the interior SG correlation (x 2 coo
 
 def savgol_segments(
     values: np.ndarray, seg_start: np.ndarray, seg_len: np.ndarray, pos: np.ndarray, w_max: int,
-    polyorder: int, dt: float,
+    polyorder: int, dt: float, derivs: tuple[int, ...] = (0, 1, 2),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """SG smoothing + first/second derivative of ``values`` (n, c) within segments.
+    """SG smoothing and / or first / second derivative of ``values`` (n, c) within segments.
 
-    Returns ``out`` (3, n, c) (derivative order 0, 1, 2; NaN where the segment is too short) and the
+    Returns ``out`` (len(derivs), n, c) (the derivative orders ``derivs``, each of 0, 1, 2, in that order;
+    NaN where the segment is too short; an order not asked for is not computed) and the
     per-row effective window length (0 where too short). Vectorised, two paths with the same arithmetic
     (each output is ``sum_j C[d, k, j] * v[base + j]`` accumulated tap by tap from 0, j = 0..w-1, so both
     give bit-identical values):
@@ -179,7 +180,8 @@ def savgol_segments(
       values), each group gathers its w samples (``values[base + j]``) and asymmetric coefficients.
     """
     n, c = values.shape
-    out = np.empty((3, n, c))
+    orders = list(derivs)
+    out = np.empty((len(orders), n, c))
     wmin = min_window(polyorder)
     w_row = np.minimum(w_max, seg_len - (1 - seg_len % 2))  # largest odd <= seg_len, capped
     w_row = np.where(w_row >= wmin, w_row, 0)
@@ -187,7 +189,7 @@ def savgol_segments(
     interior = (w_row == w_max) & (pos >= h_max) & (pos < seg_len - h_max)
     if n >= w_max:
         # every row h..n-h-1 gets the centred filter (rows that are not interior are overwritten below)
-        C = sg_matrices(w_max, polyorder, dt)[:, h_max, :]  # (3, w): the centred filter
+        C = sg_matrices(w_max, polyorder, dt)[orders, h_max, :]  # (len(derivs), w): the centred filter
         m = n - 2 * h_max
         tmp = np.empty((_SG_BLOCK, c))
         # blocks of rows that stay in cache while the (<= ~13) taps are accumulated into them
@@ -197,18 +199,18 @@ def savgol_segments(
             blk.fill(0.0)
             for j in range(w_max):  # loop over window taps, not rows
                 v = values[b0 + j : b1 + j]
-                for d in range(3):
+                for d in range(len(orders)):
                     np.multiply(C[d, j], v, out=t)
                     blk[d] += t
     rest = (w_row > 0) & ~interior
     for w in np.unique(w_row[rest]):
         rows = np.flatnonzero(rest & (w_row == w))
-        C = sg_matrices(int(w), polyorder, dt)  # (3, w, w)
+        C = sg_matrices(int(w), polyorder, dt)[orders]  # (len(derivs), w, w)
         h = w // 2
         s = np.clip(pos[rows] - h, 0, seg_len[rows] - w)  # window start within the segment
         k = pos[rows] - s  # evaluation position inside that window
         base = seg_start[rows] + s
-        acc = np.zeros((3, rows.size, c))
+        acc = np.zeros((len(orders), rows.size, c))
         for j in range(w):
             acc += C[:, k, j][:, :, None] * values[base + j][None, :, :]
         out[:, rows, :] = acc
@@ -230,10 +232,11 @@ def derive_frame(df: pl.DataFrame, rec: RecordingMeta, cfg: DeriveConfig) -> tup
     seg_start, seg_len, pos = segments(track, frame)
     dt = 1.0 / rec.frame_rate_hz
     w = window_for(rec.frame_rate_hz, cfg)
-    xy = np.stack([df[schema.X_M].to_numpy(), df[schema.Y_M].to_numpy()], axis=1).astype(np.float64)
-    sg, w_row = savgol_segments(xy, seg_start, seg_len, pos, w, cfg.polyorder, dt)
-    vx, vy = sg[1, :, 0], sg[1, :, 1]
-    ax, ay = sg[2, :, 0], sg[2, :, 1]
+    xy = np.stack([df[schema.X_M].to_numpy(), df[schema.Y_M].to_numpy()], axis=1).astype(np.float64, copy=False)
+    # the smoothed positions (order 0) are not stored (x_m, y_m stay raw): only the derivatives are computed
+    sg, w_row = savgol_segments(xy, seg_start, seg_len, pos, w, cfg.polyorder, dt, derivs=(1, 2))
+    vx, vy = sg[0, :, 0], sg[0, :, 1]
+    ax, ay = sg[1, :, 0], sg[1, :, 1]
     ok = w_row > 0
     speed = np.hypot(vx, vy)
 
