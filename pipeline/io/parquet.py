@@ -96,8 +96,12 @@ class ParquetStreamWriter:
             self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd",
                                             use_dictionary=dictionary_columns(self._schema))
         # one chunk per column: page boundaries then do not depend on how the frame was assembled
-        # (directly in this process, or memory-mapped from a worker's spool file)
-        table = table.cast(self._schema).combine_chunks()
+        # (directly in this process, or memory-mapped from a worker's spool file). The cast only where a
+        # type differs (the writer ignores schema metadata): a no-op cast still copies every column and
+        # imports pyarrow.compute (~0.1 CPU s per process)
+        if not table.schema.equals(self._schema, check_metadata=False):
+            table = table.cast(self._schema)
+        table = table.combine_chunks()
         self._writer.write_table(table, row_group_size=self.row_group_size)
         self.rows += table.num_rows
 
