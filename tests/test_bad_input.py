@@ -345,3 +345,26 @@ def test_a_checkpoint_that_does_not_fit_its_model_is_one_whole_line(art, tmp_pat
         err = res.stderr.strip()
         assert len(err.splitlines()) == 1 and "checkpoint weights do not fit its model config" in err, err
         assert err.endswith((")", " ...)")) and (name == "shape" or f"1 {name} (first: " in err), err
+
+
+def test_frame_steps_of_grouped_rows_equal_the_windowed_difference():
+    """validate_tracks' per-row frame steps: rows grouped track by track (one recording, track ids never
+    decreasing: the fast path) and any other layout give the windowed difference within each (recording,
+    track), repeated and backward frames included."""
+    import numpy as np
+
+    from xtrack.pipeline.ingest.validate import _frame_steps
+    from xtrack.pipeline.schema import FRAME, RECORDING_ID, TRACK_ID
+
+    rng = np.random.default_rng(0)
+    for trial in range(30):
+        n = int(rng.integers(1, 60))
+        track = rng.integers(0, 5, size=n)
+        rec = rng.choice(["01", "02"], size=n) if trial % 3 == 2 else np.full(n, "01")
+        if trial % 3 == 0:
+            track = np.sort(track)  # grouped: the fast path
+        df = pl.DataFrame({RECORDING_ID: rec, TRACK_ID: track.astype(np.int64),
+                           FRAME: rng.integers(0, 8, size=n).astype(np.int64)})  # repeats and steps back
+        want = df.select((pl.col(FRAME) - pl.col(FRAME).shift(1)).over(RECORDING_ID, TRACK_ID).alias("d"),
+                         pl.col(TRACK_ID), pl.col(FRAME))
+        assert _frame_steps(df).equals(want), trial

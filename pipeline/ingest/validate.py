@@ -199,11 +199,14 @@ def check_values(df: pl.DataFrame, path: str | Path, required: Iterable[str], fl
             bad = rows.filter(pl.col(c).is_null())
             raise InputError(path, f"{bad.height} row(s) with an empty or missing {c} (the file is cut short "
                                    f"or damaged), {where(bad)}")
-    for c in floats:
-        col = pl.col(c)
-        bad_expr = col.is_nan() | col.is_infinite()
-        if df.select(bad_expr.any()).item():
-            bad = rows.filter(bad_expr)
+    floats = list(floats)
+    # one pass over every float column (polars evaluates the expressions together), the row search only
+    # for the first faulty column
+    flags = df.select([(pl.col(c).is_nan() | pl.col(c).is_infinite()).any() for c in floats]).row(0) \
+        if floats else ()
+    for c, flagged in zip(floats, flags):
+        if flagged:
+            bad = rows.filter(pl.col(c).is_nan() | pl.col(c).is_infinite())
             raise InputError(path, f"{bad.height} row(s) where {c} is {bad[c][0]} (NaN or infinite: positions, "
                                    f"speeds and sizes must be finite numbers), {where(bad)}")
 
@@ -265,12 +268,16 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
             f"frame {r[FRAME]}",
         )
     # every adapter's safety net: what the schema says is never missing, is not; every float is finite
+    # (the float columns scanned in one pass; the rows only searched for the first faulty column)
+    floats = [c.name for c in TRACKS if c.dtype == pl.Float64]
+    non_finite = dict(zip(floats, df.select(
+        [(pl.col(c).is_nan() | pl.col(c).is_infinite()).any() for c in floats]).row(0)))
     for c in TRACKS:
         if not c.nullable and df[c.name].null_count():
             r = df.filter(pl.col(c.name).is_null()).row(0, named=True)
             raise InputError(path, f"{df[c.name].null_count()} row(s) with missing {c.name}, first: track "
                                    f"{r[TRACK_ID]} frame {r[FRAME]}")
-        if c.dtype == pl.Float64:
+        if non_finite.get(c.name):
             bad = df.filter(pl.col(c.name).is_nan() | pl.col(c.name).is_infinite())
             if bad.height:
                 r = bad.row(0, named=True)
@@ -288,10 +295,7 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
     # after this check), so a frame smaller than the one before it *in the file*, within one track, is seen
     # here whatever the layout (track-major like highD / NGSIM, time-major like SUMO FCD and mcap) and
     # whatever the adapter (a new one gets the check for free).
-    step = df.select(
-        (pl.col(FRAME) - pl.col(FRAME).shift(1)).over(RECORDING_ID, TRACK_ID).alias("d"),
-        pl.col(TRACK_ID), pl.col(FRAME),
-    )
+    step = _frame_steps(df)
     dup = step.filter(pl.col("d") == 0)
     if dup.height:
         r = dup.row(0, named=True)
@@ -305,6 +309,22 @@ def validate_tracks(df: pl.DataFrame, path: str | Path) -> None:
             path, f"non-monotonic frames within track {r[TRACK_ID]}: frame {r[FRAME]} follows a later frame "
                   "(frames that go backwards are refused)"
         )
+
+
+def _frame_steps(df: pl.DataFrame) -> pl.DataFrame:
+    """Per row (source order): ``d`` = its frame minus the frame of the row before it of the same
+    (recording, track) (null for a track's first row), with its ``track_id`` and ``frame``.
+
+    Rows grouped track by track (one recording whose track ids never decrease: highD, NGSIM, CommonRoad)
+    take the previous row's frame directly, the same values as the windowed difference that any layout
+    needs (time-major SUMO FCD, mcap), without its grouping pass."""
+    rec, track = df[RECORDING_ID], df[TRACK_ID]
+    if rec[0] == rec[-1] and rec.is_sorted() and track.is_sorted():
+        same = pl.col(TRACK_ID) == pl.col(TRACK_ID).shift(1)
+        d = pl.when(same).then(pl.col(FRAME) - pl.col(FRAME).shift(1))
+    else:
+        d = (pl.col(FRAME) - pl.col(FRAME).shift(1)).over(RECORDING_ID, TRACK_ID)
+    return df.select(d.alias("d"), pl.col(TRACK_ID), pl.col(FRAME))
 
 
 def sort_tracks(df: pl.DataFrame) -> pl.DataFrame:
