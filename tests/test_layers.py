@@ -178,3 +178,12 @@ def test_wheel_installs_only_the_xtrack_import_name(tmp_path):
         assert any(n.startswith(pkg) for n in names), pkg
     ep = next(n for n in names if n.endswith("entry_points.txt"))
     assert "xtrack = xtrack.cli.main:app" in zipfile.ZipFile(wheel).read(ep).decode()
+
+
+def test_cli_start_up_does_not_import_torch():
+    # every stage runs as its own `xtrack` process: torch at start-up cost each data stage (ingest, derive,
+    # balance, window: no model) about 4 CPU s, more than most of their work on a recording; the commands
+    # that need it import it when they run
+    code = "import sys, xtrack.cli.main; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"]

@@ -55,7 +55,6 @@ from xtrack.pipeline.errors import InputError
 from xtrack.pipeline.split_groups import fold_problem
 from xtrack.pipeline.train_config import TrainConfig
 from xtrack.pipeline.window import WindowConfig
-from xtrack.pipeline.windows import read_windows_rows
 
 
 @dataclass(frozen=True)
@@ -84,6 +83,10 @@ class CrossvalConfig:
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
     """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
     validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
+    # imported here: pipeline.windows imports torch (~4 CPU s), and the CLI imports this module for every
+    # command, the data stages included
+    from xtrack.pipeline.windows import read_windows_rows
+
     val_counts = [read_windows_rows(p, [schema.SPLIT])[0].filter(pl.col(schema.SPLIT) == "val").height
                   for p in fold_windows]
     out = []
