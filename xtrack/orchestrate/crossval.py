@@ -103,7 +103,9 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 def _selected_on_val(fold_windows: list[Path], runs: list[tuple[int, Path]]) -> list[str]:
     """"fold k: NAME" for every trained run (fold k, run directory) that picked its epoch on its
     validation split, i.e. had at least its recipe's ``min_val_windows`` validation windows."""
-    from xtrack.pipeline.windows import read_windows_rows  # imports torch: not at `xtrack --help` start-up
+    # imported here: pipeline.windows imports torch (~4 CPU s), and the CLI imports this module for every
+    # command, the data stages included
+    from xtrack.pipeline.windows import read_windows_rows
 
     val_counts = [read_windows_rows(p, [schema.SPLIT])[0].filter(pl.col(schema.SPLIT) == "val").height
                   for p in fold_windows]
