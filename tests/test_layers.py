@@ -187,3 +187,14 @@ def test_cli_start_up_does_not_import_torch():
     code = "import sys, xtrack.cli.main; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False"]
+
+
+#: issue 24's target: a module a reader can hold in their head (the production folders; tests, bench and docs
+#: scripts are not held to it)
+MAX_MODULE_LINES = 400
+
+
+def test_no_production_module_is_over_400_lines():
+    long = {str(p.relative_to(REPO)): n for p in MODULES.values()
+            if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES}
+    assert not long, long
