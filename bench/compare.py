@@ -164,10 +164,11 @@ def write_batch(path: Path, n: int) -> None:
     """The synthetic windows every tree is timed on (HEAD's ``synthetic_batch``, fixed seed)."""
     import torch
 
+    from xtrack.model.batch import TENSOR_FIELDS
     from xtrack.model.xnet import synthetic_batch
 
     b = synthetic_batch(n, seed=2)
-    torch.save({"tensors": {f: getattr(b, f) for f in b.field_names()}, "dt_s": b.dt_s}, path)
+    torch.save({"tensors": {f: getattr(b, f) for f in TENSOR_FIELDS}, "dt_s": b.dt_s}, path)
 
 
 def run_model_probe(tree: Tree, preset: str, batch_file: Path, scratch: Path, threads: int, reps: int) -> dict:
